@@ -1,0 +1,16 @@
+//! Data layer of robofl: everything below the model.
+//!
+//! - [`suite`]: the built-in procedural manipulation suite (a test fixture and the default
+//!   run's data, not a benchmark): 16 tasks in 4 skill families, scripted experts and a
+//!   closed-loop success check, deterministic by seed.
+//! - [`tokenizer`]: the instruction tokenizer of the understanding path.
+//! - [`frames`]: demonstrations cut into model-ready frames (views, history for the
+//!   generation path, action chunks with padding masks, padded state/action).
+
+pub mod frames;
+pub mod suite;
+pub mod tokenizer;
+
+pub use frames::{Demonstration, FrameSpec, Observation, TrainingFrame};
+pub use suite::{Family, TaskId, TaskSuite, World};
+pub use tokenizer::InstructionTokenizer;
