@@ -1,1 +1,27 @@
+//! Adapter layer of robofl.
+//!
+//! Every adapted projection of the model is an [`AdaptedLinear`]: a frozen base weight
+//! `W⁰` plus, by configuration, nothing, one [`Lora`] adapter, or a routed
+//! [`ExpertBank`] of LoRA experts with one [`Router`] (paper Eq. "Routed Expert
+//! Integration"). Each carries its module path (`layers.3.act.self_attn.q_proj`), the one
+//! key that names it in checkpoints, adapters, expert slots, routers and evidence.
+//!
+//! [`tensor_store`] moves module-path-keyed tensors between burn modules and safetensors
+//! files.
 
+pub mod adapted_linear;
+pub mod context;
+pub mod dense;
+pub mod expert_bank;
+pub mod init;
+pub mod lora;
+pub mod router;
+pub mod tensor_store;
+
+pub use adapted_linear::{AdaptedLinear, AdapterKind};
+pub use context::{ForwardContext, RouteRecord};
+pub use dense::Dense;
+pub use expert_bank::ExpertBank;
+pub use lora::{Lora, LoraConfig};
+pub use router::{Router, RouterOutput};
+pub use tensor_store::{HostTensor, TensorMap, TensorStoreError};

@@ -1,0 +1,103 @@
+//! An adapted projection: frozen base `W⁰` plus nothing, one LoRA, or a routed expert bank.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::{
+    context::ForwardContext, dense::Dense, expert_bank::ExpertBank, init, lora::Lora, lora::LoraConfig,
+};
+
+/// What an adapted projection carries.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum AdapterKind {
+    /// The frozen base alone.
+    None,
+    /// One LoRA adapter (a client's, or centralized LoRA).
+    Lora(LoraConfig),
+    /// E LoRA experts and one router (the MoSAIC server, FedMoE clients).
+    Experts {
+        #[serde(flatten)]
+        lora: LoraConfig,
+        /// E.
+        experts: usize,
+        /// k_route.
+        top_k: usize,
+    },
+}
+
+#[derive(Module, Debug)]
+pub struct AdaptedLinear {
+    pub base: Dense,
+    pub lora: Option<Lora>,
+    pub experts: Option<ExpertBank>,
+    /// This projection's module path.
+    #[module(skip)]
+    pub path: String,
+}
+
+impl AdaptedLinear {
+    /// Build the base from `seed` and the adapter from a seed derived from the path, so
+    /// attaching adapters never changes base weights.
+    pub fn new(
+        path: &str,
+        d_in: usize,
+        d_out: usize,
+        bias: bool,
+        kind: &AdapterKind,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        let base = Dense::new(d_in, d_out, bias, init::derive_seed(seed, path), device);
+        let mut out = AdaptedLinear { base, lora: None, experts: None, path: path.to_string() };
+        out.attach(kind, seed, device);
+        out
+    }
+
+    /// Replace whatever adapter this projection carries by a fresh one of `kind`.
+    pub fn attach(&mut self, kind: &AdapterKind, seed: u64, device: &Device) {
+        let (d_in, d_out) = (self.base.d_in(), self.base.d_out());
+        let adapter_seed = init::derive_seed(seed, &format!("{}#adapter", self.path));
+        self.lora = None;
+        self.experts = None;
+        match kind {
+            AdapterKind::None => {}
+            AdapterKind::Lora(c) => self.lora = Some(Lora::new(c, d_in, d_out, adapter_seed, device)),
+            AdapterKind::Experts { lora, experts, top_k } => {
+                self.experts =
+                    Some(ExpertBank::new(lora, *experts, *top_k, d_in, d_out, adapter_seed, device))
+            }
+        }
+    }
+
+    pub fn d_in(&self) -> usize {
+        self.base.d_in()
+    }
+
+    pub fn d_out(&self) -> usize {
+        self.base.d_out()
+    }
+
+    /// `W⁰ z (+ b) + adapter(z)` for `z: (B, T, d_in)`. An expert bank records its dense
+    /// router probabilities in `ctx` under this module's path.
+    pub fn forward(&self, z: Tensor<3>, ctx: &mut ForwardContext) -> Tensor<3> {
+        let [b, t, d_in] = z.dims();
+        let base = self.base.forward(z.clone());
+        if self.lora.is_none() && self.experts.is_none() {
+            return base;
+        }
+        let rows = z.reshape([b * t, d_in]);
+        let mut delta = Tensor::<2>::zeros([b * t, self.d_out()], &rows.device());
+        if let Some(lora) = &self.lora {
+            delta = delta + lora.delta(rows.clone(), ctx);
+        }
+        if let Some(bank) = &self.experts {
+            let (d, probs) = bank.delta(rows, ctx);
+            let e = probs.dims()[1];
+            ctx.record_route(&self.path, probs.reshape([b, t, e]));
+            delta = delta + d;
+        }
+        base + delta.reshape([b, t, self.d_out()])
+    }
+}

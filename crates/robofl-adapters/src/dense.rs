@@ -1,0 +1,49 @@
+//! A plain linear layer in PyTorch layout (`weight: (out, in)`), so checkpoints and PEFT
+//! exports need no transposition.
+
+use burn::module::{Module, Param};
+use burn::tensor::{Device, Tensor};
+
+use crate::init;
+
+#[derive(Module, Debug)]
+pub struct Dense {
+    /// `(d_out, d_in)`.
+    pub weight: Param<Tensor<2>>,
+    /// `(d_out)`.
+    pub bias: Option<Param<Tensor<1>>>,
+}
+
+impl Dense {
+    /// `nn.Linear`'s default initialisation: weight and bias uniform in `±1/√d_in`.
+    pub fn new(d_in: usize, d_out: usize, bias: bool, seed: u64, device: &Device) -> Self {
+        let bound = init::kaiming_uniform_bound(d_in);
+        let weight = init::tensor(init::uniform(d_in * d_out, bound, seed), [d_out, d_in], device);
+        let bias = bias.then(|| {
+            Param::from_tensor(init::tensor(init::uniform(d_out, bound, seed ^ 0xb1a5), [d_out], device))
+        });
+        Dense { weight: Param::from_tensor(weight), bias }
+    }
+
+    pub fn d_in(&self) -> usize {
+        self.weight.val().dims()[1]
+    }
+
+    pub fn d_out(&self) -> usize {
+        self.weight.val().dims()[0]
+    }
+
+    /// `x W^T + b` over the last axis of `x`.
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let mut dims = x.dims();
+        let d_in = dims[D - 1];
+        let rows = x.shape().num_elements() / d_in;
+        let y = x.reshape([rows, d_in]).matmul(self.weight.val().transpose());
+        let y = match &self.bias {
+            Some(b) => y + b.val().unsqueeze::<2>(),
+            None => y,
+        };
+        dims[D - 1] = self.d_out();
+        y.reshape(dims)
+    }
+}

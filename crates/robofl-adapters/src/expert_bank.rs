@@ -1,0 +1,79 @@
+//! A routed bank of E LoRA experts on one projection (paper, "Routed Expert Integration"):
+//!
+//! `h(z) = W⁰ z + γ Σ_e π_e(z) B_e A_e z`, `γ = α / r`,
+//!
+//! with π the router's renormalised top-k weights. Expert `e` is slot `e`: MoSAIC installs
+//! client `e`'s upload there.
+
+use burn::module::{Module, Param};
+use burn::tensor::{Device, Tensor};
+
+use crate::{context::ForwardContext, init, lora::LoraConfig, router::Router};
+
+#[derive(Module, Debug)]
+pub struct ExpertBank {
+    /// A_e stacked, `(E, r, d_in)`.
+    pub lora_a: Param<Tensor<3>>,
+    /// B_e stacked, `(E, d_out, r)`.
+    pub lora_b: Param<Tensor<3>>,
+    pub router: Router,
+    #[module(skip)]
+    pub scale: f32,
+    #[module(skip)]
+    pub dropout: f32,
+}
+
+impl ExpertBank {
+    /// Fresh experts (A Kaiming-uniform, B zero) and router.
+    pub fn new(
+        config: &LoraConfig,
+        experts: usize,
+        top_k: usize,
+        d_in: usize,
+        d_out: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        let r = config.rank;
+        let a = init::uniform(experts * r * d_in, init::kaiming_uniform_bound(d_in), seed);
+        ExpertBank {
+            lora_a: Param::from_tensor(init::tensor(a, [experts, r, d_in], device)),
+            lora_b: Param::from_tensor(Tensor::zeros([experts, d_out, r], device)),
+            router: Router::new(d_in, experts, top_k, seed ^ 0x5eed_0f_7007e5, device),
+            scale: config.scale(),
+            dropout: config.dropout,
+        }
+    }
+
+    pub fn experts(&self) -> usize {
+        self.lora_a.val().dims()[0]
+    }
+
+    /// `(γ Σ_e π_e B_e A_e dropout(z), p)` for rows `z: (N, d_in)`; `p` are the dense
+    /// router probabilities.
+    pub fn delta(&self, z: Tensor<2>, ctx: &mut ForwardContext) -> (Tensor<2>, Tensor<2>) {
+        let [e, r, d_in] = self.lora_a.val().dims();
+        let d_out = self.lora_b.val().dims()[1];
+        let n = z.dims()[0];
+        let route = self.router.forward(z.clone());
+        let z = ctx.dropout(z, self.dropout);
+        // 1. every expert's A at once: (N, d_in) x (d_in, E·r) -> (N, E, r)
+        let a_all = self.lora_a.val().reshape([e * r, d_in]).transpose();
+        let h = z.matmul(a_all).reshape([n, e, r]);
+        // 2. weight each expert's rank-r code by π_e: (N, E, r)
+        let h = h * route.weights.unsqueeze_dim::<3>(2);
+        // 3. every expert's B at once: (N, E·r) x (E·r, d_out)
+        let b_all = self.lora_b.val().swap_dims(1, 2).reshape([e * r, d_out]);
+        let delta = h.reshape([n, e * r]).matmul(b_all).mul_scalar(self.scale);
+        (delta, route.probs)
+    }
+
+    /// Expert `e`'s dense residual `ΔW_e = γ B_e A_e`, `(d_out, d_in)`.
+    pub fn expert_delta_weight(&self, e: usize) -> Tensor<2> {
+        let [_, r, d_in] = self.lora_a.val().dims();
+        let d_out = self.lora_b.val().dims()[1];
+        let a = self.lora_a.val().narrow(0, e, 1).reshape([r, d_in]);
+        let b = self.lora_b.val().narrow(0, e, 1).reshape([d_out, r]);
+        b.matmul(a).mul_scalar(self.scale)
+    }
+}

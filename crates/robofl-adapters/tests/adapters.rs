@@ -1,0 +1,169 @@
+//! Equation tests of the adapter layer. Reference values: `tests/reference/equations.py`
+//! (printed output in `tests/reference/equations.out`).
+
+use burn::module::Param;
+use burn::tensor::{Device, Tensor, TensorData};
+use robofl_adapters::router::top_k_renormalized;
+use robofl_adapters::{
+    tensor_store, AdaptedLinear, AdapterKind, ForwardContext, HostTensor, LoraConfig, TensorMap,
+};
+
+fn t2(v: &[f32], shape: [usize; 2], d: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v.to_vec(), shape), d)
+}
+
+fn t3(v: &[f32], shape: [usize; 3], d: &Device) -> Tensor<3> {
+    Tensor::from_data(TensorData::new(v.to_vec(), shape), d)
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
+}
+
+fn assert_close(got: &[f32], want: &[f64], tol: f64) {
+    assert_eq!(got.len(), want.len());
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!((*g as f64 - w).abs() <= tol, "index {i}: got {g}, want {w}");
+    }
+}
+
+/// Paper, "Routed Expert Integration": π holds the renormalised top-k weights.
+#[test]
+fn top_k_weights_are_renormalized_over_the_kept_experts() {
+    let d = Device::flex();
+    let p = t2(&[0.1, 0.4, 0.2, 0.3, 0.25, 0.25, 0.3, 0.2], [2, 4], &d);
+    let pi = values(top_k_renormalized(p, 2));
+    assert_close(
+        &pi,
+        &[
+            0.0,
+            0.5714285714285715,
+            0.0,
+            0.4285714285714286,
+            0.45454545454545453,
+            0.0,
+            0.5454545454545454,
+            0.0,
+        ],
+        1e-6,
+    );
+}
+
+/// `h(z) = W⁰z + γ Σ_e π_e(z) B_e A_e z` against the numpy reference.
+#[test]
+fn routed_expert_integration_matches_reference() {
+    let d = Device::flex();
+    let kind = AdapterKind::Experts {
+        lora: LoraConfig { rank: 2, alpha: 32.0, dropout: 0.0 },
+        experts: 3,
+        top_k: 2,
+    };
+    let mut lin = AdaptedLinear::new("layers.0.und.self_attn.q_proj", 3, 2, false, &kind, 1, &d);
+    lin.base.weight = Param::from_tensor(t2(&[0.1, 0.2, 0.3, -0.3, 0.1, 0.0], [2, 3], &d));
+    let bank = lin.experts.as_mut().unwrap();
+    bank.lora_a = Param::from_tensor(t3(
+        &[0.1, 0.0, -0.2, 0.3, 0.1, 0.0, 0.0, 0.2, 0.1, -0.1, 0.0, 0.4, 0.2, -0.3, 0.0, 0.0, 0.1, 0.1],
+        [3, 2, 3],
+        &d,
+    ));
+    bank.lora_b = Param::from_tensor(t3(
+        &[1.0, 0.5, 0.0, -1.0, 0.5, 0.5, 1.0, 0.0, -1.0, 0.0, 0.5, 2.0],
+        [3, 2, 2],
+        &d,
+    ));
+    bank.router.weight =
+        Param::from_tensor(t2(&[0.2, -0.1, 0.3, 0.0, 0.4, -0.2, -0.3, 0.1, 0.1], [3, 3], &d));
+    let z = t3(&[0.5, -1.0, 2.0, 1.5, 0.25, -0.5], [1, 2, 3], &d);
+    let mut ctx = ForwardContext::eval();
+    let h = values(lin.forward(z, &mut ctx));
+    assert_close(&h, &[-5.109319429031233, 1.1059165741873949, 2.351343111687526, -4.082566759323132], 1e-5);
+    // The dense pre-top-k probabilities are exposed for pooling under the module path.
+    assert_eq!(ctx.routes.len(), 1);
+    assert_eq!(ctx.routes[0].module, "layers.0.und.self_attn.q_proj");
+    assert_close(
+        &values(ctx.routes[0].probs.clone()),
+        &[
+            0.6137561974628912,
+            0.12391523916539789,
+            0.2623285633717109,
+            0.38070643922958597,
+            0.41035743698529387,
+            0.20893612378512014,
+        ],
+        1e-6,
+    );
+}
+
+/// A fresh LoRA (B = 0) leaves the base output unchanged; A is Kaiming-uniform within 1/√d_in.
+#[test]
+fn fresh_lora_is_the_identity_update_with_kaiming_a() {
+    let d = Device::flex();
+    let kind = AdapterKind::Lora(LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 });
+    let lin = AdaptedLinear::new("x", 16, 8, true, &kind, 3, &d);
+    let plain = AdaptedLinear::new("x", 16, 8, true, &AdapterKind::None, 3, &d);
+    let z = Tensor::<3>::ones([2, 5, 16], &d);
+    let mut ctx = ForwardContext::eval();
+    assert_eq!(values(lin.forward(z.clone(), &mut ctx)), values(plain.forward(z, &mut ctx)));
+    let lora = lin.lora.as_ref().unwrap();
+    assert!(values(lora.lora_b.val()).iter().all(|&v| v == 0.0));
+    let a = values(lora.lora_a.val());
+    let bound = 1.0 / 16f32.sqrt();
+    assert!(a.iter().all(|v| v.abs() <= bound) && a.iter().any(|v| v.abs() > bound * 0.5));
+    assert_eq!(lora.scale, 2.0, "γ = α / r");
+}
+
+/// `γ B A z` with hand-computed values: A = [[1, 0], [0, 1]], B = [[2, 0]], γ = 0.5.
+#[test]
+fn lora_update_is_scaled_b_times_a() {
+    let d = Device::flex();
+    let kind = AdapterKind::Lora(LoraConfig { rank: 2, alpha: 1.0, dropout: 0.0 });
+    let mut lin = AdaptedLinear::new("x", 2, 1, false, &kind, 0, &d);
+    lin.base.weight = Param::from_tensor(t2(&[0.0, 0.0], [1, 2], &d));
+    let lora = lin.lora.as_mut().unwrap();
+    lora.lora_a = Param::from_tensor(t2(&[1.0, 0.0, 0.0, 1.0], [2, 2], &d));
+    lora.lora_b = Param::from_tensor(t2(&[2.0, 0.0], [1, 2], &d));
+    let z = t3(&[3.0, 5.0], [1, 1, 2], &d);
+    let h = values(lin.forward(z, &mut ForwardContext::eval()));
+    assert_eq!(h, vec![3.0]); // 0.5 · 2 · 3
+    assert_eq!(values(lin.lora.unwrap().delta_weight()), vec![1.0, 0.0]);
+}
+
+#[test]
+fn tensor_store_round_trips_and_names_the_bad_tensor() {
+    let d = Device::flex();
+    let kind = AdapterKind::Lora(LoraConfig::default());
+    let lin = AdaptedLinear::new("p", 8, 4, true, &kind, 5, &d);
+    let tensors = tensor_store::collect(&lin, |_| true);
+    let keys: Vec<&str> = tensors.keys().map(String::as_str).collect();
+    assert_eq!(keys, vec!["base.bias", "base.weight", "lora.lora_a", "lora.lora_b"]);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a.safetensors");
+    let mut meta = std::collections::BTreeMap::new();
+    meta.insert("k".to_string(), "v".to_string());
+    tensor_store::save(&file, &tensors, &meta).unwrap();
+    let (back, meta_back) = tensor_store::load(&file).unwrap();
+    assert_eq!(back, tensors);
+    assert_eq!(meta_back.get("k").map(String::as_str), Some("v"));
+
+    let other = AdaptedLinear::new("p", 8, 4, true, &kind, 99, &d);
+    let restored = tensor_store::apply(other, &back, |_| true).unwrap();
+    assert_eq!(tensor_store::collect(&restored, |_| true), tensors);
+
+    let mut wrong = TensorMap::new();
+    wrong.insert("base.weight".into(), HostTensor::new(vec![3, 8], vec![0.0; 24]));
+    let err = tensor_store::apply(AdaptedLinear::new("p", 8, 4, true, &kind, 1, &d), &wrong, |_| false)
+        .unwrap_err();
+    assert!(err.to_string().contains("base.weight") && err.to_string().contains("[4, 8]"), "{err}");
+    let mut unknown = TensorMap::new();
+    unknown.insert("base.nope".into(), HostTensor::new(vec![1], vec![0.0]));
+    let err = tensor_store::apply(AdaptedLinear::new("p", 8, 4, true, &kind, 1, &d), &unknown, |_| false)
+        .unwrap_err();
+    assert!(err.to_string().contains("base.nope"), "{err}");
+    let mut nan = TensorMap::new();
+    nan.insert("base.bias".into(), HostTensor::new(vec![4], vec![f32::NAN; 4]));
+    assert!(tensor_store::apply(AdaptedLinear::new("p", 8, 4, true, &kind, 1, &d), &nan, |_| false).is_err());
+
+    std::fs::write(dir.path().join("broken.safetensors"), b"\x10\x00\x00").unwrap();
+    let err = tensor_store::load(&dir.path().join("broken.safetensors")).unwrap_err();
+    assert!(err.to_string().contains("broken.safetensors"), "{err}");
+}

@@ -1,0 +1,286 @@
+//! Model configuration: plain data, loaded from TOML. Two presets are embedded
+//! (`configs/models/*.toml`): `tiny` and `internvla-a1-3b`.
+
+use std::path::Path;
+
+use robofl_adapters::LoraConfig;
+use robofl_data::{suite::View, FrameSpec};
+use serde::{Deserialize, Serialize};
+
+/// Width of one path (paper, "Three-Path World-Action Architecture").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PathDims {
+    pub hidden: usize,
+    pub mlp: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub name: String,
+    pub num_layers: usize,
+    /// Query heads (shared by the three paths' joint attention).
+    pub num_heads: usize,
+    /// Key/value heads (grouped-query attention).
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+    pub rms_eps: f64,
+    /// Understanding path U.
+    pub und: PathDims,
+    /// Generation path G.
+    pub gen: PathDims,
+    /// Action path A.
+    pub act: PathDims,
+    pub vocab_size: usize,
+    pub max_instruction_tokens: usize,
+    pub image_size: usize,
+    pub patch_size: usize,
+    /// Camera of each view slot; `"masked"` marks a masked slot.
+    pub views: Vec<String>,
+    /// The frozen image tokenizer's latent grid per view (g × g latents).
+    pub latent_grid: usize,
+    pub latent_dim: usize,
+    /// Robot state padded to this width.
+    pub state_dim: usize,
+    /// Actions padded to this width.
+    pub action_dim: usize,
+    /// Predicted chunk length H.
+    pub chunk_size: usize,
+    /// History stride of the generation path (past / current / future frame).
+    pub history_stride: usize,
+    /// Explicit Euler steps of the flow-matching sampler.
+    pub inference_steps: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: {source}")]
+    Io { file: String, source: std::io::Error },
+    #[error("{file}: {message}")]
+    Parse { file: String, message: String },
+    #[error("{file}: field '{field}': {message}")]
+    Invalid { file: String, field: &'static str, message: String },
+    #[error("unknown model preset '{0}' (known: tiny, internvla-a1-3b)")]
+    UnknownPreset(String),
+}
+
+const TINY: &str = include_str!("../../../configs/models/tiny.toml");
+const INTERNVLA_A1_3B: &str = include_str!("../../../configs/models/internvla-a1-3b.toml");
+
+/// The projections of one path block that can carry an adapter, by module-path suffix.
+pub const ATTENTION_PROJECTIONS: [&str; 4] = ["q_proj", "k_proj", "v_proj", "o_proj"];
+pub const MLP_PROJECTIONS: [&str; 3] = ["gate_proj", "up_proj", "down_proj"];
+/// The three paths, by module-path segment.
+pub const PATHS: [&str; 3] = ["und", "gen", "act"];
+
+/// Prefixes of the shared action head: trainable on clients, exchanged whole.
+pub const ACTION_HEAD: [&str; 4] =
+    ["action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out"];
+
+/// One adaptable projection: its module path and shape.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct AdaptedModule {
+    pub path: String,
+    pub d_in: usize,
+    pub d_out: usize,
+}
+
+impl ModelConfig {
+    pub fn preset(name: &str) -> Result<Self, ConfigError> {
+        let text = match name {
+            "tiny" => TINY,
+            "internvla-a1-3b" => INTERNVLA_A1_3B,
+            other => return Err(ConfigError::UnknownPreset(other.to_string())),
+        };
+        Self::parse(text, &format!("preset {name}"))
+    }
+
+    /// A preset name or a path to a TOML file.
+    pub fn load(name_or_path: &str) -> Result<Self, ConfigError> {
+        if Path::new(name_or_path).exists() {
+            let text = std::fs::read_to_string(name_or_path)
+                .map_err(|source| ConfigError::Io { file: name_or_path.to_string(), source })?;
+            Self::parse(&text, name_or_path)
+        } else {
+            Self::preset(name_or_path)
+        }
+    }
+
+    pub fn parse(text: &str, file: &str) -> Result<Self, ConfigError> {
+        let c: ModelConfig = toml::from_str(text)
+            .map_err(|e| ConfigError::Parse { file: file.to_string(), message: e.to_string() })?;
+        c.validate(file)?;
+        Ok(c)
+    }
+
+    fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let bad =
+            |field, message: String| Err(ConfigError::Invalid { file: file.to_string(), field, message });
+        if self.num_layers == 0 {
+            return bad("num_layers", "must be at least 1".into());
+        }
+        if self.num_kv_heads == 0 || self.num_heads % self.num_kv_heads != 0 {
+            return bad("num_kv_heads", format!("must divide num_heads = {}", self.num_heads));
+        }
+        if self.image_size % self.patch_size != 0 {
+            return bad("patch_size", format!("must divide image_size = {}", self.image_size));
+        }
+        if self.image_size % (self.latent_grid * 4) != 0 {
+            return bad(
+                "latent_grid",
+                format!("4 × latent_grid must divide image_size = {}", self.image_size),
+            );
+        }
+        if self.views.is_empty() {
+            return bad("views", "needs at least one view slot".into());
+        }
+        if self.chunk_size == 0 || self.inference_steps == 0 {
+            return bad("chunk_size", "chunk_size and inference_steps must be at least 1".into());
+        }
+        if self.vocab_size < 2 {
+            return bad("vocab_size", "needs padding plus one word".into());
+        }
+        Ok(())
+    }
+
+    pub fn path_dims(&self, path: &str) -> PathDims {
+        match path {
+            "und" => self.und,
+            "gen" => self.gen,
+            "act" => self.act,
+            other => panic!("unknown path {other}"),
+        }
+    }
+
+    pub fn patches_per_view(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2)
+    }
+
+    pub fn latents_per_view(&self) -> usize {
+        self.latent_grid * self.latent_grid
+    }
+
+    pub fn num_views(&self) -> usize {
+        self.views.len()
+    }
+
+    /// Tokens of the understanding path: instruction, then the patches of each view.
+    pub fn und_tokens(&self) -> usize {
+        self.max_instruction_tokens + self.num_views() * self.patches_per_view()
+    }
+
+    /// Tokens of the generation path: past and current frame latents of each view.
+    pub fn gen_tokens(&self) -> usize {
+        2 * self.num_views() * self.latents_per_view()
+    }
+
+    /// Every adaptable projection in module-path order: q/k/v/o and gate/up/down of each
+    /// path of each layer, then the state projection.
+    pub fn adapted_modules(&self) -> Vec<AdaptedModule> {
+        let q = self.num_heads * self.head_dim;
+        let kv = self.num_kv_heads * self.head_dim;
+        let mut out = Vec::new();
+        for layer in 0..self.num_layers {
+            for path in PATHS {
+                let d = self.path_dims(path);
+                let shapes = [
+                    ("self_attn.q_proj", d.hidden, q),
+                    ("self_attn.k_proj", d.hidden, kv),
+                    ("self_attn.v_proj", d.hidden, kv),
+                    ("self_attn.o_proj", q, d.hidden),
+                    ("mlp.gate_proj", d.hidden, d.mlp),
+                    ("mlp.up_proj", d.hidden, d.mlp),
+                    ("mlp.down_proj", d.mlp, d.hidden),
+                ];
+                for (name, d_in, d_out) in shapes {
+                    out.push(AdaptedModule { path: format!("layers.{layer}.{path}.{name}"), d_in, d_out });
+                }
+            }
+        }
+        out.push(AdaptedModule { path: "state_proj".into(), d_in: self.state_dim, d_out: self.act.hidden });
+        out
+    }
+
+    /// Parameters of the shared action head (weights and biases).
+    pub fn action_head_params(&self) -> usize {
+        let (a, w) = (self.action_dim, self.act.hidden);
+        (a * w + w) + (w * a + a) + (2 * w * w + w) + (w * w + w)
+    }
+
+    /// Trainable client parameters with one adapter of `lora` on every adapted module plus
+    /// the shared action head.
+    pub fn lora_client_params(&self, lora: &LoraConfig) -> usize {
+        self.adapted_modules().iter().map(|m| lora.num_params(m.d_in, m.d_out)).sum::<usize>()
+            + self.action_head_params()
+    }
+
+    /// The layout of the model's frames on the built-in suite. Fails for views the suite
+    /// does not render.
+    pub fn frame_spec(&self) -> Result<FrameSpec, ConfigError> {
+        let views = self
+            .views
+            .iter()
+            .map(|v| match v.as_str() {
+                "top" => Ok(Some(View::Top)),
+                "wrist" => Ok(Some(View::Wrist)),
+                "masked" => Ok(None),
+                other => Err(ConfigError::Invalid {
+                    file: self.name.clone(),
+                    field: "views",
+                    message: format!(
+                        "view '{other}' is not rendered by the built-in suite (top, wrist, masked)"
+                    ),
+                }),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(FrameSpec {
+            image_size: self.image_size,
+            views,
+            history_stride: self.history_stride,
+            chunk: self.chunk_size,
+            state_dim: self.state_dim,
+            action_dim: self.action_dim,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_parse_and_validate() {
+        let tiny = ModelConfig::preset("tiny").unwrap();
+        assert_eq!(tiny.num_layers, 2);
+        let big = ModelConfig::preset("internvla-a1-3b").unwrap();
+        assert_eq!((big.num_layers, big.und.hidden, big.und.mlp), (28, 2048, 6144));
+        assert_eq!((big.gen.hidden, big.act.hidden, big.act.mlp), (1024, 1024, 3072));
+        assert_eq!((big.num_heads, big.head_dim, big.num_kv_heads), (16, 128, 8));
+        assert_eq!((big.state_dim, big.action_dim, big.chunk_size, big.num_views()), (32, 32, 50, 3));
+    }
+
+    #[test]
+    fn invalid_config_names_the_field() {
+        let text = TINY.replace("num_kv_heads = 2", "num_kv_heads = 3");
+        let err = ModelConfig::parse(&text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("bad.toml") && err.contains("num_kv_heads"), "{err}");
+        let err = ModelConfig::parse("name = 1", "x.toml").unwrap_err().to_string();
+        assert!(err.starts_with("x.toml"), "{err}");
+    }
+
+    /// Hand count for InternVLA-A1-3B with r = 16 on q/k/v/o/gate/up/down of all three
+    /// paths and on the state projection, plus the shared action head:
+    /// U per layer 16·(4096 + 2·3072 + 4096 + 3·8192) = 622,592;
+    /// G and A per layer 16·(3072 + 2·2048 + 3072 + 3·4096) = 360,448 each;
+    /// 28 layers → 37,617,664; state projection 16·(32 + 1024) = 16,896;
+    /// head (32·1024 + 1024) + (1024·32 + 32) + (2048·1024 + 1024) + (1024² + 1024) = 3,214,368.
+    #[test]
+    fn internvla_lora_client_params_match_hand_count() {
+        let big = ModelConfig::preset("internvla-a1-3b").unwrap();
+        let lora = LoraConfig::default();
+        assert_eq!(big.action_head_params(), 3_214_368);
+        assert_eq!(big.lora_client_params(&lora), 37_617_664 + 16_896 + 3_214_368);
+        assert_eq!(big.adapted_modules().len(), 28 * 21 + 1);
+    }
+}

@@ -1,0 +1,356 @@
+//! The world-action model: embeddings of the three paths, the MoT layers, the future-latent
+//! generation head and the flow-matching action head.
+
+use burn::module::{Module, ModuleMapper, Param};
+use burn::tensor::{activation, Device, Tensor};
+use rand::Rng;
+use robofl_adapters::{init, AdaptedLinear, AdapterKind, Dense, ForwardContext};
+
+use crate::batch::{ObservationBatch, TrainingBatch};
+use crate::config::{ModelConfig, ACTION_HEAD};
+use crate::flow_matching;
+use crate::mot::{attention_bias, Block, LayerKv, MotLayer, PathId};
+use crate::norm::RmsNorm;
+
+/// λ_gen, the generation-loss weight (paper, "MoSAIC Configuration").
+pub const LAMBDA_GEN: f32 = 0.01;
+
+#[derive(Module, Debug)]
+pub struct WorldActionModel {
+    /// U: instruction token embedding `(vocab, d_u)`.
+    pub und_token_embed: Param<Tensor<2>>,
+    /// U: image patch embedding `3·p² → d_u`.
+    pub und_patch_proj: Dense,
+    /// U: learned positions of instruction and patch tokens `(T_u, d_u)`.
+    pub und_pos_embed: Param<Tensor<2>>,
+    /// G: frozen-tokenizer latent embedding `latent_dim → d_g`.
+    pub gen_latent_proj: Dense,
+    /// G: learned positions of (frame, view, cell) latents `(T_g, d_g)`.
+    pub gen_pos_embed: Param<Tensor<2>>,
+    /// A: the projected state token (adaptable).
+    pub state_proj: AdaptedLinear,
+    /// Shared action head: noisy actions in, fused with the flow time, velocity out.
+    pub action_in_proj: Dense,
+    pub action_time_mlp_in: Dense,
+    pub action_time_mlp_out: Dense,
+    pub action_out_proj: Dense,
+    pub layers: Vec<MotLayer>,
+    pub gen_norm: RmsNorm,
+    pub act_norm: RmsNorm,
+    /// G: predicts the future frame's latents from the current frame's tokens.
+    pub gen_head: Dense,
+    #[module(skip)]
+    pub config: ModelConfig,
+}
+
+/// What one joint forward predicts.
+pub struct Predictions {
+    /// `v_θ(x_t, t, c)`, `(B, H, A)`.
+    pub velocity: Tensor<3>,
+    /// Predicted future latents, `(B, V·g², latent_dim)`.
+    pub future_latents: Tensor<3>,
+}
+
+/// The terms of the training objective `L_action + λ_gen L_gen` (each a scalar tensor).
+pub struct Losses {
+    pub total: Tensor<1>,
+    pub action: Tensor<1>,
+    pub gen: Tensor<1>,
+}
+
+/// Which parameters a training run updates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrainScope {
+    /// Every base weight (pretraining).
+    Full,
+    /// Adapters (LoRA factors, experts, routers) and the shared action head; the base is
+    /// frozen.
+    AdaptersAndHead,
+}
+
+impl TrainScope {
+    pub fn trains(self, path: &str) -> bool {
+        match self {
+            TrainScope::Full => true,
+            TrainScope::AdaptersAndHead => is_adapter_path(path) || is_action_head_path(path),
+        }
+    }
+}
+
+/// LoRA factors, expert factors and routers.
+pub fn is_adapter_path(path: &str) -> bool {
+    path.contains(".lora.") || path.contains(".experts.")
+}
+
+pub fn is_action_head_path(path: &str) -> bool {
+    ACTION_HEAD.iter().any(|p| path.starts_with(&format!("{p}.")))
+}
+
+fn param(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Param<Tensor<2>> {
+    Param::from_tensor(init::tensor(values, shape, device))
+}
+
+impl WorldActionModel {
+    /// A freshly initialised model; `adapters` is attached to every adapted module.
+    pub fn new(config: &ModelConfig, adapters: &AdapterKind, seed: u64, device: &Device) -> Self {
+        let c = config;
+        let s = |p: &str| init::derive_seed(seed, p);
+        let (du, dg, da) = (c.und.hidden, c.gen.hidden, c.act.hidden);
+        let patch = 3 * c.patch_size * c.patch_size;
+        let dense = |p: &str, i, o| Dense::new(i, o, true, s(p), device);
+        WorldActionModel {
+            und_token_embed: param(
+                init::uniform(c.vocab_size * du, 0.1, s("und_token_embed")),
+                [c.vocab_size, du],
+                device,
+            ),
+            und_patch_proj: dense("und_patch_proj", patch, du),
+            und_pos_embed: param(
+                init::uniform(c.und_tokens() * du, 0.1, s("und_pos_embed")),
+                [c.und_tokens(), du],
+                device,
+            ),
+            gen_latent_proj: dense("gen_latent_proj", c.latent_dim, dg),
+            gen_pos_embed: param(
+                init::uniform(c.gen_tokens() * dg, 0.1, s("gen_pos_embed")),
+                [c.gen_tokens(), dg],
+                device,
+            ),
+            state_proj: AdaptedLinear::new("state_proj", c.state_dim, da, true, adapters, seed, device),
+            action_in_proj: dense("action_in_proj", c.action_dim, da),
+            action_time_mlp_in: dense("action_time_mlp_in", 2 * da, da),
+            action_time_mlp_out: dense("action_time_mlp_out", da, da),
+            action_out_proj: dense("action_out_proj", da, c.action_dim),
+            layers: (0..c.num_layers).map(|l| MotLayer::new(c, l, adapters, seed, device)).collect(),
+            gen_norm: RmsNorm::new(dg, c.rms_eps, device),
+            act_norm: RmsNorm::new(da, c.rms_eps, device),
+            gen_head: dense("gen_head", dg, c.latent_dim),
+            config: c.clone(),
+        }
+    }
+
+    /// Every adapted projection, in module-path order.
+    pub fn adapted_linears(&self) -> Vec<&AdaptedLinear> {
+        let mut out = Vec::new();
+        for l in &self.layers {
+            for b in [&l.und, &l.gen, &l.act] {
+                let a = &b.self_attn;
+                out.extend([&a.q_proj, &a.k_proj, &a.v_proj, &a.o_proj]);
+                out.extend([&b.mlp.gate_proj, &b.mlp.up_proj, &b.mlp.down_proj]);
+            }
+        }
+        out.push(&self.state_proj);
+        out
+    }
+
+    pub fn adapted_linears_mut(&mut self) -> Vec<&mut AdaptedLinear> {
+        let mut out = Vec::new();
+        for l in &mut self.layers {
+            for b in [&mut l.und, &mut l.gen, &mut l.act] {
+                let a = &mut b.self_attn;
+                out.extend([&mut a.q_proj, &mut a.k_proj, &mut a.v_proj, &mut a.o_proj]);
+                let m = &mut b.mlp;
+                out.extend([&mut m.gate_proj, &mut m.up_proj, &mut m.down_proj]);
+            }
+        }
+        out.push(&mut self.state_proj);
+        out
+    }
+
+    /// Replace the adapters of every adapted module by fresh ones of `kind`.
+    pub fn with_adapters(mut self, kind: &AdapterKind, seed: u64) -> Self {
+        let device = self.und_token_embed.val().device();
+        for lin in self.adapted_linears_mut() {
+            lin.attach(kind, seed, &device);
+        }
+        self
+    }
+
+    /// Set which parameters require gradients: those whose module path `scope` trains.
+    pub fn with_scope(self, scope: TrainScope) -> Self {
+        struct Scoper {
+            path: Vec<String>,
+            scope: TrainScope,
+        }
+        impl ModuleMapper for Scoper {
+            fn enter_module(&mut self, name: &str, _: &str) {
+                self.path.push(name.to_string());
+            }
+            fn exit_module(&mut self, _: &str, _: &str) {
+                self.path.pop();
+            }
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let trains = self.scope.trains(&self.path.join("."));
+                param.set_require_grad(trains)
+            }
+        }
+        self.map(&mut Scoper { path: Vec::new(), scope })
+    }
+
+    /// Token segments, blocks and key validity of the prefix `U | G | state`.
+    fn embed_prefix(
+        &self,
+        obs: &ObservationBatch,
+        ctx: &mut ForwardContext,
+    ) -> (Vec<(PathId, Tensor<3>)>, Vec<Block>, Vec<Vec<bool>>) {
+        let c = &self.config;
+        let b = obs.batch;
+        let l = c.max_instruction_tokens;
+        // 1. U: instruction embeddings and patch embeddings, plus positions: (B, T_u, d_u)
+        let ids = obs.token_ids.clone().reshape([b * l]);
+        let words = self.und_token_embed.val().select(0, ids).reshape([b, l, c.und.hidden]);
+        let patches = self.und_patch_proj.forward(obs.patches.clone());
+        let und = Tensor::cat(vec![words, patches], 1) + self.und_pos_embed.val().unsqueeze::<3>();
+        // 2. G: frozen-tokenizer latents of past and current frames: (B, T_g, d_g)
+        let gen =
+            self.gen_latent_proj.forward(obs.gen_latents.clone()) + self.gen_pos_embed.val().unsqueeze::<3>();
+        // 3. A: the state token: (B, 1, d_a)
+        let state = self.state_proj.forward(obs.state.clone().unsqueeze_dim::<3>(1), ctx);
+
+        let mut blocks = vec![Block::Und; c.und_tokens()];
+        blocks.extend(std::iter::repeat_n(Block::Gen, c.gen_tokens()));
+        blocks.push(Block::State);
+        let valid = (0..b)
+            .map(|i| {
+                let mut v = obs.und_valid[i].clone();
+                v.extend_from_slice(&obs.gen_valid[i]);
+                v.push(true);
+                v
+            })
+            .collect();
+        (vec![(PathId::Und, und), (PathId::Gen, gen), (PathId::Act, state)], blocks, valid)
+    }
+
+    /// Noisy action tokens fused with the flow time through the action-time MLP:
+    /// `mlp_out(swish(mlp_in([action_in(x_t), φ(t)])))`, `(B, H, d_a)`.
+    fn embed_actions(&self, x_t: Tensor<3>, t: &[f32]) -> Tensor<3> {
+        let h = x_t.dims()[1];
+        let da = self.config.act.hidden;
+        let device = x_t.device();
+        let actions = self.action_in_proj.forward(x_t);
+        let time = flow_matching::time_embedding(t, da, &device).unsqueeze_dim::<3>(1).repeat_dim(1, h);
+        let fused = self.action_time_mlp_in.forward(Tensor::cat(vec![actions, time], 2));
+        self.action_time_mlp_out.forward(activation::silu(fused))
+    }
+
+    fn velocity_head(&self, action_tokens: Tensor<3>) -> Tensor<3> {
+        self.action_out_proj.forward(self.act_norm.forward(action_tokens))
+    }
+
+    /// One joint forward over `U | G | state | actions` (training).
+    pub fn forward(
+        &self,
+        obs: &ObservationBatch,
+        x_t: Tensor<3>,
+        t: &[f32],
+        ctx: &mut ForwardContext,
+    ) -> Predictions {
+        let c = &self.config;
+        let h = c.chunk_size;
+        let (mut segments, mut blocks, mut valid) = self.embed_prefix(obs, ctx);
+        segments.push((PathId::Act, self.embed_actions(x_t, t)));
+        blocks.extend(std::iter::repeat_n(Block::Actions, h));
+        for v in valid.iter_mut() {
+            v.extend(std::iter::repeat_n(true, h));
+        }
+        let device = obs.state.device();
+        let bias = attention_bias(&blocks, &blocks, &valid, &device);
+        for layer in &self.layers {
+            segments = layer.forward(segments, None, bias.clone(), ctx).0;
+        }
+        // Segments: U, G, state (A), actions (A).
+        let gen = segments[1].1.clone();
+        let current =
+            gen.narrow(1, c.num_views() * c.latents_per_view(), c.num_views() * c.latents_per_view());
+        Predictions {
+            velocity: self.velocity_head(segments[3].1.clone()),
+            future_latents: self.gen_head.forward(self.gen_norm.forward(current)),
+        }
+    }
+
+    /// `L_action + λ_gen L_gen` on one batch; noise and flow times from `rng`.
+    pub fn loss(&self, batch: &TrainingBatch, rng: &mut impl Rng, ctx: &mut ForwardContext) -> Losses {
+        let [b, h, a] = batch.actions.dims();
+        let device = batch.actions.device();
+        let t = flow_matching::sample_time(b, rng);
+        let noise = flow_matching::sample_noise([b, h, a], rng, &device);
+        let t_tensor = Tensor::<1>::from_floats(t.as_slice(), &device);
+        let x_t = flow_matching::interpolate(batch.actions.clone(), noise.clone(), t_tensor);
+        let u_t = flow_matching::target_velocity(batch.actions.clone(), noise);
+        let pred = self.forward(&batch.obs, x_t, &t, ctx);
+        let action = flow_matching::masked_mse(pred.velocity, u_t, batch.action_mask.clone());
+        let gen = flow_matching::masked_mse(
+            pred.future_latents,
+            batch.future_latents.clone(),
+            batch.future_mask.clone(),
+        );
+        Losses { total: action.clone() + gen.clone().mul_scalar(LAMBDA_GEN), action, gen }
+    }
+
+    /// Keys/values of the prefix `U | G | state` for every layer, computed once.
+    pub fn encode_prefix(&self, obs: &ObservationBatch, ctx: &mut ForwardContext) -> Prefix {
+        ctx.prefix_passes += 1;
+        let (mut segments, blocks, valid) = self.embed_prefix(obs, ctx);
+        let device = obs.state.device();
+        let bias = attention_bias(&blocks, &blocks, &valid, &device);
+        let mut kv = Vec::with_capacity(self.layers.len());
+        for layer in &self.layers {
+            let (next, layer_kv) = layer.forward(segments, None, bias.clone(), ctx);
+            segments = next;
+            kv.push(layer_kv);
+        }
+        Prefix { kv, blocks, valid }
+    }
+
+    /// `v_θ(x_t, t, c)` for the action tokens alone, attending to a cached prefix.
+    pub fn velocity_with_prefix(
+        &self,
+        prefix: &Prefix,
+        x_t: Tensor<3>,
+        t: &[f32],
+        ctx: &mut ForwardContext,
+    ) -> Tensor<3> {
+        ctx.suffix_passes += 1;
+        let h = x_t.dims()[1];
+        let device = x_t.device();
+        let mut keys = prefix.blocks.clone();
+        keys.extend(std::iter::repeat_n(Block::Actions, h));
+        let valid: Vec<Vec<bool>> = prefix
+            .valid
+            .iter()
+            .map(|v| {
+                let mut v = v.clone();
+                v.extend(std::iter::repeat_n(true, h));
+                v
+            })
+            .collect();
+        let bias = attention_bias(&vec![Block::Actions; h], &keys, &valid, &device);
+        let mut segments = vec![(PathId::Act, self.embed_actions(x_t, t))];
+        for (layer, kv) in self.layers.iter().zip(&prefix.kv) {
+            segments = layer.forward(segments, Some(kv), bias.clone(), ctx).0;
+        }
+        self.velocity_head(segments.remove(0).1)
+    }
+
+    /// Sample an action chunk: the prefix is encoded once, then `inference_steps` Euler
+    /// steps each run only the action tokens. `x1` is the initial noise `(B, H, A)`.
+    pub fn sample_actions(
+        &self,
+        obs: &ObservationBatch,
+        x1: Tensor<3>,
+        ctx: &mut ForwardContext,
+    ) -> Tensor<3> {
+        let prefix = self.encode_prefix(obs, ctx);
+        let b = obs.batch;
+        flow_matching::euler_integrate(x1, self.config.inference_steps, |x, t| {
+            self.velocity_with_prefix(&prefix, x, &vec![t; b], ctx)
+        })
+    }
+}
+
+/// Cached prefix of one inference call.
+pub struct Prefix {
+    pub kv: Vec<LayerKv>,
+    pub blocks: Vec<Block>,
+    pub valid: Vec<Vec<bool>>,
+}

@@ -1,0 +1,120 @@
+//! The training loop shared by pretraining, centralized LoRA and (later) federated
+//! clients: a shuffled frame-level loader (no task balancing, paper "Sampling and update
+//! accounting"), `L_action + λ_gen L_gen`, global-norm clipping and AdamW.
+
+use burn::optim::GradientsParams;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use robofl_adapters::ForwardContext;
+use robofl_data::{frames::frame_index, Demonstration, FrameSpec, TrainingFrame};
+use serde::{Deserialize, Serialize};
+
+use crate::batch::Batcher;
+use crate::model::WorldActionModel;
+use crate::optim::AdamW;
+
+/// Cycles through a shuffled list of (demonstration, step) frames, reshuffling at the end
+/// of each pass. The epoch setting repeats the step loop; it does not promise a full pass.
+pub struct FrameLoader<'a> {
+    demos: &'a [Demonstration],
+    spec: FrameSpec,
+    order: Vec<(usize, usize)>,
+    cursor: usize,
+    rng: ChaCha8Rng,
+}
+
+impl<'a> FrameLoader<'a> {
+    pub fn new(demos: &'a [Demonstration], spec: FrameSpec, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut order = frame_index(demos);
+        assert!(!order.is_empty(), "a frame loader needs at least one frame");
+        order.shuffle(&mut rng);
+        FrameLoader { demos, spec, order, cursor: 0, rng }
+    }
+
+    pub fn frames(&self) -> usize {
+        self.order.len()
+    }
+
+    pub fn next_batch(&mut self, size: usize) -> Vec<TrainingFrame> {
+        let mut out = Vec::with_capacity(size);
+        while out.len() < size {
+            if self.cursor == self.order.len() {
+                self.order.shuffle(&mut self.rng);
+                self.cursor = 0;
+            }
+            let (d, t) = self.order[self.cursor];
+            self.cursor += 1;
+            out.push(self.spec.frame(&self.demos[d], t));
+        }
+        out
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub steps: usize,
+    pub batch_size: usize,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig { steps: 1000, batch_size: 32, seed: 0 }
+    }
+}
+
+/// Metrics of one optimizer step.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct StepLog {
+    pub step: usize,
+    pub loss: f64,
+    pub action_loss: f64,
+    pub gen_loss: f64,
+    pub grad_norm: f64,
+    pub lr: f64,
+}
+
+/// Run `config.steps` optimizer steps. `model` must live on an autodiff device with its
+/// trainable parameters marked (see [`WorldActionModel::with_scope`]). `on_step` sees
+/// every step's metrics (progress bars, logs).
+pub fn train(
+    mut model: WorldActionModel,
+    loader: &mut FrameLoader<'_>,
+    batcher: &Batcher,
+    optimizer: &mut AdamW,
+    config: &TrainConfig,
+    mut on_step: impl FnMut(&StepLog),
+) -> (WorldActionModel, Vec<StepLog>) {
+    let device = model.und_token_embed.val().device();
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x7247_a1e5);
+    let mut logs = Vec::with_capacity(config.steps);
+    for _ in 0..config.steps {
+        let frames = loader.next_batch(config.batch_size);
+        let refs: Vec<&TrainingFrame> = frames.iter().collect();
+        let batch = batcher.training(&refs, &device);
+        let mut ctx = ForwardContext::train(rand::Rng::gen(&mut rng));
+        let losses = model.loss(&batch, &mut rng, &mut ctx);
+        let log_values = (
+            losses.total.clone().into_scalar::<f32>() as f64,
+            losses.action.clone().into_scalar::<f32>() as f64,
+            losses.gen.clone().into_scalar::<f32>() as f64,
+        );
+        let grads = GradientsParams::from_grads(losses.total.backward(), &model);
+        let (next, report) = optimizer.step(model, grads);
+        model = next;
+        let log = StepLog {
+            step: optimizer.step,
+            loss: log_values.0,
+            action_loss: log_values.1,
+            gen_loss: log_values.2,
+            grad_norm: report.grad_norm,
+            lr: report.lr,
+        };
+        on_step(&log);
+        logs.push(log);
+    }
+    (model, logs)
+}
