@@ -1,0 +1,264 @@
+//! Behaviour of the three-path model: masks, prefix caching, frozen base, flow-matching
+//! training, checkpoints. Equation values: `tests/reference/equations.py`.
+
+mod common;
+
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
+use common::{assert_close, fixture, values};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use robofl_adapters::{tensor_store, AdapterKind, ForwardContext, LoraConfig};
+use robofl_model::checkpoint;
+use robofl_model::flow_matching::sample_noise;
+use robofl_model::optim::{AdamW, OptimConfig};
+use robofl_model::trainer::{train, FrameLoader, TrainConfig};
+use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
+
+fn lora() -> AdapterKind {
+    AdapterKind::Lora(LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 })
+}
+
+/// Segment outputs of the joint forward for inspection: velocity and generated latents.
+fn predict(
+    model: &WorldActionModel,
+    batch: &robofl_model::batch::TrainingBatch,
+    x_t: Tensor<3>,
+) -> (Vec<f32>, Vec<f32>) {
+    let mut ctx = ForwardContext::eval();
+    let b = batch.obs.batch;
+    let p = model.forward(&batch.obs, x_t, &vec![0.5; b], &mut ctx);
+    (values(p.velocity), values(p.future_latents))
+}
+
+/// Block-causal mask: U and G never see state or action tokens, bit for bit.
+#[test]
+fn changing_action_tokens_leaves_und_and_gen_outputs_bit_identical() {
+    let f = fixture();
+    let d = Device::flex();
+    let model = f.model(&lora(), &d);
+    let batch = f.batch(&f.frames(), &d);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let [b, h, a] = batch.actions.dims();
+    let (v1, g1) = predict(&model, &batch, sample_noise([b, h, a], &mut rng, &d));
+    let (v2, g2) = predict(&model, &batch, sample_noise([b, h, a], &mut rng, &d));
+    assert_eq!(g1, g2, "generation output changed with the action tokens");
+    assert_ne!(v1, v2);
+}
+
+/// Actions attend to U: a different instruction word changes the action output.
+#[test]
+fn changing_an_und_token_changes_action_outputs() {
+    let f = fixture();
+    let d = Device::flex();
+    let model = f.model(&lora(), &d);
+    let frames = f.frames();
+    let mut other = frames.clone();
+    other[0].observation.instruction = "reach the blue marker".into();
+    assert_ne!(other[0].observation.instruction, frames[0].observation.instruction);
+    let x = Tensor::<3>::ones([frames.len(), f.config.chunk_size, f.config.action_dim], &d);
+    let (v1, _) = predict(&model, &f.batch(&frames, &d), x.clone());
+    let (v2, _) = predict(&model, &f.batch(&other, &d), x);
+    let per = f.config.chunk_size * f.config.action_dim;
+    assert_ne!(v1[..per], v2[..per], "sample 0 must change");
+    assert_eq!(v1[per..], v2[per..], "other samples must not");
+}
+
+/// Padding masks: the content of padded positions (instruction padding, a masked view's
+/// patches and latents) changes nothing.
+#[test]
+fn changing_a_padded_position_changes_nothing() {
+    let f = fixture();
+    let d = Device::flex();
+    let model = f.model(&lora(), &d);
+    let mut frames = f.frames();
+    for fr in frames.iter_mut() {
+        fr.observation.views[1] = None;
+        fr.observation.past_views[1] = None;
+        fr.future_views[1] = None;
+    }
+    let batch = f.batch(&frames, &d);
+    let x = Tensor::<3>::ones([frames.len(), f.config.chunk_size, f.config.action_dim], &d);
+    let (v1, g1) = predict(&model, &batch, x.clone());
+    // Overwrite the padded content directly in the input tensors.
+    let mut noisy = batch.clone();
+    let l = f.config.max_instruction_tokens;
+    let n_words = frames[0].observation.instruction.split(' ').count();
+    let ids = values(noisy.obs.token_ids.clone().float());
+    let mut ids: Vec<i64> = ids.iter().map(|&v| v as i64).collect();
+    for i in n_words..l {
+        ids[i] = 42;
+    }
+    noisy.obs.token_ids = Tensor::from_data(burn::tensor::TensorData::new(ids, [frames.len(), l]), &d);
+    let pv = f.config.patches_per_view();
+    let shape = noisy.obs.patches.dims();
+    let masked_view_patches = Tensor::<3>::ones([shape[0], pv, shape[2]], &d).mul_scalar(3.0);
+    noisy.obs.patches =
+        noisy.obs.patches.slice_assign([0..shape[0], pv..2 * pv, 0..shape[2]], masked_view_patches);
+    let lv = f.config.latents_per_view();
+    let gs = noisy.obs.gen_latents.dims();
+    for frame in 0..2 {
+        let start = frame * 2 * lv + lv;
+        let junk = Tensor::<3>::ones([gs[0], lv, gs[2]], &d).mul_scalar(-7.0);
+        noisy.obs.gen_latents =
+            noisy.obs.gen_latents.slice_assign([0..gs[0], start..start + lv, 0..gs[2]], junk);
+    }
+    let (v2, g2) = predict(&model, &noisy, x);
+    assert_eq!(v1, v2, "action output changed with padded content");
+    // Generated latents of the masked view are not part of any loss; the valid view's are unchanged.
+    let valid_latents = lv * f.config.latent_dim;
+    for s in 0..frames.len() {
+        let o = s * 2 * valid_latents;
+        assert_eq!(g1[o..o + valid_latents], g2[o..o + valid_latents]);
+    }
+}
+
+/// The prefix is encoded once per inference call; each Euler step runs the actions only,
+/// and the cached path gives the joint forward's velocity.
+#[test]
+fn sampling_encodes_the_prefix_once_and_matches_the_joint_forward() {
+    let f = fixture();
+    let d = Device::flex();
+    let model = f.model(&lora(), &d);
+    let batch = f.batch(&f.frames(), &d);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let [b, h, a] = batch.actions.dims();
+    let x = sample_noise([b, h, a], &mut rng, &d);
+    let mut ctx = ForwardContext::eval();
+    let chunk = model.sample_actions(&batch.obs, x.clone(), &mut ctx);
+    assert_eq!(chunk.dims(), [b, h, a]);
+    assert_eq!((ctx.prefix_passes, ctx.suffix_passes), (1, f.config.inference_steps));
+
+    let mut ctx = ForwardContext::eval();
+    let prefix = model.encode_prefix(&batch.obs, &mut ctx);
+    let cached = values(model.velocity_with_prefix(&prefix, x.clone(), &vec![0.3; b], &mut ctx));
+    let joint = values(model.forward(&batch.obs, x, &vec![0.3; b], &mut ctx).velocity);
+    let want: Vec<f64> = joint.iter().map(|&v| v as f64).collect();
+    assert_close(&cached, &want, 1e-4);
+}
+
+/// Paper: W⁰ is frozen; gradients reach only adapters and the shared action head.
+#[test]
+fn frozen_base_never_receives_gradients() {
+    let f = fixture();
+    let d = Device::flex().autodiff();
+    let model = f.model(&lora(), &d).with_scope(TrainScope::AdaptersAndHead);
+    let batch = f.batch(&f.frames(), &d);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut ctx = ForwardContext::train(1);
+    let loss = model.loss(&batch, &mut rng, &mut ctx);
+    let grads = loss.total.backward();
+    let base = model.layers[0].act.self_attn.q_proj.base.weight.val();
+    assert!(base.grad(&grads).is_none(), "frozen base weight got a gradient");
+    assert!(model.und_token_embed.val().grad(&grads).is_none());
+    let lora_b = model.layers[0].act.self_attn.q_proj.lora.as_ref().unwrap().lora_b.val();
+    assert!(lora_b.grad(&grads).is_some(), "LoRA B must get a gradient");
+    assert!(model.action_out_proj.weight.val().grad(&grads).is_some(), "action head trains");
+
+    // After an optimizer step, every base tensor is bit-identical.
+    let before = tensor_store::collect(&model, |p| p.contains(".base.") || p.starts_with("und_"));
+    let grads = GradientsParams::from_grads(grads, &model);
+    let (model, _) = AdamW::new(OptimConfig::default()).step(model, grads);
+    let after = tensor_store::collect(&model, |p| p.contains(".base.") || p.starts_with("und_"));
+    assert_eq!(before, after);
+}
+
+/// Training steps reduce the flow-matching loss on a fixed batch (behaviour, not timing).
+#[test]
+fn short_training_reduces_the_loss() {
+    let f = fixture();
+    let d = Device::flex().autodiff();
+    let model = f.model(&AdapterKind::None, &d).with_scope(TrainScope::Full);
+    let mut loader = FrameLoader::new(&f.demos, f.spec.clone(), 0);
+    let mut opt =
+        AdamW::new(OptimConfig { lr: 3e-3, warmup_steps: 2, decay_steps: 40, ..Default::default() });
+    let config = TrainConfig { steps: 40, batch_size: 8, seed: 0 };
+    let (_, logs) = train(model, &mut loader, &f.batcher, &mut opt, &config, |_| {});
+    let first: f64 = logs[..5].iter().map(|l| l.action_loss).sum::<f64>() / 5.0;
+    let last: f64 = logs[35..].iter().map(|l| l.action_loss).sum::<f64>() / 5.0;
+    assert!(last < 0.8 * first, "loss {first} -> {last}");
+    assert!(logs.iter().all(|l| l.loss.is_finite()));
+}
+
+/// Same config and seed give the same trained adapter bits.
+#[test]
+fn training_is_deterministic_by_seed() {
+    let f = fixture();
+    let run = |seed: u64| {
+        let d = Device::flex().autodiff();
+        let kind = AdapterKind::Lora(LoraConfig { rank: 4, alpha: 8.0, dropout: 0.05 });
+        let model = f.model(&kind, &d).with_scope(TrainScope::AdaptersAndHead);
+        let mut loader = FrameLoader::new(&f.demos, f.spec.clone(), seed);
+        let mut opt = AdamW::new(OptimConfig::default());
+        let config = TrainConfig { steps: 3, batch_size: 4, seed };
+        let (model, _) = train(model, &mut loader, &f.batcher, &mut opt, &config, |_| {});
+        tensor_store::collect(&model, |p| p.contains(".lora."))
+    };
+    assert_eq!(run(5), run(5));
+    assert_ne!(run(5), run(6));
+}
+
+#[test]
+fn checkpoints_round_trip_base_adapter_and_optimizer() {
+    let f = fixture();
+    let d = Device::flex().autodiff();
+    let kind = lora();
+    let model =
+        f.model(&AdapterKind::None, &d).with_adapters(&kind, 3).with_scope(TrainScope::AdaptersAndHead);
+    let mut loader = FrameLoader::new(&f.demos, f.spec.clone(), 0);
+    let mut opt = AdamW::new(OptimConfig::default());
+    let (model, _) = train(
+        model,
+        &mut loader,
+        &f.batcher,
+        &mut opt,
+        &TrainConfig { steps: 2, batch_size: 4, seed: 0 },
+        |_| {},
+    );
+    let dir = tempfile::tempdir().unwrap();
+    checkpoint::save_base(&dir.path().join("base.safetensors"), &model).unwrap();
+    checkpoint::save_adapter(&dir.path().join("adapter.safetensors"), &model, &kind).unwrap();
+    opt.save(&dir.path().join("optimizer.safetensors")).unwrap();
+
+    let base = checkpoint::load_base(&dir.path().join("base.safetensors"), &d).unwrap();
+    let (restored, kind_back) =
+        checkpoint::load_adapter(&dir.path().join("adapter.safetensors"), base).unwrap();
+    assert_eq!(kind_back, kind);
+    assert_eq!(tensor_store::collect(&restored, |_| true), tensor_store::collect(&model, |_| true));
+    let keys = tensor_store::load(&dir.path().join("adapter.safetensors")).unwrap().0;
+    assert!(keys.contains_key("layers.1.gen.mlp.down_proj.lora.lora_a"));
+    assert!(keys.contains_key("state_proj.lora.lora_b"));
+    assert!(keys.contains_key("action_time_mlp_in.weight"));
+    assert!(!keys.keys().any(|k| k.contains(".base.")), "adapter files hold no frozen weights");
+
+    let opt_back =
+        AdamW::load(&dir.path().join("optimizer.safetensors"), OptimConfig::default(), &d).unwrap();
+    assert_eq!(opt_back.step, 2);
+    assert_eq!(opt_back.state_tensors().0, opt.state_tensors().0);
+
+    // A base file passed as an adapter is refused with the file named.
+    let err = checkpoint::load_adapter(&dir.path().join("base.safetensors"), f.model(&AdapterKind::None, &d))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("base.safetensors") && err.contains("robofl-adapter-v1"), "{err}");
+}
+
+/// The InternVLA-A1-3B preset instantiates its adapter shapes without the frozen base.
+#[test]
+fn internvla_preset_instantiates_adapter_shapes() {
+    let config = ModelConfig::preset("internvla-a1-3b").unwrap();
+    let d = Device::flex();
+    let lora = LoraConfig::default();
+    let mut total = 0;
+    for m in
+        config.adapted_modules().iter().filter(|m| m.path.starts_with("layers.27.") || m.path == "state_proj")
+    {
+        let adapter = robofl_adapters::Lora::new(&lora, m.d_in, m.d_out, 0, &d);
+        assert_eq!(adapter.lora_a.val().dims(), [16, m.d_in]);
+        assert_eq!(adapter.lora_b.val().dims(), [m.d_out, 16]);
+        total += adapter.num_params();
+    }
+    assert_eq!(total, 622_592 + 2 * 360_448 + 16_896);
+}
