@@ -39,7 +39,7 @@ impl ExpertBank {
         ExpertBank {
             lora_a: Param::from_tensor(init::tensor(a, [experts, r, d_in], device)),
             lora_b: Param::from_tensor(Tensor::zeros([experts, d_out, r], device)),
-            router: Router::new(d_in, experts, top_k, seed ^ 0x5eed_0f_7007e5, device),
+            router: Router::new(d_in, experts, top_k, seed ^ 0x5eed_0f70_07e5, device),
             scale: config.scale(),
             dropout: config.dropout,
         }

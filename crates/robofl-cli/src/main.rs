@@ -41,22 +41,6 @@ struct DataArgs {
     episodes: usize,
 }
 
-#[derive(clap::Args, Clone)]
-struct StepArgs {
-    #[arg(long)]
-    steps: usize,
-    #[arg(long, default_value_t = 32)]
-    batch_size: usize,
-    /// Peak learning rate (paper: 1e-4).
-    #[arg(long)]
-    lr: Option<f64>,
-    /// Warmup steps of the schedule.
-    #[arg(long)]
-    warmup: Option<usize>,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-}
-
 #[derive(Subcommand)]
 enum Command {
     /// Pretrain a base model with every weight trainable on the built-in suite.

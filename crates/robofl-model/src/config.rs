@@ -120,13 +120,13 @@ impl ModelConfig {
         if self.num_layers == 0 {
             return bad("num_layers", "must be at least 1".into());
         }
-        if self.num_kv_heads == 0 || self.num_heads % self.num_kv_heads != 0 {
+        if self.num_kv_heads == 0 || !self.num_heads.is_multiple_of(self.num_kv_heads) {
             return bad("num_kv_heads", format!("must divide num_heads = {}", self.num_heads));
         }
-        if self.image_size % self.patch_size != 0 {
+        if !self.image_size.is_multiple_of(self.patch_size) {
             return bad("patch_size", format!("must divide image_size = {}", self.image_size));
         }
-        if self.image_size % (self.latent_grid * 4) != 0 {
+        if !self.image_size.is_multiple_of(self.latent_grid * 4) {
             return bad(
                 "latent_grid",
                 format!("4 × latent_grid must divide image_size = {}", self.image_size),

@@ -45,7 +45,7 @@ pub fn sample_noise<const D: usize>(shape: [usize; D], rng: &mut impl Rng, devic
 /// `period_i = min_period · (max_period / min_period)^(i / (d/2 − 1))`,
 /// `emb = [sin(2π t / period), cos(2π t / period)]`, with min/max period 4e-3 / 4.
 pub fn time_embedding(t: &[f32], dim: usize, device: &Device) -> Tensor<2> {
-    assert!(dim % 2 == 0, "time embedding width must be even");
+    assert!(dim.is_multiple_of(2), "time embedding width must be even");
     let half = dim / 2;
     let (min_p, max_p) = (4e-3f64, 4.0f64);
     let mut out = Vec::with_capacity(t.len() * dim);

@@ -188,11 +188,7 @@ impl WorldActionModel {
     }
 
     /// Token segments, blocks and key validity of the prefix `U | G | state`.
-    fn embed_prefix(
-        &self,
-        obs: &ObservationBatch,
-        ctx: &mut ForwardContext,
-    ) -> (Vec<(PathId, Tensor<3>)>, Vec<Block>, Vec<Vec<bool>>) {
+    fn embed_prefix(&self, obs: &ObservationBatch, ctx: &mut ForwardContext) -> Tokens {
         let c = &self.config;
         let b = obs.batch;
         let l = c.max_instruction_tokens;
@@ -218,7 +214,7 @@ impl WorldActionModel {
                 v
             })
             .collect();
-        (vec![(PathId::Und, und), (PathId::Gen, gen), (PathId::Act, state)], blocks, valid)
+        Tokens { segments: vec![(PathId::Und, und), (PathId::Gen, gen), (PathId::Act, state)], blocks, valid }
     }
 
     /// Noisy action tokens fused with the flow time through the action-time MLP:
@@ -247,7 +243,7 @@ impl WorldActionModel {
     ) -> Predictions {
         let c = &self.config;
         let h = c.chunk_size;
-        let (mut segments, mut blocks, mut valid) = self.embed_prefix(obs, ctx);
+        let Tokens { mut segments, mut blocks, mut valid } = self.embed_prefix(obs, ctx);
         segments.push((PathId::Act, self.embed_actions(x_t, t)));
         blocks.extend(std::iter::repeat_n(Block::Actions, h));
         for v in valid.iter_mut() {
@@ -290,7 +286,7 @@ impl WorldActionModel {
     /// Keys/values of the prefix `U | G | state` for every layer, computed once.
     pub fn encode_prefix(&self, obs: &ObservationBatch, ctx: &mut ForwardContext) -> Prefix {
         ctx.prefix_passes += 1;
-        let (mut segments, blocks, valid) = self.embed_prefix(obs, ctx);
+        let Tokens { mut segments, blocks, valid } = self.embed_prefix(obs, ctx);
         let device = obs.state.device();
         let bias = attention_bias(&blocks, &blocks, &valid, &device);
         let mut kv = Vec::with_capacity(self.layers.len());
@@ -346,6 +342,13 @@ impl WorldActionModel {
             self.velocity_with_prefix(&prefix, x, &vec![t; b], ctx)
         })
     }
+}
+
+/// Token segments in mask order, each token's attention block, and per-sample validity.
+struct Tokens {
+    segments: Vec<(PathId, Tensor<3>)>,
+    blocks: Vec<Block>,
+    valid: Vec<Vec<bool>>,
 }
 
 /// Cached prefix of one inference call.

@@ -84,12 +84,18 @@ fn changing_a_padded_position_changes_nothing() {
     // Overwrite the padded content directly in the input tensors.
     let mut noisy = batch.clone();
     let l = f.config.max_instruction_tokens;
-    let n_words = frames[0].observation.instruction.split(' ').count();
     let ids = values(noisy.obs.token_ids.clone().float());
     let mut ids: Vec<i64> = ids.iter().map(|&v| v as i64).collect();
-    for i in n_words..l {
-        ids[i] = 42;
+    let mut padded = 0;
+    for (s, valid) in batch.obs.und_valid.iter().enumerate() {
+        for (i, ok) in valid.iter().take(l).enumerate() {
+            if !ok {
+                ids[s * l + i] = 42;
+                padded += 1;
+            }
+        }
     }
+    assert!(padded > 0, "the fixture must contain instruction padding");
     noisy.obs.token_ids = Tensor::from_data(burn::tensor::TensorData::new(ids, [frames.len(), l]), &d);
     let pv = f.config.patches_per_view();
     let shape = noisy.obs.patches.dims();
