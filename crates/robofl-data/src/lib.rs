@@ -4,13 +4,16 @@
 //!   run's data, not a benchmark): 16 tasks in 4 skill families, scripted experts and a
 //!   closed-loop success check, deterministic by seed.
 //! - [`tokenizer`]: the instruction tokenizer of the understanding path.
+//! - [`manifest`]: task-silo manifests (which client owns which tasks).
 //! - [`frames`]: demonstrations cut into model-ready frames (views, history for the
 //!   generation path, action chunks with padding masks, padded state/action).
 
 pub mod frames;
+pub mod manifest;
 pub mod suite;
 pub mod tokenizer;
 
 pub use frames::{Demonstration, FrameSpec, Observation, TrainingFrame};
+pub use manifest::{Manifest, Owner};
 pub use suite::{Family, TaskId, TaskSuite, World};
 pub use tokenizer::InstructionTokenizer;

@@ -244,7 +244,9 @@ impl WorldActionModel {
         let c = &self.config;
         let h = c.chunk_size;
         let Tokens { mut segments, mut blocks, mut valid } = self.embed_prefix(obs, ctx);
-        segments.push((PathId::Act, self.embed_actions(x_t, t)));
+        // The action path runs as one segment: the state token, then the H action tokens.
+        let (path, state) = segments.pop().expect("prefix ends with the state token");
+        segments.push((path, Tensor::cat(vec![state, self.embed_actions(x_t, t)], 1)));
         blocks.extend(std::iter::repeat_n(Block::Actions, h));
         for v in valid.iter_mut() {
             v.extend(std::iter::repeat_n(true, h));
@@ -254,12 +256,12 @@ impl WorldActionModel {
         for layer in &self.layers {
             segments = layer.forward(segments, None, bias.clone(), ctx).0;
         }
-        // Segments: U, G, state (A), actions (A).
+        // Segments: U, G, A (state, actions).
         let gen = segments[1].1.clone();
         let current =
             gen.narrow(1, c.num_views() * c.latents_per_view(), c.num_views() * c.latents_per_view());
         Predictions {
-            velocity: self.velocity_head(segments[3].1.clone()),
+            velocity: self.velocity_head(segments[2].1.clone().narrow(1, 1, h)),
             future_latents: self.gen_head.forward(self.gen_norm.forward(current)),
         }
     }
