@@ -15,6 +15,7 @@ pub mod dense;
 pub mod expert_bank;
 pub mod init;
 pub mod lora;
+pub mod lowrank;
 pub mod router;
 pub mod tensor_store;
 

@@ -1,0 +1,212 @@
+//! Rank-constrained conversion of weighted sums of LoRA residuals, `Π_r(Σ_i w_i ΔW_i)`
+//! with `ΔW_i = γ B_i A_i` (paper, Eq. "PCEA global conversion" and "Personalized Adapter
+//! Redistribution"). `Π_r` is the truncated SVD (Eckart–Young optimal in Frobenius norm).
+//!
+//! The dense `d_out × d_in` matrix is never formed. With `U = [w_1 γ B_1 | … | w_n γ B_n]`
+//! and `V = [A_1; …; A_n]`, `Σ_i w_i ΔW_i = U V`:
+//!
+//! 1. thin QR `U = Q_u R_u` and `Vᵀ = Q_v R_v` (both tall, `Σ r_i` columns);
+//! 2. SVD of the small core `R_u R_vᵀ = X S Yᵀ`;
+//! 3. `Π_r = (Q_u X_r) S_r (Q_v Y_r)ᵀ`, returned as LoRA factors with the same γ:
+//!    `B = Q_u X_r √S_r / √γ`, `A = √S_r Y_rᵀ Q_vᵀ / √γ`, zero-padded to rank r.
+//!
+//! All in f64 on the host (faer).
+
+use faer::Mat;
+
+use crate::tensor_store::HostTensor;
+
+/// LoRA factors of one residual `ΔW = γ B A`: `a` is `(r, d_in)`, `b` is `(d_out, r)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoraFactors {
+    pub a: HostTensor,
+    pub b: HostTensor,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LowRankError {
+    #[error("nothing to convert: no terms")]
+    Empty,
+    #[error("term {index}: factor shapes {a:?} and {b:?} do not form a d_out × d_in residual of the others")]
+    Shape { index: usize, a: Vec<usize>, b: Vec<usize> },
+    #[error("SVD did not converge")]
+    Svd,
+}
+
+impl LoraFactors {
+    pub fn rank(&self) -> usize {
+        self.a.shape[0]
+    }
+
+    pub fn d_in(&self) -> usize {
+        self.a.shape[1]
+    }
+
+    pub fn d_out(&self) -> usize {
+        self.b.shape[0]
+    }
+
+    /// The dense residual `γ B A` (for tests and small reference computations only).
+    pub fn dense(&self, gamma: f64) -> Mat<f64> {
+        let a = to_mat(&self.a);
+        let b = to_mat(&self.b);
+        (&b * &a) * gamma
+    }
+}
+
+pub fn to_mat(t: &HostTensor) -> Mat<f64> {
+    let (rows, cols) = (t.shape[0], t.shape[1]);
+    Mat::from_fn(rows, cols, |i, j| t.data[i * cols + j] as f64)
+}
+
+pub fn from_mat(m: &Mat<f64>) -> HostTensor {
+    let (rows, cols) = (m.nrows(), m.ncols());
+    let mut data = Vec::with_capacity(rows * cols);
+    for i in 0..rows {
+        for j in 0..cols {
+            data.push(m[(i, j)] as f32);
+        }
+    }
+    HostTensor::new(vec![rows, cols], data)
+}
+
+/// `Π_rank(Σ_i w_i γ B_i A_i)` as LoRA factors of exactly `rank` (zero-padded when the
+/// sum has lower rank), for the same scale γ.
+pub fn weighted_rank_projection(
+    terms: &[(f64, &LoraFactors)],
+    gamma: f64,
+    rank: usize,
+) -> Result<LoraFactors, LowRankError> {
+    let first = terms.first().ok_or(LowRankError::Empty)?.1;
+    let (d_in, d_out) = (first.d_in(), first.d_out());
+    for (index, (_, f)) in terms.iter().enumerate() {
+        let ok = f.a.shape.len() == 2
+            && f.b.shape.len() == 2
+            && f.a.shape[1] == d_in
+            && f.b.shape[0] == d_out
+            && f.a.shape[0] == f.b.shape[1];
+        if !ok {
+            return Err(LowRankError::Shape { index, a: f.a.shape.clone(), b: f.b.shape.clone() });
+        }
+    }
+    let total: usize = terms.iter().map(|(_, f)| f.rank()).sum();
+    // 1. stacked factors: U (d_out × R) carries the weights and γ, V (R × d_in)
+    let mut u = Mat::<f64>::zeros(d_out, total);
+    let mut vt = Mat::<f64>::zeros(d_in, total);
+    let mut col = 0;
+    for (w, f) in terms {
+        let (a, b) = (to_mat(&f.a), to_mat(&f.b));
+        for k in 0..f.rank() {
+            for i in 0..d_out {
+                u[(i, col + k)] = w * gamma * b[(i, k)];
+            }
+            for j in 0..d_in {
+                vt[(j, col + k)] = a[(k, j)];
+            }
+        }
+        col += f.rank();
+    }
+    // 2. thin QR of both tall factors
+    let qr_u = u.qr();
+    let qr_v = vt.qr();
+    let (q_u, r_u) = (qr_u.compute_thin_Q(), qr_u.thin_R().to_owned());
+    let (q_v, r_v) = (qr_v.compute_thin_Q(), qr_v.thin_R().to_owned());
+    // 3. small core and its SVD
+    let core = &r_u * r_v.transpose();
+    let svd = core.thin_svd().map_err(|_| LowRankError::Svd)?;
+    let s = svd.S().column_vector();
+    let keep = rank.min(s.nrows());
+    let left = &q_u * svd.U();
+    let right = &q_v * svd.V();
+    // 4. balanced split of √S between the factors, γ divided back out
+    let mut a = Mat::<f64>::zeros(rank, d_in);
+    let mut b = Mat::<f64>::zeros(d_out, rank);
+    for k in 0..keep {
+        let root = (s[k].max(0.0) / gamma).sqrt();
+        for i in 0..d_out {
+            b[(i, k)] = left[(i, k)] * root;
+        }
+        for j in 0..d_in {
+            a[(k, j)] = right[(j, k)] * root;
+        }
+    }
+    Ok(LoraFactors { a: from_mat(&a), b: from_mat(&b) })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_factors(rng: &mut ChaCha8Rng, r: usize, d_in: usize, d_out: usize) -> LoraFactors {
+        let mut v = |n: usize| (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect::<Vec<_>>();
+        LoraFactors { a: HostTensor::new(vec![r, d_in], v(r * d_in)), b: HostTensor::new(vec![d_out, r], v(d_out * r)) }
+    }
+
+    fn frob(m: &Mat<f64>) -> f64 {
+        let mut s = 0.0;
+        for i in 0..m.nrows() {
+            for j in 0..m.ncols() {
+                s += m[(i, j)] * m[(i, j)];
+            }
+        }
+        s.sqrt()
+    }
+
+    /// Compared with the dense reference: form Σ w_e γ B_e A_e, take its full SVD,
+    /// truncate to rank r. Same matrix, and the error equals the Eckart–Young bound
+    /// `√(Σ_{i>r} σ_i²)`.
+    #[test]
+    fn qr_svd_conversion_matches_dense_truncated_svd() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let (r, d_in, d_out, gamma) = (3, 17, 11, 2.0);
+        let experts: Vec<LoraFactors> = (0..4).map(|_| random_factors(&mut rng, r, d_in, d_out)).collect();
+        let weights = [0.1, 0.4, 0.3, 0.2];
+        let terms: Vec<(f64, &LoraFactors)> = weights.iter().copied().zip(experts.iter()).collect();
+        let got = weighted_rank_projection(&terms, gamma, r).unwrap();
+        assert_eq!((got.rank(), got.d_in(), got.d_out()), (r, d_in, d_out));
+
+        let mut dense = Mat::<f64>::zeros(d_out, d_in);
+        for (w, f) in &terms {
+            dense = dense + f.dense(gamma) * *w;
+        }
+        let svd = dense.svd().unwrap();
+        let s = svd.S().column_vector();
+        let mut truncated = Mat::<f64>::zeros(d_out, d_in);
+        for k in 0..r {
+            for i in 0..d_out {
+                for j in 0..d_in {
+                    truncated[(i, j)] += svd.U()[(i, k)] * s[k] * svd.V()[(j, k)];
+                }
+            }
+        }
+        let ours = got.dense(gamma);
+        let diff = frob(&(&ours - &truncated)) / frob(&truncated);
+        assert!(diff < 1e-5, "relative difference to dense Π_r: {diff}");
+        let tail: f64 = (r..s.nrows()).map(|k| s[k] * s[k]).sum::<f64>().sqrt();
+        let err = frob(&(&dense - &ours));
+        assert!((err - tail).abs() / tail < 1e-5, "error {err} vs Eckart–Young bound {tail}");
+    }
+
+    /// A sum of rank lower than r is reproduced exactly and padded with zero rank slots.
+    #[test]
+    fn low_rank_sums_are_exact_and_padded() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let f = random_factors(&mut rng, 2, 9, 7);
+        let got = weighted_rank_projection(&[(0.5, &f), (0.5, &f)], 2.0, 4).unwrap();
+        assert_eq!(got.rank(), 4);
+        let diff = frob(&(&got.dense(2.0) - &f.dense(2.0)));
+        assert!(diff < 1e-5, "{diff}");
+        assert!(got.a.data[2 * 9..].iter().all(|&v| v.abs() < 1e-6), "rank slots past the true rank are zero");
+    }
+
+    #[test]
+    fn mismatched_terms_are_refused() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let f = random_factors(&mut rng, 2, 9, 7);
+        let g = random_factors(&mut rng, 2, 8, 7);
+        assert!(matches!(weighted_rank_projection(&[(1.0, &f), (1.0, &g)], 1.0, 2), Err(LowRankError::Shape { index: 1, .. })));
+        assert_eq!(weighted_rank_projection(&[], 1.0, 2), Err(LowRankError::Empty));
+    }
+}
