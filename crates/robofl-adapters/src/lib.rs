@@ -6,6 +6,9 @@
 //! Integration"). Each carries its module path (`layers.3.act.self_attn.q_proj`), the one
 //! key that names it in checkpoints, adapters, expert slots, routers and evidence.
 //!
+//! [`fard`], [`pcea`] and [`load_balance`] hold the routing math of the MoSAIC server
+//! (paper, Method §FARD, §PCEA and the MoSAIC objective); [`lowrank`] holds `Π_r`.
+//!
 //! [`tensor_store`] moves module-path-keyed tensors between burn modules and safetensors
 //! files.
 
@@ -13,9 +16,12 @@ pub mod adapted_linear;
 pub mod context;
 pub mod dense;
 pub mod expert_bank;
+pub mod fard;
 pub mod init;
+pub mod load_balance;
 pub mod lora;
 pub mod lowrank;
+pub mod pcea;
 pub mod router;
 pub mod tensor_store;
 

@@ -141,7 +141,10 @@ mod tests {
 
     fn random_factors(rng: &mut ChaCha8Rng, r: usize, d_in: usize, d_out: usize) -> LoraFactors {
         let mut v = |n: usize| (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect::<Vec<_>>();
-        LoraFactors { a: HostTensor::new(vec![r, d_in], v(r * d_in)), b: HostTensor::new(vec![d_out, r], v(d_out * r)) }
+        LoraFactors {
+            a: HostTensor::new(vec![r, d_in], v(r * d_in)),
+            b: HostTensor::new(vec![d_out, r], v(d_out * r)),
+        }
     }
 
     fn frob(m: &Mat<f64>) -> f64 {
@@ -169,7 +172,7 @@ mod tests {
 
         let mut dense = Mat::<f64>::zeros(d_out, d_in);
         for (w, f) in &terms {
-            dense = dense + f.dense(gamma) * *w;
+            dense += f.dense(gamma) * *w;
         }
         let svd = dense.svd().unwrap();
         let s = svd.S().column_vector();
@@ -198,7 +201,10 @@ mod tests {
         assert_eq!(got.rank(), 4);
         let diff = frob(&(&got.dense(2.0) - &f.dense(2.0)));
         assert!(diff < 1e-5, "{diff}");
-        assert!(got.a.data[2 * 9..].iter().all(|&v| v.abs() < 1e-6), "rank slots past the true rank are zero");
+        assert!(
+            got.a.data[2 * 9..].iter().all(|&v| v.abs() < 1e-6),
+            "rank slots past the true rank are zero"
+        );
     }
 
     #[test]
@@ -206,7 +212,10 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let f = random_factors(&mut rng, 2, 9, 7);
         let g = random_factors(&mut rng, 2, 8, 7);
-        assert!(matches!(weighted_rank_projection(&[(1.0, &f), (1.0, &g)], 1.0, 2), Err(LowRankError::Shape { index: 1, .. })));
+        assert!(matches!(
+            weighted_rank_projection(&[(1.0, &f), (1.0, &g)], 1.0, 2),
+            Err(LowRankError::Shape { index: 1, .. })
+        ));
         assert_eq!(weighted_rank_projection(&[], 1.0, 2), Err(LowRankError::Empty));
     }
 }

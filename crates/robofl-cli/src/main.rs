@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use robofl_adapters::{AdapterKind, LoraConfig};
@@ -30,6 +29,14 @@ enum AdapterChoice {
     Lora,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum WeightsChoice {
+    /// PCEA's path-consensus weights from the checkpoint's evidence.
+    Pcea,
+    /// 1/E (vanilla MoSAIC).
+    Uniform,
+}
+
 #[derive(clap::Args, Clone)]
 struct DataArgs {
     /// Tasks: `all`, or a comma-separated list of task names and family names
@@ -43,6 +50,58 @@ struct DataArgs {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run a whole federation in one process — every method side by side — and print
+    /// closed-loop success per method and family, MiB per round and wall time.
+    Simulate {
+        /// Simulation config (TOML); default: the embedded built-in suite federation.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run directory (base, per-method rounds, server MoE checkpoints, report.json).
+        #[arg(long, default_value = "runs/simulate")]
+        out: PathBuf,
+        /// Only these methods (comma-separated), overriding the config.
+        #[arg(long)]
+        methods: Option<String>,
+        /// Override the number of rounds.
+        #[arg(long)]
+        rounds: Option<usize>,
+        /// Use this base checkpoint directory instead of pretraining one.
+        #[arg(long)]
+        base: Option<PathBuf>,
+    },
+    /// Communication and resource accounting per client and round.
+    Comm {
+        /// Model preset or TOML file.
+        #[arg(long, default_value = "internvla-a1-3b")]
+        model: String,
+        /// centralized, fedavg, robofl (any MoSAIC variant), fedmoe, fedvla, or `all`.
+        #[arg(long, default_value = "all")]
+        method: String,
+        /// E, server experts (= clients).
+        #[arg(long, default_value_t = 8)]
+        experts: usize,
+        /// Experts per FedMoE client.
+        #[arg(long, default_value_t = 4)]
+        client_experts: usize,
+        #[arg(long, default_value_t = 16)]
+        rank: usize,
+    },
+    /// Convert a server MoE checkpoint into the global adapter and every client's
+    /// personalized adapter, offline.
+    Convert {
+        /// A `server_moe.safetensors` written by `simulate` (or the server).
+        #[arg(long)]
+        moe: PathBuf,
+        /// Output directory: `global/` and `client_<k>/`, each with adapter.safetensors.
+        #[arg(long)]
+        out: PathBuf,
+        /// Rank r of the converted adapters (default: the experts' rank).
+        #[arg(long)]
+        rank: Option<usize>,
+        /// Conversion weights.
+        #[arg(long, value_enum, default_value = "pcea")]
+        weights: WeightsChoice,
+    },
     /// Pretrain a base model with every weight trainable on the built-in suite.
     Pretrain {
         /// Model preset (tiny, internvla-a1-3b) or TOML file.
@@ -191,7 +250,8 @@ fn run_training(
     let mut loader = FrameLoader::new(demos, spec, train.seed);
     let mut opt = AdamW::new(optim);
     let bar = progress(train.steps, label);
-    let (model, logs) = trainer::train(model, &mut loader, &batcher, &mut opt, &train, |l| {
+    let objective = &mut trainer::FlowMatchingOnly;
+    let (model, logs) = trainer::train(model, &mut loader, &batcher, &mut opt, &train, objective, |l| {
         bar.inc(1);
         bar.set_prefix(format!("loss {:.4} action {:.4}", l.loss, l.action_loss));
     });
@@ -228,8 +288,15 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     let suite = TaskSuite::builtin();
-    let device = Device::flex();
+    let device = robofl_model::default_device();
     match cli.command {
+        Command::Simulate { config, out, methods, rounds, base } => {
+            simulate(config, out, methods, rounds, base)?
+        }
+        Command::Comm { model, method, experts, client_experts, rank } => {
+            comm(&model, &method, experts, client_experts, rank)?
+        }
+        Command::Convert { moe, out, rank, weights } => convert(&moe, &out, rank, weights)?,
         Command::Tasks => {
             println!("{:<4} {:<18} {:<11} instruction", "id", "task", "family");
             for (i, t) in suite.tasks.iter().enumerate() {
@@ -312,5 +379,186 @@ fn run(cli: Cli) -> Result<()> {
             std::io::stdout().flush()?;
         }
     }
+    Ok(())
+}
+
+fn simulate(
+    config: Option<PathBuf>,
+    out: PathBuf,
+    methods: Option<String>,
+    rounds: Option<usize>,
+    base: Option<PathBuf>,
+) -> Result<()> {
+    use robofl_federation::simulate::{self, Progress, SimulateConfig};
+    let mut config = match &config {
+        Some(file) => SimulateConfig::load(file)?,
+        None => SimulateConfig::embedded_default(),
+    };
+    if let Some(m) = methods {
+        config.methods = m.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
+        let text = toml::to_string(&config)?;
+        config = SimulateConfig::parse(&text, "--methods")?;
+    }
+    if let Some(r) = rounds {
+        config.rounds = r;
+    }
+    if let Some(b) = base {
+        config.base.checkpoint = b.display().to_string();
+    }
+    let started = Instant::now();
+    let report = simulate::simulate(&config, &out, |p| match p {
+        Progress::Stage(s) => eprintln!("[{:>6.1}s] {s}", started.elapsed().as_secs_f64()),
+        Progress::Round { method, record } => {
+            let clients: Vec<String> =
+                record.client_metrics.iter().map(|(k, m)| format!("{k}:{:.3}", m.mean_action_loss)).collect();
+            let terms: Vec<String> = record.server_terms.iter().map(|(k, v)| format!("{k} {v:.4}")).collect();
+            eprintln!(
+                "[{:>6.1}s] {method} round {}: client action loss {} | server loss {:.4} {} | {:.1}s{}",
+                started.elapsed().as_secs_f64(),
+                record.round,
+                clients.join(" "),
+                record.server_mean_loss,
+                terms.join(" "),
+                record.seconds,
+                if record.failures.is_empty() {
+                    String::new()
+                } else {
+                    format!(" | {} failed", record.failures.len())
+                }
+            );
+        }
+    })?;
+    let families: Vec<String> = report.base.per_family.keys().cloned().collect();
+    println!(
+        "\nclosed-loop success on the built-in suite ({} episodes per task, manifest '{}')",
+        config.eval_episodes, config.manifest
+    );
+    let mut header = format!("{:<18} {:>8}", "method", "overall");
+    for f in &families {
+        header.push_str(&format!(" {:>10}", f));
+    }
+    header.push_str(&format!(" {:>12} {:>12} {:>9}", "MiB/round", "client params", "wall s"));
+    println!("{header}");
+    for r in std::iter::once(&report.base).chain(&report.methods) {
+        let mut line = format!("{:<18} {:>7.1}%", r.method, 100.0 * r.overall);
+        for f in &families {
+            line.push_str(&format!(" {:>9.1}%", 100.0 * r.per_family.get(f).copied().unwrap_or(0.0)));
+        }
+        line.push_str(&format!(
+            " {:>12.3} {:>12} {:>9.1}",
+            r.mib_per_round, r.trainable_client_params, r.train_seconds
+        ));
+        println!("{line}");
+    }
+    if let Some(rss) = report.peak_rss_mib {
+        println!("peak resident memory of the whole simulation: {rss:.0} MiB");
+    }
+    println!("report: {}", out.join("report.json").display());
+    Ok(())
+}
+
+fn comm(model: &str, method: &str, experts: usize, client_experts: usize, rank: usize) -> Result<()> {
+    use robofl_federation::comm::{resources, CommMethod};
+    let config = ModelConfig::load(model)?;
+    let lora = LoraConfig { rank, alpha: 2.0 * rank as f32, dropout: 0.05 };
+    let methods: Vec<(String, CommMethod)> = if method == "all" {
+        ["centralized", "fedavg", "robofl", "fedmoe", "fedvla"]
+            .iter()
+            .map(|m| (m.to_string(), CommMethod::parse(m).unwrap()))
+            .collect()
+    } else {
+        match CommMethod::parse(method) {
+            Some(m) => vec![(method.to_string(), m)],
+            None => bail!(
+                "--method: unknown method '{method}' (centralized, fedavg, robofl, fedmoe, fedvla, all)"
+            ),
+        }
+    };
+    println!(
+        "model '{}' ({} frozen base parameters), LoRA r = {rank} on {} adapted modules, E = {experts}, FedMoE E_c = {client_experts}",
+        config.name,
+        config.base_params(),
+        config.adapted_modules().len()
+    );
+    println!(
+        "{:<12} {:>16} {:>12} {:>14} {:>16} {:>16}",
+        "method", "client params", "M params", "MiB/round", "client mem MiB", "server mem MiB"
+    );
+    for (name, m) in methods {
+        let r = resources(&config, m, &lora, experts, client_experts);
+        println!(
+            "{:<12} {:>16} {:>12.2} {:>14.2} {:>16.0} {:>16.0}",
+            name,
+            r.trainable_client_params,
+            r.trainable_client_params as f64 / 1e6,
+            r.mib_per_round,
+            r.client_memory_mib,
+            r.server_memory_mib
+        );
+    }
+    println!("MiB/round = (up + down) × fp32; memory = fp32 base + 16 bytes per trainable parameter, activations excluded");
+    Ok(())
+}
+
+fn convert(moe: &Path, out: &Path, rank: Option<usize>, weights: WeightsChoice) -> Result<()> {
+    use robofl_adapters::pcea::pcea_weights;
+    use robofl_federation::conversion::{global_adapter, personalized_adapter, ConversionWeights};
+    use robofl_federation::moe_checkpoint::MoeCheckpoint;
+    use robofl_model::model::{is_action_head_path, is_adapter_path};
+    let ckpt = MoeCheckpoint::load(moe)?;
+    let AdapterKind::Experts { lora, experts, .. } = &ckpt.adapter_kind else {
+        bail!("{}: not an expert-bank checkpoint", moe.display());
+    };
+    let rank = rank.unwrap_or(lora.rank);
+    let conversion = match weights {
+        WeightsChoice::Uniform => ConversionWeights::Uniform,
+        WeightsChoice::Pcea => match &ckpt.evidence {
+            Some(ev) => ConversionWeights::Pcea(pcea_weights(ev).with_context(|| moe.display().to_string())?),
+            None => bail!(
+                "{}: metadata 'evidence' is empty (the round ran without PCEA); use --weights uniform",
+                moe.display()
+            ),
+        },
+    };
+    let experts_only: robofl_adapters::TensorMap = ckpt
+        .tensors
+        .iter()
+        .filter(|(k, _)| is_adapter_path(k))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let head: robofl_adapters::TensorMap = ckpt
+        .tensors
+        .iter()
+        .filter(|(k, _)| is_action_head_path(k))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let gamma = lora.scale() as f64;
+    let global = global_adapter(&experts_only, gamma, rank, &conversion)?;
+    // Converted factors of rank r keep the experts' γ = α / r_expert: scale α with the rank.
+    let kind = AdapterKind::Lora(LoraConfig {
+        rank,
+        alpha: lora.alpha * rank as f32 / lora.rank as f32,
+        dropout: lora.dropout,
+    });
+    let write = |dir: PathBuf, adapter: &robofl_adapters::TensorMap| -> Result<()> {
+        std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
+        let mut all = adapter.clone();
+        all.extend(head.iter().map(|(k, v)| (k.clone(), v.clone())));
+        checkpoint::save_adapter_tensors(&dir.join(ADAPTER_FILE), &all, &kind, &ckpt.model_config)?;
+        println!("wrote {}", dir.join(ADAPTER_FILE).display());
+        Ok(())
+    };
+    write(out.join("global"), &global)?;
+    for k in 0..*experts {
+        let personal = personalized_adapter(&experts_only, &global, k, gamma, rank)?;
+        write(out.join(format!("client_{k}")), &personal)?;
+    }
+    println!(
+        "converted {} (method {}, round {}) with {} weights at rank {rank}",
+        moe.display(),
+        ckpt.method,
+        ckpt.round,
+        if weights == WeightsChoice::Pcea { "PCEA" } else { "uniform" }
+    );
     Ok(())
 }

@@ -112,8 +112,8 @@ impl Manifest {
     }
 
     pub fn parse(text: &str, file: &str) -> Result<Self, ManifestError> {
-        let m: Manifest =
-            toml::from_str(text).map_err(|e| ManifestError::Parse { file: file.to_string(), message: e.to_string() })?;
+        let m: Manifest = toml::from_str(text)
+            .map_err(|e| ManifestError::Parse { file: file.to_string(), message: e.to_string() })?;
         m.validate(file)?;
         Ok(m)
     }
@@ -143,7 +143,12 @@ impl Manifest {
             .chain(self.server.tasks.iter().map(|t| (t, Owner::Server)));
         for (task, owner) in assignments {
             if let Some(first) = owners.insert(task.clone(), owner) {
-                return Err(ManifestError::Duplicate { file: file.to_string(), task: task.clone(), first, second: owner });
+                return Err(ManifestError::Duplicate {
+                    file: file.to_string(),
+                    task: task.clone(),
+                    first,
+                    second: owner,
+                });
             }
         }
         Ok(owners)
@@ -192,10 +197,20 @@ mod tests {
 
     #[test]
     fn embedded_manifests_load_with_the_papers_counts() {
-        let counts = [("builtin", 4, 16, 4), ("robotwin2", 8, 50, 7), ("rlbench", 4, 8, 2), ("franka", 4, 6, 2), ("metaworld-mt50", 8, 50, 7)];
+        let counts = [
+            ("builtin", 4, 16, 4),
+            ("robotwin2", 8, 50, 7),
+            ("rlbench", 4, 8, 2),
+            ("franka", 4, 6, 2),
+            ("metaworld-mt50", 8, 50, 7),
+        ];
         for (name, clients, tasks, server) in counts {
             let m = Manifest::load(name).unwrap();
-            assert_eq!((m.num_clients(), m.owners().len(), m.server.tasks.len()), (clients, tasks, server), "{name}");
+            assert_eq!(
+                (m.num_clients(), m.owners().len(), m.server.tasks.len()),
+                (clients, tasks, server),
+                "{name}"
+            );
         }
         let rt = Manifest::load("robotwin2").unwrap();
         let sizes: Vec<usize> = rt.clients.iter().map(|c| c.tasks.len()).collect();
@@ -206,7 +221,10 @@ mod tests {
     #[test]
     fn builtin_manifest_covers_the_suite() {
         let suite = TaskSuite::builtin();
-        Manifest::load("builtin").unwrap().check_against(suite.tasks.iter().map(|t| t.name.as_str())).unwrap();
+        Manifest::load("builtin")
+            .unwrap()
+            .check_against(suite.tasks.iter().map(|t| t.name.as_str()))
+            .unwrap();
     }
 
     #[test]
@@ -228,7 +246,10 @@ tasks = ["b"]
     #[test]
     fn empty_client_missing_and_unknown_tasks_are_named() {
         let empty = "name = \"x\"\ntask_count = 1\n[[clients]]\ntasks = [\"a\"]\n[[clients]]\ntasks = []\n[server]\ntasks = []\n";
-        assert_eq!(Manifest::parse(empty, "e.toml").unwrap_err().to_string(), "manifest e.toml: client 1 has no tasks");
+        assert_eq!(
+            Manifest::parse(empty, "e.toml").unwrap_err().to_string(),
+            "manifest e.toml: client 1 has no tasks"
+        );
         let m = Manifest::load("builtin").unwrap();
         let mut tasks: Vec<String> = TaskSuite::builtin().tasks.iter().map(|t| t.name.clone()).collect();
         tasks.push("reach_purple".into());
@@ -237,6 +258,9 @@ tasks = ["b"]
         let err = m.check_against(tasks[1..16].iter().map(String::as_str)).unwrap_err().to_string();
         assert!(err.contains("'reach_red'") && err.contains("client 0"), "{err}");
         let count = "name = \"x\"\ntask_count = 4\n[[clients]]\ntasks = [\"a\"]\n[[clients]]\ntasks = [\"b\"]\n[server]\ntasks = [\"c\"]\n";
-        assert!(Manifest::parse(count, "c.toml").unwrap_err().to_string().contains("3 distinct tasks, task_count says 4"));
+        assert!(Manifest::parse(count, "c.toml")
+            .unwrap_err()
+            .to_string()
+            .contains("3 distinct tasks, task_count says 4"));
     }
 }

@@ -15,7 +15,7 @@ use robofl_data::TrainingFrame;
 use robofl_model::batch::Batcher;
 use robofl_model::flow_matching::sample_noise;
 use robofl_model::optim::{AdamW, OptimConfig};
-use robofl_model::trainer::{train, FrameLoader, TrainConfig};
+use robofl_model::trainer::{train, FlowMatchingOnly, FrameLoader, TrainConfig};
 use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -44,13 +44,13 @@ fn main() {
     ] {
         let device = Device::flex().autodiff();
         let mut model = WorldActionModel::new(&config, &kind, 0, &device).with_scope(scope);
-        let mut loader = FrameLoader::new(&demos, spec.clone(), 0);
+        let mut loader = FrameLoader::new(demos.as_slice(), spec.clone(), 0);
         let mut opt = AdamW::new(OptimConfig::default());
         let one = TrainConfig { steps: 1, batch_size, seed: 0 };
         let mut times = Vec::new();
         for i in 0..reps + 3 {
             let start = Instant::now();
-            model = train(model, &mut loader, &batcher, &mut opt, &one, |_| {}).0;
+            model = train(model, &mut loader, &batcher, &mut opt, &one, &mut FlowMatchingOnly, |_| {}).0;
             if i >= 3 {
                 times.push(start.elapsed().as_secs_f64() * 1e3);
             }
@@ -60,7 +60,7 @@ fn main() {
 
     let device = Device::flex();
     let model = WorldActionModel::new(&config, &AdapterKind::Lora(LoraConfig::default()), 0, &device);
-    let mut loader = FrameLoader::new(&demos, spec, 1);
+    let mut loader = FrameLoader::new(demos.as_slice(), spec, 1);
     let frames = loader.next_batch(batch_size);
     let refs: Vec<&TrainingFrame> = frames.iter().collect();
     let batch = batcher.training(&refs, &device);

@@ -83,11 +83,22 @@ pub fn save_adapter(
     kind: &AdapterKind,
 ) -> Result<(), CheckpointError> {
     let tensors = tensor_store::collect(model, |p| is_adapter_path(p) || is_action_head_path(p));
+    save_adapter_tensors(file, &tensors, kind, &model.config)
+}
+
+/// Write adapter (and head) tensors produced elsewhere — a federation's downloads, an
+/// offline conversion — in the same layout as [`save_adapter`].
+pub fn save_adapter_tensors(
+    file: &Path,
+    tensors: &tensor_store::TensorMap,
+    kind: &AdapterKind,
+    config: &ModelConfig,
+) -> Result<(), CheckpointError> {
     let mut meta = BTreeMap::new();
     meta.insert("format".to_string(), "robofl-adapter-v1".to_string());
     meta.insert("adapter".to_string(), serde_json::to_string(kind).expect("adapter kind serializes"));
-    meta.insert("model_config".to_string(), config_metadata(model));
-    tensor_store::save(file, &tensors, &meta)?;
+    meta.insert("model_config".to_string(), toml::to_string(config).expect("model config serializes"));
+    tensor_store::save(file, tensors, &meta)?;
     Ok(())
 }
 

@@ -208,6 +208,31 @@ impl ModelConfig {
         (a * w + w) + (w * a + a) + (2 * w * w + w) + (w * w + w)
     }
 
+    /// Every base weight (frozen during adaptation), counted from the shapes alone so the
+    /// 3B preset needs no allocation.
+    pub fn base_params(&self) -> usize {
+        let (du, dg, da) = (self.und.hidden, self.gen.hidden, self.act.hidden);
+        let patch = 3 * self.patch_size * self.patch_size;
+        let embeddings = self.vocab_size * du
+            + (patch * du + du)
+            + self.und_tokens() * du
+            + (self.latent_dim * dg + dg)
+            + self.gen_tokens() * dg;
+        let projections: usize = self
+            .adapted_modules()
+            .iter()
+            .map(|m| m.d_in * m.d_out + if m.path == "state_proj" { m.d_out } else { 0 })
+            .sum();
+        let norms = self.num_layers * 2 * (du + dg + da) + dg + da;
+        let gen_head = dg * self.latent_dim + self.latent_dim;
+        embeddings + projections + norms + gen_head + self.action_head_params()
+    }
+
+    /// Parameters of one router row set over the adapted modules: `Σ_m d_in` per expert.
+    pub fn router_params_per_expert(&self) -> usize {
+        self.adapted_modules().iter().map(|m| m.d_in).sum()
+    }
+
     /// Trainable client parameters with one adapter of `lora` on every adapted module plus
     /// the shared action head.
     pub fn lora_client_params(&self, lora: &LoraConfig) -> usize {

@@ -9,7 +9,8 @@
 //! - [`optim`]: AdamW, global-norm clipping, warmup + cosine schedule;
 //! - [`checkpoint`]: safetensors checkpoints keyed by module path;
 //! - [`trainer`]: the training loop shared by pretraining, centralized LoRA and clients;
-//! - [`policy`]: closed-loop evaluation on the built-in suite.
+//! - [`policy`]: closed-loop evaluation on the built-in suite;
+//! - [`routing`]: pooled router distributions q^P per module triplet, load balancing.
 
 pub mod batch;
 pub mod checkpoint;
@@ -20,7 +21,21 @@ pub mod mot;
 pub mod norm;
 pub mod optim;
 pub mod policy;
+pub mod routing;
 pub mod trainer;
 
 pub use config::ModelConfig;
+
+/// The compute device: CPU (`flex`) by default, the first CUDA GPU when built with the
+/// `cuda` feature.
+pub fn default_device() -> burn::tensor::Device {
+    #[cfg(feature = "cuda")]
+    {
+        burn::tensor::Device::cuda(0)
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        burn::tensor::Device::flex()
+    }
+}
 pub use model::{TrainScope, WorldActionModel};

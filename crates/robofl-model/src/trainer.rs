@@ -2,7 +2,11 @@
 //! clients: a shuffled frame-level loader (no task balancing, paper "Sampling and update
 //! accounting"), `L_action + λ_gen L_gen`, global-norm clipping and AdamW.
 
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
 use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -10,24 +14,25 @@ use robofl_adapters::ForwardContext;
 use robofl_data::{frames::frame_index, Demonstration, FrameSpec, TrainingFrame};
 use serde::{Deserialize, Serialize};
 
-use crate::batch::Batcher;
+use crate::batch::{Batcher, TrainingBatch};
 use crate::model::WorldActionModel;
 use crate::optim::AdamW;
 
 /// Cycles through a shuffled list of (demonstration, step) frames, reshuffling at the end
 /// of each pass. The epoch setting repeats the step loop; it does not promise a full pass.
-pub struct FrameLoader<'a> {
-    demos: &'a [Demonstration],
+pub struct FrameLoader {
+    demos: Arc<[Demonstration]>,
     spec: FrameSpec,
     order: Vec<(usize, usize)>,
     cursor: usize,
     rng: ChaCha8Rng,
 }
 
-impl<'a> FrameLoader<'a> {
-    pub fn new(demos: &'a [Demonstration], spec: FrameSpec, seed: u64) -> Self {
+impl FrameLoader {
+    pub fn new(demos: impl Into<Arc<[Demonstration]>>, spec: FrameSpec, seed: u64) -> Self {
+        let demos = demos.into();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut order = frame_index(demos);
+        let mut order = frame_index(&demos);
         assert!(!order.is_empty(), "a frame loader needs at least one frame");
         order.shuffle(&mut rng);
         FrameLoader { demos, spec, order, cursor: 0, rng }
@@ -67,7 +72,7 @@ impl Default for TrainConfig {
 }
 
 /// Metrics of one optimizer step.
-#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct StepLog {
     pub step: usize,
     pub loss: f64,
@@ -75,6 +80,30 @@ pub struct StepLog {
     pub gen_loss: f64,
     pub grad_norm: f64,
     pub lr: f64,
+    /// Extra objective terms by name (MoSAIC: `aux`, `fard`), unweighted.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub terms: BTreeMap<String, f64>,
+}
+
+/// Terms a training run adds to `L_action + λ_gen L_gen`, computed after the forward
+/// from the batch and the router probabilities the forward recorded in `ctx`.
+pub trait Objective {
+    /// The weighted extra loss and its unweighted parts for the log; `None` adds nothing.
+    fn extra(&mut self, batch: &TrainingBatch, ctx: &ForwardContext) -> Option<ExtraLoss>;
+}
+
+pub struct ExtraLoss {
+    pub weighted: Tensor<1>,
+    pub terms: BTreeMap<String, f64>,
+}
+
+/// `L_action + λ_gen L_gen` alone (pretraining, LoRA clients, centralized LoRA).
+pub struct FlowMatchingOnly;
+
+impl Objective for FlowMatchingOnly {
+    fn extra(&mut self, _: &TrainingBatch, _: &ForwardContext) -> Option<ExtraLoss> {
+        None
+    }
 }
 
 /// Run `config.steps` optimizer steps. `model` must live on an autodiff device with its
@@ -82,10 +111,11 @@ pub struct StepLog {
 /// every step's metrics (progress bars, logs).
 pub fn train(
     mut model: WorldActionModel,
-    loader: &mut FrameLoader<'_>,
+    loader: &mut FrameLoader,
     batcher: &Batcher,
     optimizer: &mut AdamW,
     config: &TrainConfig,
+    objective: &mut dyn Objective,
     mut on_step: impl FnMut(&StepLog),
 ) -> (WorldActionModel, Vec<StepLog>) {
     let device = model.und_token_embed.val().device();
@@ -97,12 +127,18 @@ pub fn train(
         let batch = batcher.training(&refs, &device);
         let mut ctx = ForwardContext::train(rand::Rng::gen(&mut rng));
         let losses = model.loss(&batch, &mut rng, &mut ctx);
+        let mut total = losses.total;
+        let mut terms = BTreeMap::new();
+        if let Some(extra) = objective.extra(&batch, &ctx) {
+            total = total + extra.weighted;
+            terms = extra.terms;
+        }
         let log_values = (
-            losses.total.clone().into_scalar::<f32>() as f64,
-            losses.action.clone().into_scalar::<f32>() as f64,
-            losses.gen.clone().into_scalar::<f32>() as f64,
+            total.clone().into_scalar::<f32>() as f64,
+            losses.action.into_scalar::<f32>() as f64,
+            losses.gen.into_scalar::<f32>() as f64,
         );
-        let grads = GradientsParams::from_grads(losses.total.backward(), &model);
+        let grads = GradientsParams::from_grads(total.backward(), &model);
         let (next, report) = optimizer.step(model, grads);
         model = next;
         let log = StepLog {
@@ -112,6 +148,7 @@ pub fn train(
             gen_loss: log_values.2,
             grad_norm: report.grad_norm,
             lr: report.lr,
+            terms,
         };
         on_step(&log);
         logs.push(log);

@@ -13,7 +13,7 @@ use robofl_adapters::{tensor_store, AdapterKind, ForwardContext, LoraConfig};
 use robofl_model::checkpoint;
 use robofl_model::flow_matching::sample_noise;
 use robofl_model::optim::{AdamW, OptimConfig};
-use robofl_model::trainer::{train, FrameLoader, TrainConfig};
+use robofl_model::trainer::{train, FlowMatchingOnly, FrameLoader, TrainConfig};
 use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
 
 fn lora() -> AdapterKind {
@@ -176,11 +176,11 @@ fn short_training_reduces_the_loss() {
     let f = fixture();
     let d = Device::flex().autodiff();
     let model = f.model(&AdapterKind::None, &d).with_scope(TrainScope::Full);
-    let mut loader = FrameLoader::new(&f.demos, f.spec.clone(), 0);
+    let mut loader = FrameLoader::new(f.demos.as_slice(), f.spec.clone(), 0);
     let mut opt =
         AdamW::new(OptimConfig { lr: 3e-3, warmup_steps: 2, decay_steps: 40, ..Default::default() });
     let config = TrainConfig { steps: 40, batch_size: 8, seed: 0 };
-    let (_, logs) = train(model, &mut loader, &f.batcher, &mut opt, &config, |_| {});
+    let (_, logs) = train(model, &mut loader, &f.batcher, &mut opt, &config, &mut FlowMatchingOnly, |_| {});
     let first: f64 = logs[..5].iter().map(|l| l.action_loss).sum::<f64>() / 5.0;
     let last: f64 = logs[35..].iter().map(|l| l.action_loss).sum::<f64>() / 5.0;
     assert!(last < 0.8 * first, "loss {first} -> {last}");
@@ -195,10 +195,11 @@ fn training_is_deterministic_by_seed() {
         let d = Device::flex().autodiff();
         let kind = AdapterKind::Lora(LoraConfig { rank: 4, alpha: 8.0, dropout: 0.05 });
         let model = f.model(&kind, &d).with_scope(TrainScope::AdaptersAndHead);
-        let mut loader = FrameLoader::new(&f.demos, f.spec.clone(), seed);
+        let mut loader = FrameLoader::new(f.demos.as_slice(), f.spec.clone(), seed);
         let mut opt = AdamW::new(OptimConfig::default());
         let config = TrainConfig { steps: 3, batch_size: 4, seed };
-        let (model, _) = train(model, &mut loader, &f.batcher, &mut opt, &config, |_| {});
+        let (model, _) =
+            train(model, &mut loader, &f.batcher, &mut opt, &config, &mut FlowMatchingOnly, |_| {});
         tensor_store::collect(&model, |p| p.contains(".lora."))
     };
     assert_eq!(run(5), run(5));
@@ -212,7 +213,7 @@ fn checkpoints_round_trip_base_adapter_and_optimizer() {
     let kind = lora();
     let model =
         f.model(&AdapterKind::None, &d).with_adapters(&kind, 3).with_scope(TrainScope::AdaptersAndHead);
-    let mut loader = FrameLoader::new(&f.demos, f.spec.clone(), 0);
+    let mut loader = FrameLoader::new(f.demos.as_slice(), f.spec.clone(), 0);
     let mut opt = AdamW::new(OptimConfig::default());
     let (model, _) = train(
         model,
@@ -220,6 +221,7 @@ fn checkpoints_round_trip_base_adapter_and_optimizer() {
         &f.batcher,
         &mut opt,
         &TrainConfig { steps: 2, batch_size: 4, seed: 0 },
+        &mut FlowMatchingOnly,
         |_| {},
     );
     let dir = tempfile::tempdir().unwrap();
@@ -267,4 +269,55 @@ fn internvla_preset_instantiates_adapter_shapes() {
         total += adapter.num_params();
     }
     assert_eq!(total, 622_592 + 2 * 360_448 + 16_896);
+}
+
+/// The analytic base count (used for the 3B preset's memory accounting) equals the
+/// parameters a tiny model really allocates.
+#[test]
+fn analytic_base_params_match_the_allocated_model() {
+    let f = fixture();
+    let model = f.model(&AdapterKind::None, &Device::flex());
+    assert_eq!(model.num_params(), f.config.base_params());
+}
+
+/// Pooling masks (paper, "Routed Expert Integration"): q^A averages the action
+/// positions only, never the state token; q^U skips invalid U positions.
+#[test]
+fn pooled_routes_follow_the_path_masks() {
+    use robofl_model::routing::{pool, summarize, triplet_of, PoolingMasks};
+    let d = Device::flex();
+    let f = fixture();
+    let frames = f.frames();
+    let refs: Vec<_> = frames.iter().collect();
+    let batch = f.batcher.training(&refs[..2], &d);
+    let masks = PoolingMasks::new(&batch.obs, f.config.chunk_size);
+    let h = f.config.chunk_size;
+    // A segment: state token with probability mass on expert 0, actions on expert 1.
+    let mut probs = vec![0f32; 2 * (1 + h) * 2];
+    for b in 0..2 {
+        for t in 0..=h {
+            let i = (b * (1 + h) + t) * 2;
+            if t == 0 {
+                probs[i] = 1.0
+            } else {
+                probs[i + 1] = 1.0
+            }
+        }
+    }
+    let probs = Tensor::<3>::from_data(burn::tensor::TensorData::new(probs, [2, 1 + h, 2]), &d);
+    let (q, valid) = pool(probs, &masks.act);
+    assert_eq!(values(q), vec![0.0, 1.0, 0.0, 1.0]);
+    assert_eq!(valid, vec![true, true]);
+    assert_eq!(triplet_of("layers.1.act.mlp.up_proj"), Some(("layers.1.mlp.up_proj".to_string(), 2)));
+    assert_eq!(triplet_of("state_proj"), None);
+    // A forward through a routed model yields one triplet per (layer, projection).
+    let kind = AdapterKind::Experts { lora: LoraConfig::default(), experts: 3, top_k: 2 };
+    let model = f.model(&kind, &d);
+    let mut ctx = ForwardContext::eval();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let _ = model.loss(&batch, &mut rng, &mut ctx);
+    let summary = summarize(&ctx.routes, &masks, 2);
+    assert_eq!(summary.triplets.len(), f.config.num_layers * 7);
+    let aux = values(summary.load_balance)[0];
+    assert!(aux.is_finite() && aux > 0.0, "{aux}");
 }

@@ -1,0 +1,106 @@
+//! Global adapter conversion and personalized redistribution (paper, Method §MoSAIC,
+//! "Global Adapter Conversion", "Personalized Adapter Redistribution", and §PCEA):
+//!
+//! `ΔW^glob_m = Π_r(Σ_e w̃_{m,e} ΔW^srv_{m,e})`,
+//! `ΔW^init_{m,k} = Π_r(½ ΔW^srv_{m,k} + ½ ΔW^glob_m)`,
+//!
+//! with `ΔW_e = γ B_e A_e` and `Π_r` the rank-r truncated SVD computed from the stacked
+//! factors ([`robofl_adapters::lowrank`]); the dense `d_out × d_in` matrix is never
+//! formed. Vanilla MoSAIC converts with uniform weights.
+
+use robofl_adapters::lowrank::{weighted_rank_projection, LoraFactors, LowRankError};
+use robofl_adapters::pcea::{uniform_weights, PceaWeights};
+use robofl_adapters::TensorMap;
+use robofl_model::routing::triplet_of;
+
+use crate::slot::{expert_modules, slot_factors, LORA_A, LORA_B};
+
+/// How experts are weighted into the global adapter.
+#[derive(Clone, Debug)]
+pub enum ConversionWeights {
+    /// `1/E` everywhere (vanilla MoSAIC).
+    Uniform,
+    /// PCEA's `w̃` per matched triplet, `w̄` for eligible unobserved ones, uniform for the
+    /// unmatched state projection.
+    Pcea(PceaWeights),
+}
+
+impl ConversionWeights {
+    pub fn for_module(&self, module: &str, experts: usize) -> Vec<f64> {
+        match (self, triplet_of(module)) {
+            (ConversionWeights::Pcea(w), Some((triplet, _))) => w.for_triplet(&triplet).to_vec(),
+            _ => uniform_weights(experts),
+        }
+    }
+}
+
+#[derive(Debug, PartialEq, thiserror::Error)]
+pub enum ConversionError {
+    #[error("module '{module}': {source}")]
+    LowRank { module: String, source: LowRankError },
+    #[error("module '{module}': expert factors are missing")]
+    Missing { module: String },
+    #[error("module '{module}': {weights} conversion weights for {experts} experts")]
+    Weights { module: String, weights: usize, experts: usize },
+}
+
+fn insert(out: &mut TensorMap, module: &str, f: LoraFactors) {
+    out.insert(format!("{module}{LORA_A}"), f.a);
+    out.insert(format!("{module}{LORA_B}"), f.b);
+}
+
+fn factors(adapter: &TensorMap, module: &str) -> Option<LoraFactors> {
+    Some(LoraFactors {
+        a: adapter.get(&format!("{module}{LORA_A}"))?.clone(),
+        b: adapter.get(&format!("{module}{LORA_B}"))?.clone(),
+    })
+}
+
+/// The global adapter (LoRA keys) from the server's expert banks.
+pub fn global_adapter(
+    experts: &TensorMap,
+    gamma: f64,
+    rank: usize,
+    weights: &ConversionWeights,
+) -> Result<TensorMap, ConversionError> {
+    let mut out = TensorMap::new();
+    for module in expert_modules(experts) {
+        let count = experts[&format!("{module}.experts.lora_a")].shape[0];
+        let w = weights.for_module(&module, count);
+        if w.len() != count {
+            return Err(ConversionError::Weights { module, weights: w.len(), experts: count });
+        }
+        let slots: Vec<LoraFactors> = (0..count)
+            .map(|e| {
+                slot_factors(experts, &module, e)
+                    .ok_or_else(|| ConversionError::Missing { module: module.clone() })
+            })
+            .collect::<Result<_, _>>()?;
+        let terms: Vec<(f64, &LoraFactors)> = w.iter().copied().zip(slots.iter()).collect();
+        let f = weighted_rank_projection(&terms, gamma, rank)
+            .map_err(|source| ConversionError::LowRank { module: module.clone(), source })?;
+        insert(&mut out, &module, f);
+    }
+    Ok(out)
+}
+
+/// Client `slot`'s next starting adapter: `Π_r(½ ΔW^srv_k + ½ ΔW^glob)` per module.
+pub fn personalized_adapter(
+    experts: &TensorMap,
+    global: &TensorMap,
+    slot: usize,
+    gamma: f64,
+    rank: usize,
+) -> Result<TensorMap, ConversionError> {
+    let mut out = TensorMap::new();
+    for module in expert_modules(experts) {
+        let own = slot_factors(experts, &module, slot)
+            .ok_or_else(|| ConversionError::Missing { module: module.clone() })?;
+        let glob =
+            factors(global, &module).ok_or_else(|| ConversionError::Missing { module: module.clone() })?;
+        let f = weighted_rank_projection(&[(0.5, &own), (0.5, &glob)], gamma, rank)
+            .map_err(|source| ConversionError::LowRank { module: module.clone(), source })?;
+        insert(&mut out, &module, f);
+    }
+    Ok(out)
+}

@@ -1,0 +1,105 @@
+//! FedAvg (McMahan et al., 2017) as federated LoRA: one adapter, its factors A and B
+//! averaged separately, weighted by each client's training frames n_k. Like every
+//! federated method here, the server then refines the averaged adapter and head on its
+//! residual task group for the same server steps as MoSAIC (paper, appendix
+//! "Configuration": all FL baselines follow the same training procedure); set
+//! `server_steps = 0` for the textbook algorithm.
+
+use std::sync::Arc;
+
+use robofl_adapters::init::derive_seed;
+use robofl_adapters::{AdapterKind, LoraConfig, TensorMap};
+use robofl_data::Demonstration;
+use robofl_model::optim::OptimConfig;
+use robofl_model::trainer::FlowMatchingOnly;
+use robofl_model::WorldActionModel;
+
+use crate::learner::{fresh_adapter, Learner};
+use crate::messages::{ClientId, Download, Upload};
+use crate::strategy::{
+    weighted_average, AggregateReport, ArtifactSink, DeployedAdapter, Deployment, FederationError, Strategy,
+};
+
+pub struct FedAvg {
+    kind: AdapterKind,
+    server: Learner,
+    server_steps: usize,
+    global: TensorMap,
+    head: TensorMap,
+    seed: u64,
+}
+
+impl FedAvg {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        lora: LoraConfig,
+        base: &WorldActionModel,
+        server_demos: Arc<[Demonstration]>,
+        server_optim: OptimConfig,
+        server_steps: usize,
+        batch_size: usize,
+        seed: u64,
+    ) -> Result<Self, FederationError> {
+        let kind = AdapterKind::Lora(lora);
+        let server =
+            Learner::new(base, &kind, server_demos, server_optim, batch_size, derive_seed(seed, "server"))?;
+        let (global, head) = fresh_adapter(base, &kind, seed);
+        Ok(FedAvg { kind, server, server_steps, global, head, seed })
+    }
+}
+
+impl Strategy for FedAvg {
+    fn name(&self) -> &str {
+        "fedavg"
+    }
+
+    fn configure_round(
+        &mut self,
+        round: usize,
+        clients: &[ClientId],
+    ) -> Result<Vec<Download>, FederationError> {
+        Ok(clients
+            .iter()
+            .map(|&k| Download {
+                round,
+                client: k,
+                adapter_kind: self.kind.clone(),
+                adapter: self.global.clone(),
+                head: self.head.clone(),
+                expert_ids: None,
+            })
+            .collect())
+    }
+
+    fn aggregate(
+        &mut self,
+        round: usize,
+        uploads: &[Upload],
+        _: &mut dyn ArtifactSink,
+    ) -> Result<AggregateReport, FederationError> {
+        let mut report = AggregateReport::default();
+        if !uploads.is_empty() {
+            let adapters: Vec<(&TensorMap, f64)> =
+                uploads.iter().map(|u| (&u.adapter, u.frames as f64)).collect();
+            let heads: Vec<(&TensorMap, f64)> = uploads.iter().map(|u| (&u.head, u.frames as f64)).collect();
+            self.global = weighted_average(&adapters);
+            self.head = weighted_average(&heads);
+        }
+        if self.server_steps > 0 {
+            self.server.load(&self.global, &self.head)?;
+            let seed = derive_seed(self.seed, &format!("server/round{round}"));
+            report.server_logs = self.server.train(self.server_steps, seed, &mut FlowMatchingOnly);
+            (self.global, self.head) = self.server.exchanged();
+        }
+        Ok(report)
+    }
+
+    fn deployment(&self) -> Deployment {
+        let global = DeployedAdapter {
+            kind: self.kind.clone(),
+            adapter: self.global.clone(),
+            head: self.head.clone(),
+        };
+        Deployment { clients: Vec::new(), server: global }
+    }
+}

@@ -1,0 +1,208 @@
+//! FedMoE (Mei et al., 2024) adapted as the paper does (Experiments, "Baselines";
+//! Table 3: "4 of 8 experts on each client"): the server holds a routed bank of E
+//! experts per adapted module; client k receives a sub-MoE of E_c of them with the
+//! matching router rows, trains it locally (top-k_c routing, load balancing), and
+//! uploads it. Each global expert (and router row) becomes the uniform average of the
+//! clients that trained it; experts nobody trained keep their value. The server then
+//! refines the whole bank and head on its residual data, as every method here does.
+//!
+//! Choices the adaptation leaves open, fixed here: the assignment is static,
+//! client k holding experts `(k·E/K + j) mod E` for `j < E_c` (neighbouring clients
+//! share experts); clients route top-`max(1, E_c/2)`.
+
+use std::sync::Arc;
+
+use robofl_adapters::init::derive_seed;
+use robofl_adapters::load_balance::LAMBDA_AUX;
+use robofl_adapters::{AdapterKind, HostTensor, LoraConfig, TensorMap};
+use robofl_data::Demonstration;
+use robofl_model::optim::OptimConfig;
+use robofl_model::WorldActionModel;
+
+use crate::learner::{fresh_adapter, Learner};
+use crate::messages::{ClientId, Download, Upload};
+use crate::objective::RoutedObjective;
+use crate::strategy::{
+    average_heads, AggregateReport, ArtifactSink, DeployedAdapter, Deployment, FederationError, Strategy,
+};
+
+pub struct FedMoe {
+    lora: LoraConfig,
+    experts: usize,
+    client_experts: usize,
+    top_k: usize,
+    assignment: Vec<Vec<usize>>,
+    server: Learner,
+    server_steps: usize,
+    bank: TensorMap,
+    head: TensorMap,
+    seed: u64,
+}
+
+/// Client k's experts: `(k·E/K + j) mod E`, `j < E_c`.
+pub fn static_assignment(clients: usize, experts: usize, client_experts: usize) -> Vec<Vec<usize>> {
+    (0..clients)
+        .map(|k| (0..client_experts).map(|j| (k * experts / clients + j) % experts).collect())
+        .collect()
+}
+
+/// Rows `ids` of the leading axis of every tensor.
+fn select_rows(bank: &TensorMap, ids: &[usize]) -> TensorMap {
+    bank.iter()
+        .map(|(k, t)| {
+            let n: usize = t.shape[1..].iter().product();
+            let data = ids.iter().flat_map(|&i| t.data[i * n..(i + 1) * n].iter().copied()).collect();
+            let mut shape = t.shape.clone();
+            shape[0] = ids.len();
+            (k.clone(), HostTensor::new(shape, data))
+        })
+        .collect()
+}
+
+impl FedMoe {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        lora: LoraConfig,
+        clients: usize,
+        experts: usize,
+        client_experts: usize,
+        top_k: usize,
+        base: &WorldActionModel,
+        server_demos: Arc<[Demonstration]>,
+        server_optim: OptimConfig,
+        server_steps: usize,
+        batch_size: usize,
+        seed: u64,
+    ) -> Result<Self, FederationError> {
+        let client_experts = client_experts.clamp(1, experts);
+        let kind = AdapterKind::Experts { lora: lora.clone(), experts, top_k: top_k.min(experts) };
+        let server =
+            Learner::new(base, &kind, server_demos, server_optim, batch_size, derive_seed(seed, "server"))?;
+        let (bank, head) = fresh_adapter(base, &kind, seed);
+        Ok(FedMoe {
+            lora,
+            experts,
+            client_experts,
+            top_k: top_k.min(experts),
+            assignment: static_assignment(clients, experts, client_experts),
+            server,
+            server_steps,
+            bank,
+            head,
+            seed,
+        })
+    }
+
+    fn client_kind(&self) -> AdapterKind {
+        AdapterKind::Experts {
+            lora: self.lora.clone(),
+            experts: self.client_experts,
+            top_k: (self.client_experts / 2).max(1),
+        }
+    }
+
+    fn server_kind(&self) -> AdapterKind {
+        AdapterKind::Experts { lora: self.lora.clone(), experts: self.experts, top_k: self.top_k }
+    }
+}
+
+impl Strategy for FedMoe {
+    fn name(&self) -> &str {
+        "fedmoe"
+    }
+
+    fn configure_round(
+        &mut self,
+        round: usize,
+        clients: &[ClientId],
+    ) -> Result<Vec<Download>, FederationError> {
+        Ok(clients
+            .iter()
+            .map(|&k| Download {
+                round,
+                client: k,
+                adapter_kind: self.client_kind(),
+                adapter: select_rows(&self.bank, &self.assignment[k]),
+                head: self.head.clone(),
+                expert_ids: Some(self.assignment[k].clone()),
+            })
+            .collect())
+    }
+
+    fn aggregate(
+        &mut self,
+        round: usize,
+        uploads: &[Upload],
+        _: &mut dyn ArtifactSink,
+    ) -> Result<AggregateReport, FederationError> {
+        let mut report = AggregateReport::default();
+        // 1. each global expert: the mean of the clients that held it
+        let mut sums: TensorMap = self
+            .bank
+            .iter()
+            .map(|(k, t)| (k.clone(), HostTensor::new(t.shape.clone(), vec![0.0; t.data.len()])))
+            .collect();
+        let mut holders = vec![0usize; self.experts];
+        for u in uploads {
+            let ids = &self.assignment[u.client];
+            for &e in ids {
+                holders[e] += 1;
+            }
+            for (key, local) in &u.adapter {
+                let n: usize = local.shape[1..].iter().product();
+                let acc = sums.get_mut(key).expect("the engine checked upload keys against the download");
+                for (j, &e) in ids.iter().enumerate() {
+                    for (a, v) in acc.data[e * n..(e + 1) * n].iter_mut().zip(&local.data[j * n..(j + 1) * n])
+                    {
+                        *a += v;
+                    }
+                }
+            }
+        }
+        for (key, t) in self.bank.iter_mut() {
+            let n: usize = t.shape[1..].iter().product();
+            for (e, held) in holders.iter().enumerate() {
+                if *held > 0 {
+                    for (dst, src) in
+                        t.data[e * n..(e + 1) * n].iter_mut().zip(&sums[key].data[e * n..(e + 1) * n])
+                    {
+                        *dst = src / *held as f32;
+                    }
+                }
+            }
+        }
+        if !uploads.is_empty() {
+            self.head = average_heads(uploads);
+        }
+        // 2. server refinement of the whole bank
+        if self.server_steps > 0 {
+            self.server.load(&self.bank, &self.head)?;
+            let mut objective = RoutedObjective {
+                lambda_aux: LAMBDA_AUX,
+                lambda_fard: 0.0,
+                top_k: self.top_k,
+                chunk: self.server.config().chunk_size,
+                evidence: None,
+                usage: None,
+            };
+            let seed = derive_seed(self.seed, &format!("server/round{round}"));
+            report.server_logs = self.server.train(self.server_steps, seed, &mut objective);
+            (self.bank, self.head) = self.server.exchanged();
+        }
+        let usage: Vec<String> = uploads
+            .iter()
+            .filter_map(|u| u.expert_usage.as_ref().map(|v| (u.client, v)))
+            .map(|(k, v)| {
+                format!("{k}:{}", v.iter().map(|x| format!("{x:.2}")).collect::<Vec<_>>().join("/"))
+            })
+            .collect();
+        report.notes.push(("client_expert_usage".into(), usage.join(" ")));
+        Ok(report)
+    }
+
+    fn deployment(&self) -> Deployment {
+        let global =
+            DeployedAdapter { kind: self.server_kind(), adapter: self.bank.clone(), head: self.head.clone() };
+        Deployment { clients: Vec::new(), server: global }
+    }
+}

@@ -1,0 +1,122 @@
+//! One trainable copy of the model with its data, loader and persistent optimizer: what
+//! a client holds, and what the server holds for its refinement stage.
+
+use std::sync::Arc;
+
+use robofl_adapters::{tensor_store, AdapterKind, TensorMap, TensorStoreError};
+use robofl_data::suite::ACTION_DIM;
+use robofl_data::Demonstration;
+use robofl_model::batch::Batcher;
+use robofl_model::model::{is_action_head_path, is_adapter_path};
+use robofl_model::optim::{AdamW, OptimConfig};
+use robofl_model::trainer::{self, FrameLoader, Objective, StepLog, TrainConfig};
+use robofl_model::{TrainScope, WorldActionModel};
+
+/// A freshly initialised adapter of `kind` (A Kaiming-uniform, B zero) and the base's
+/// action head: what every client starts round 1 from.
+pub fn fresh_adapter(base: &WorldActionModel, kind: &AdapterKind, seed: u64) -> (TensorMap, TensorMap) {
+    let model = base.clone().with_adapters(kind, seed);
+    (tensor_store::collect(&model, is_adapter_path), tensor_store::collect(&model, is_action_head_path))
+}
+
+pub struct Learner {
+    /// Frozen base without adapters (autodiff device), to re-attach adapters from.
+    base: WorldActionModel,
+    model: Option<WorldActionModel>,
+    kind: AdapterKind,
+    pub optimizer: AdamW,
+    loader: FrameLoader,
+    batcher: Batcher,
+    pub batch_size: usize,
+    pub frames: usize,
+}
+
+impl Learner {
+    pub fn new(
+        base: &WorldActionModel,
+        kind: &AdapterKind,
+        demos: Arc<[Demonstration]>,
+        optim: OptimConfig,
+        batch_size: usize,
+        seed: u64,
+    ) -> Result<Self, robofl_model::config::ConfigError> {
+        let spec = base.config.frame_spec()?;
+        let loader = FrameLoader::new(demos, spec, seed);
+        let mut l = Learner {
+            base: base.clone(),
+            model: None,
+            kind: AdapterKind::None,
+            optimizer: AdamW::new(optim),
+            frames: loader.frames(),
+            loader,
+            batcher: Batcher::new(&base.config, ACTION_DIM),
+            batch_size,
+        };
+        l.set_kind(kind, seed);
+        Ok(l)
+    }
+
+    pub fn kind(&self) -> &AdapterKind {
+        &self.kind
+    }
+
+    pub fn config(&self) -> &robofl_model::ModelConfig {
+        &self.base.config
+    }
+
+    /// Attach fresh adapters of `kind` (only when it differs from the current one).
+    pub fn set_kind(&mut self, kind: &AdapterKind, seed: u64) {
+        if self.model.is_some() && &self.kind == kind {
+            return;
+        }
+        self.kind = kind.clone();
+        self.model =
+            Some(self.base.clone().with_adapters(kind, seed).with_scope(TrainScope::AdaptersAndHead));
+    }
+
+    fn model(&self) -> &WorldActionModel {
+        self.model.as_ref().expect("a learner always holds a model")
+    }
+
+    /// Adapter factors (and routers) plus the shared action head.
+    pub fn exchanged(&self) -> (TensorMap, TensorMap) {
+        (
+            tensor_store::collect(self.model(), is_adapter_path),
+            tensor_store::collect(self.model(), is_action_head_path),
+        )
+    }
+
+    /// Overwrite adapter and head parameters; every adapter parameter must be present.
+    /// On error the learner keeps its previous parameters.
+    pub fn load(&mut self, adapter: &TensorMap, head: &TensorMap) -> Result<(), TensorStoreError> {
+        let mut all = adapter.clone();
+        all.extend(head.iter().map(|(k, v)| (k.clone(), v.clone())));
+        let current = self.model().clone();
+        let updated = tensor_store::apply(current, &all, is_adapter_path)?;
+        self.model = Some(updated);
+        Ok(())
+    }
+
+    /// Only some parameters (e.g. the head); nothing else is required.
+    pub fn load_partial(&mut self, tensors: &TensorMap) -> Result<(), TensorStoreError> {
+        let updated = tensor_store::apply(self.model().clone(), tensors, |_| false)?;
+        self.model = Some(updated);
+        Ok(())
+    }
+
+    pub fn train(&mut self, steps: usize, seed: u64, objective: &mut dyn Objective) -> Vec<StepLog> {
+        let model = self.model.take().expect("a learner always holds a model");
+        let config = TrainConfig { steps, batch_size: self.batch_size, seed };
+        let (model, logs) = trainer::train(
+            model,
+            &mut self.loader,
+            &self.batcher,
+            &mut self.optimizer,
+            &config,
+            objective,
+            |_| {},
+        );
+        self.model = Some(model);
+        logs
+    }
+}

@@ -1,0 +1,221 @@
+//! MoSAIC: Mixture of Slotted Adapters (paper, Method §MoSAIC), with FARD and PCEA.
+//!
+//! Each round: install every upload into its client's slot (no averaging), average the
+//! shared action head, refine routers, both expert factors and the head on the server's
+//! residual data under `L_action + λ_gen L_gen + λ_aux L_aux + λ_FARD^(τ) L_FARD`
+//! (routers and the server optimizer persist across rounds and expert replacement),
+//! save the server MoE checkpoint, convert the experts into one rank-r global adapter
+//! (PCEA or uniform weights), and send client k `Π_r(½ ΔW^srv_k + ½ ΔW^glob)`.
+
+use std::sync::Arc;
+
+use robofl_adapters::fard::{lambda_fard, FARD_WARMUP_ROUNDS, LAMBDA_FARD};
+use robofl_adapters::init::derive_seed;
+use robofl_adapters::load_balance::LAMBDA_AUX;
+use robofl_adapters::pcea::{pcea_weights, Evidence};
+use robofl_adapters::{AdapterKind, LoraConfig, TensorMap};
+use robofl_data::Demonstration;
+use robofl_model::model::is_adapter_path;
+use robofl_model::optim::OptimConfig;
+use robofl_model::WorldActionModel;
+use serde::{Deserialize, Serialize};
+
+use crate::conversion::{global_adapter, personalized_adapter, ConversionWeights};
+use crate::learner::{fresh_adapter, Learner};
+use crate::messages::{ClientId, Download, Upload};
+use crate::moe_checkpoint::MoeCheckpoint;
+use crate::objective::RoutedObjective;
+use crate::slot::install_slot;
+use crate::strategy::{
+    average_heads, AggregateReport, ArtifactSink, DeployedAdapter, Deployment, FederationError, Strategy,
+};
+
+/// MoSAIC's settings (paper, "MoSAIC Configuration"); E = K is the client count.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MosaicConfig {
+    /// k_route: top-k server-side routing.
+    pub top_k: usize,
+    /// Distil U/G routing agreement into the action router (FARD).
+    pub fard: bool,
+    /// Convert with path-consensus weights (PCEA) instead of uniform weights.
+    pub pcea: bool,
+    /// λ_aux.
+    pub lambda_aux: f32,
+    /// λ_FARD.
+    pub lambda_fard: f32,
+    /// Rounds of λ_FARD warm-up.
+    pub fard_warmup_rounds: usize,
+}
+
+impl Default for MosaicConfig {
+    fn default() -> Self {
+        MosaicConfig {
+            top_k: 2,
+            fard: true,
+            pcea: true,
+            lambda_aux: LAMBDA_AUX,
+            lambda_fard: LAMBDA_FARD,
+            fard_warmup_rounds: FARD_WARMUP_ROUNDS,
+        }
+    }
+}
+
+pub struct Mosaic {
+    name: String,
+    config: MosaicConfig,
+    lora: LoraConfig,
+    clients: usize,
+    server: Learner,
+    server_steps: usize,
+    /// Round-1 adapter of every client (fresh LoRA from the run seed).
+    initial: TensorMap,
+    head: TensorMap,
+    personalized: Vec<Option<TensorMap>>,
+    global: Option<TensorMap>,
+    seed: u64,
+}
+
+impl Mosaic {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        name: &str,
+        config: MosaicConfig,
+        lora: LoraConfig,
+        clients: usize,
+        base: &WorldActionModel,
+        server_demos: Arc<[Demonstration]>,
+        server_optim: OptimConfig,
+        server_steps: usize,
+        batch_size: usize,
+        seed: u64,
+    ) -> Result<Self, FederationError> {
+        let kind =
+            AdapterKind::Experts { lora: lora.clone(), experts: clients, top_k: config.top_k.min(clients) };
+        let server =
+            Learner::new(base, &kind, server_demos, server_optim, batch_size, derive_seed(seed, "server"))?;
+        let (initial, head) = fresh_adapter(base, &AdapterKind::Lora(lora.clone()), seed);
+        Ok(Mosaic {
+            name: name.to_string(),
+            config,
+            lora,
+            clients,
+            server,
+            server_steps,
+            initial,
+            head,
+            personalized: vec![None; clients],
+            global: None,
+            seed,
+        })
+    }
+
+    fn client_kind(&self) -> AdapterKind {
+        AdapterKind::Lora(self.lora.clone())
+    }
+}
+
+impl Strategy for Mosaic {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn configure_round(
+        &mut self,
+        round: usize,
+        clients: &[ClientId],
+    ) -> Result<Vec<Download>, FederationError> {
+        Ok(clients
+            .iter()
+            .map(|&k| Download {
+                round,
+                client: k,
+                adapter_kind: self.client_kind(),
+                adapter: self.personalized[k].clone().unwrap_or_else(|| self.initial.clone()),
+                head: self.head.clone(),
+                expert_ids: None,
+            })
+            .collect())
+    }
+
+    fn aggregate(
+        &mut self,
+        round: usize,
+        uploads: &[Upload],
+        artifacts: &mut dyn ArtifactSink,
+    ) -> Result<AggregateReport, FederationError> {
+        let mut report = AggregateReport::default();
+        // 1. slot installation: upload k overwrites slot k, nothing is averaged
+        let (mut experts, _) = self.server.exchanged();
+        for u in uploads {
+            install_slot(&mut experts, u.client, &u.adapter)?;
+        }
+        // 2. the shared action head: uniform average of the uploads
+        let head = if uploads.is_empty() { self.head.clone() } else { average_heads(uploads) };
+        self.server.load(&experts, &head)?;
+        // 3. server refinement of routers, experts and head
+        let experts_count = self.clients;
+        let mut objective = RoutedObjective {
+            lambda_aux: self.config.lambda_aux,
+            lambda_fard: if self.config.fard {
+                lambda_fard(round, self.config.lambda_fard, self.config.fard_warmup_rounds)
+            } else {
+                0.0
+            },
+            top_k: self.config.top_k.min(experts_count),
+            chunk: self.server.config().chunk_size,
+            evidence: self.config.pcea.then(|| Evidence::new(experts_count)),
+            usage: None,
+        };
+        let seed = derive_seed(self.seed, &format!("server/round{round}"));
+        report.server_logs = self.server.train(self.server_steps, seed, &mut objective);
+        let (moe, head) = self.server.exchanged();
+        // 4. the server MoE checkpoint, before conversion
+        let mut tensors = moe.clone();
+        tensors.extend(head.iter().map(|(k, v)| (k.clone(), v.clone())));
+        artifacts.save_moe(&MoeCheckpoint {
+            method: self.name.clone(),
+            round,
+            adapter_kind: self.server.kind().clone(),
+            model_config: self.server.config().clone(),
+            tensors,
+            evidence: objective.evidence.clone(),
+        })?;
+        // 5. conversion and personalized redistribution
+        let weights = match objective.evidence {
+            Some(ev) => ConversionWeights::Pcea(pcea_weights(&ev)?),
+            None => ConversionWeights::Uniform,
+        };
+        if let ConversionWeights::Pcea(w) = &weights {
+            let fmt: Vec<String> = w.global.iter().map(|v| format!("{v:.3}")).collect();
+            report.notes.push(("pcea_global_weights".into(), fmt.join(" ")));
+        }
+        let experts_only: TensorMap = moe.into_iter().filter(|(k, _)| is_adapter_path(k)).collect();
+        let (gamma, rank) = (self.lora.scale() as f64, self.lora.rank);
+        let global = global_adapter(&experts_only, gamma, rank, &weights)?;
+        for k in 0..self.clients {
+            self.personalized[k] = Some(personalized_adapter(&experts_only, &global, k, gamma, rank)?);
+        }
+        self.global = Some(global);
+        self.head = head;
+        report.notes.push((
+            "slots_installed".into(),
+            uploads.iter().map(|u| u.client.to_string()).collect::<Vec<_>>().join(","),
+        ));
+        Ok(report)
+    }
+
+    fn deployment(&self) -> Deployment {
+        let lora = |a: &TensorMap| DeployedAdapter {
+            kind: self.client_kind(),
+            adapter: a.clone(),
+            head: self.head.clone(),
+        };
+        Deployment {
+            clients: (0..self.clients)
+                .map(|k| lora(self.personalized[k].as_ref().unwrap_or(&self.initial)))
+                .collect(),
+            server: lora(self.global.as_ref().unwrap_or(&self.initial)),
+        }
+    }
+}

@@ -1,0 +1,503 @@
+//! `robofl simulate`: a whole federation in one process — every client and the server
+//! over the in-memory transport — for each configured method, from one config, then
+//! closed-loop evaluation of what each method deploys.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use robofl_adapters::init::derive_seed;
+use robofl_adapters::{tensor_store, LoraConfig, TensorMap};
+use robofl_data::frames::collect_demonstrations;
+use robofl_data::manifest::{Manifest, ManifestError};
+use robofl_data::suite::{TaskId, TaskSuite, ACTION_DIM};
+use robofl_data::Demonstration;
+use robofl_model::batch::Batcher;
+use robofl_model::model::{is_action_head_path, is_adapter_path};
+use robofl_model::optim::OptimConfig;
+use robofl_model::policy::{self, EvalConfig, TaskResult};
+use robofl_model::{ModelConfig, WorldActionModel};
+use serde::{Deserialize, Serialize};
+
+use crate::client::Client;
+use crate::comm::{resources, CommMethod};
+use crate::engine::{run_rounds, EngineConfig, InMemoryTransport, RoundRecord};
+use crate::fedavg::FedAvg;
+use crate::fedmoe::FedMoe;
+use crate::learner::Learner;
+use crate::moe_checkpoint::{MoeCheckpoint, MOE_FILE};
+use crate::mosaic::{Mosaic, MosaicConfig};
+use crate::strategy::{ArtifactSink, Deployment, FederationError, Strategy};
+
+const DEFAULT: &str = include_str!("../../../configs/simulate/builtin.toml");
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaseConfig {
+    pub checkpoint: String,
+    pub pretrain_steps: usize,
+    pub pretrain_batch_size: usize,
+    pub pretrain_lr: f64,
+    pub pretrain_noise: f32,
+    pub pretrain_episodes: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FedMoeConfig {
+    pub experts: usize,
+    pub client_experts: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimulateConfig {
+    pub model: String,
+    pub manifest: String,
+    pub seed: u64,
+    pub methods: Vec<String>,
+    pub rounds: usize,
+    /// L, local steps per round.
+    pub local_steps: usize,
+    /// M, server steps per round.
+    pub server_steps: usize,
+    pub client_batch_size: usize,
+    pub server_batch_size: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    pub final_lr: f64,
+    /// Warm-up steps as a fraction of each optimizer's total steps.
+    pub warmup_fraction: f64,
+    pub episodes_per_task: usize,
+    pub min_participants: usize,
+    pub eval_episodes: usize,
+    pub eval_execute: usize,
+    pub base: BaseConfig,
+    pub lora: LoraConfig,
+    pub mosaic: MosaicConfig,
+    pub fedmoe: FedMoeConfig,
+}
+
+pub const METHODS: [&str; 6] =
+    ["centralized", "fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"];
+
+#[derive(Debug, thiserror::Error)]
+pub enum SimulateError {
+    #[error("{file}: {message}")]
+    Config { file: String, message: String },
+    #[error(transparent)]
+    Manifest(#[from] ManifestError),
+    #[error(transparent)]
+    Federation(#[from] FederationError),
+    #[error("{0}")]
+    Model(#[from] robofl_model::config::ConfigError),
+    #[error(transparent)]
+    Checkpoint(#[from] robofl_model::checkpoint::CheckpointError),
+    #[error("{file}: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+}
+
+impl SimulateConfig {
+    pub fn embedded_default() -> Self {
+        Self::parse(DEFAULT, "configs/simulate/builtin.toml").expect("the embedded default is valid")
+    }
+
+    pub fn parse(text: &str, file: &str) -> Result<Self, SimulateError> {
+        let c: SimulateConfig = toml::from_str(text)
+            .map_err(|e| SimulateError::Config { file: file.into(), message: e.to_string() })?;
+        let bad = |message: String| Err(SimulateError::Config { file: file.into(), message });
+        for m in &c.methods {
+            if !METHODS.contains(&m.as_str()) {
+                return bad(format!("methods: unknown method '{m}' (known: {})", METHODS.join(", ")));
+            }
+        }
+        if c.rounds == 0 {
+            return bad("rounds: must be at least 1".into());
+        }
+        if c.client_batch_size == 0 || c.server_batch_size == 0 {
+            return bad("client_batch_size and server_batch_size must be at least 1".into());
+        }
+        Ok(c)
+    }
+
+    pub fn load(file: &Path) -> Result<Self, SimulateError> {
+        let text = std::fs::read_to_string(file)
+            .map_err(|source| SimulateError::Io { file: file.to_path_buf(), source })?;
+        Self::parse(&text, &file.display().to_string())
+    }
+
+    fn optim(&self, total_steps: usize) -> OptimConfig {
+        OptimConfig {
+            lr: self.lr,
+            final_lr: self.final_lr,
+            warmup_steps: (self.warmup_fraction * total_steps as f64).round() as usize,
+            decay_steps: total_steps,
+            ..OptimConfig::default()
+        }
+    }
+}
+
+/// One method's outcome.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MethodResult {
+    pub method: String,
+    pub overall: f64,
+    pub per_family: BTreeMap<String, f64>,
+    pub per_task: Vec<TaskResult>,
+    /// Logical MiB per client and round, up + down (fp32).
+    pub mib_per_round: f64,
+    pub trainable_client_params: usize,
+    pub train_seconds: f64,
+    pub rounds: Vec<RoundRecord>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SimulationReport {
+    pub config: SimulateConfig,
+    pub base: MethodResult,
+    pub methods: Vec<MethodResult>,
+    pub peak_rss_mib: Option<f64>,
+}
+
+/// Progress events for the command line.
+pub enum Progress<'a> {
+    Stage(String),
+    Round { method: &'a str, record: &'a RoundRecord },
+}
+
+/// Writes each round's server MoE checkpoint to `<run>/<method>/round_XXX/`.
+struct RunArtifacts {
+    dir: PathBuf,
+}
+
+impl ArtifactSink for RunArtifacts {
+    fn save_moe(&mut self, checkpoint: &MoeCheckpoint) -> Result<(), FederationError> {
+        let dir = self.dir.join(format!("round_{:03}", checkpoint.round));
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| FederationError::Artifact { file: dir.clone(), message: e.to_string() })?;
+        let file = dir.join(MOE_FILE);
+        checkpoint.save(&file).map_err(|e| FederationError::Artifact { file, message: e.to_string() })
+    }
+}
+
+fn write_json(file: &Path, value: &impl Serialize) -> Result<(), SimulateError> {
+    let text = serde_json::to_string_pretty(value).expect("serializable");
+    tensor_store::write_atomically(file, text.as_bytes())
+        .map_err(|source| SimulateError::Io { file: file.into(), source })
+}
+
+struct Silos {
+    clients: Vec<(String, Vec<TaskId>)>,
+    server: Vec<TaskId>,
+}
+
+fn silos(manifest: &Manifest, suite: &TaskSuite) -> Result<Silos, SimulateError> {
+    manifest.check_against(suite.tasks.iter().map(|t| t.name.as_str()))?;
+    let ids =
+        |names: &[String]| names.iter().map(|n| suite.find(n).expect("checked against the suite")).collect();
+    Ok(Silos {
+        clients: manifest
+            .clients
+            .iter()
+            .enumerate()
+            .map(|(k, c)| (manifest.client_name(k), ids(&c.tasks)))
+            .collect(),
+        server: ids(&manifest.server.tasks),
+    })
+}
+
+/// The base model: loaded, or pretrained into `<run>/base/`.
+fn base_model(
+    config: &SimulateConfig,
+    suite: &TaskSuite,
+    run_dir: &Path,
+    device: &Device,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<WorldActionModel, SimulateError> {
+    use robofl_model::checkpoint::{load_base, save_base, BASE_FILE};
+    let dir = if config.base.checkpoint.is_empty() {
+        run_dir.join("base")
+    } else {
+        PathBuf::from(&config.base.checkpoint)
+    };
+    let file = dir.join(BASE_FILE);
+    if file.exists() {
+        progress(Progress::Stage(format!("base: loading {}", file.display())));
+        return Ok(load_base(&file, device)?);
+    }
+    if !config.base.checkpoint.is_empty() {
+        return Err(SimulateError::Io {
+            file,
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "base checkpoint not found"),
+        });
+    }
+    let b = &config.base;
+    progress(Progress::Stage(format!(
+        "base: pretraining {} steps (all weights, action noise {})",
+        b.pretrain_steps, b.pretrain_noise
+    )));
+    let model_config = ModelConfig::load(&config.model)?;
+    let tasks: Vec<TaskId> = (0..suite.tasks.len()).collect();
+    let demos = collect_demonstrations(
+        suite,
+        &tasks,
+        b.pretrain_episodes,
+        derive_seed(config.seed, "pretrain"),
+        b.pretrain_noise,
+    );
+    let model =
+        WorldActionModel::new(&model_config, &robofl_adapters::AdapterKind::None, config.seed, device)
+            .with_scope(robofl_model::TrainScope::Full);
+    let optim = OptimConfig {
+        lr: b.pretrain_lr,
+        warmup_steps: b.pretrain_steps / 20,
+        decay_steps: b.pretrain_steps,
+        ..OptimConfig::default()
+    };
+    let mut learner_model = Some(model);
+    let spec = model_config.frame_spec()?;
+    let mut loader = robofl_model::trainer::FrameLoader::new(demos, spec, config.seed);
+    let batcher = Batcher::new(&model_config, ACTION_DIM);
+    let mut opt = robofl_model::optim::AdamW::new(optim);
+    let train = robofl_model::trainer::TrainConfig {
+        steps: b.pretrain_steps,
+        batch_size: b.pretrain_batch_size,
+        seed: config.seed,
+    };
+    let (model, _) = robofl_model::trainer::train(
+        learner_model.take().expect("model"),
+        &mut loader,
+        &batcher,
+        &mut opt,
+        &train,
+        &mut robofl_model::trainer::FlowMatchingOnly,
+        |_| {},
+    );
+    std::fs::create_dir_all(&dir).map_err(|source| SimulateError::Io { file: dir.clone(), source })?;
+    save_base(&file, &model)?;
+    Ok(load_base(&file, device)?)
+}
+
+fn owner_tasks(silos: &Silos) -> Vec<(Option<usize>, Vec<TaskId>)> {
+    let mut out: Vec<(Option<usize>, Vec<TaskId>)> =
+        silos.clients.iter().enumerate().map(|(k, (_, t))| (Some(k), t.clone())).collect();
+    out.push((None, silos.server.clone()));
+    out
+}
+
+/// Closed-loop success of a deployment: each owner's tasks with its adapter.
+fn evaluate_deployment(
+    base: &WorldActionModel,
+    deployment: Option<&Deployment>,
+    silos: &Silos,
+    suite: &TaskSuite,
+    config: &SimulateConfig,
+) -> Result<Vec<TaskResult>, SimulateError> {
+    let batcher = Batcher::new(&base.config, ACTION_DIM);
+    let spec = base.config.frame_spec()?;
+    let eval = EvalConfig { episodes: config.eval_episodes, execute: config.eval_execute, seed: config.seed };
+    let mut results = Vec::new();
+    for (owner, tasks) in owner_tasks(silos) {
+        let model = match deployment {
+            None => base.clone(),
+            Some(d) => {
+                let a = d.for_owner(owner);
+                let mut all: TensorMap = a.adapter.clone();
+                all.extend(a.head.iter().map(|(k, v)| (k.clone(), v.clone())));
+                let m = base.clone().with_adapters(&a.kind, 0);
+                tensor_store::apply(m, &all, |p| is_adapter_path(p) || is_action_head_path(p))
+                    .map_err(FederationError::from)?
+            }
+        };
+        let model = model.valid();
+        results.extend(policy::evaluate(&model, &batcher, &spec, suite, &tasks, &eval));
+    }
+    let order: BTreeMap<&str, usize> =
+        suite.tasks.iter().enumerate().map(|(i, t)| (t.name.as_str(), i)).collect();
+    results.sort_by_key(|r| order[r.task.as_str()]);
+    Ok(results)
+}
+
+fn summarize(method: &str, results: Vec<TaskResult>) -> MethodResult {
+    let mut families: BTreeMap<String, Vec<TaskResult>> = BTreeMap::new();
+    for r in &results {
+        families.entry(r.family.clone()).or_default().push(r.clone());
+    }
+    MethodResult {
+        method: method.to_string(),
+        overall: policy::mean_success(&results),
+        per_family: families.into_iter().map(|(f, rs)| (f, policy::mean_success(&rs))).collect(),
+        per_task: results,
+        mib_per_round: 0.0,
+        trainable_client_params: 0,
+        train_seconds: 0.0,
+        rounds: Vec::new(),
+    }
+}
+
+fn comm_method(method: &str) -> CommMethod {
+    CommMethod::parse(method).expect("validated method names")
+}
+
+/// Run every configured method; artifacts go under `run_dir`.
+pub fn simulate(
+    config: &SimulateConfig,
+    run_dir: &Path,
+    mut progress: impl FnMut(Progress),
+) -> Result<SimulationReport, SimulateError> {
+    let suite = TaskSuite::builtin();
+    let manifest = Manifest::load(&config.manifest)?;
+    let silos = silos(&manifest, &suite)?;
+    let k = silos.clients.len();
+    std::fs::create_dir_all(run_dir).map_err(|source| SimulateError::Io { file: run_dir.into(), source })?;
+    write_json(&run_dir.join("config.json"), config)?;
+    let device = robofl_model::default_device();
+    let base = base_model(config, &suite, run_dir, &device.clone().autodiff(), &mut progress)?;
+    let eval_base = base.clone().valid();
+    progress(Progress::Stage("base: evaluating".into()));
+    let base_result = summarize("base", evaluate_deployment(&eval_base, None, &silos, &suite, config)?);
+
+    let data_seed = derive_seed(config.seed, "demonstrations");
+    let demos_of = |tasks: &[TaskId]| -> Arc<[Demonstration]> {
+        collect_demonstrations(&suite, tasks, config.episodes_per_task, data_seed, 0.0).into()
+    };
+    let client_demos: Vec<Arc<[Demonstration]>> = silos.clients.iter().map(|(_, t)| demos_of(t)).collect();
+    let server_demos = demos_of(&silos.server);
+    let client_total = config.rounds * config.local_steps;
+    let server_total = config.rounds * config.server_steps;
+    let experts = if config.fedmoe.experts == 0 { k } else { config.fedmoe.experts };
+    let client_experts =
+        if config.fedmoe.client_experts == 0 { (experts / 2).max(1) } else { config.fedmoe.client_experts };
+
+    let mut results = Vec::new();
+    for method in &config.methods {
+        let started = Instant::now();
+        let method_dir = run_dir.join(method);
+        progress(Progress::Stage(format!("{method}: training")));
+        let seed = derive_seed(config.seed, method);
+        let (deployment, rounds) = if method == "centralized" {
+            let mut pooled: Vec<Demonstration> =
+                client_demos.iter().flat_map(|d| d.iter().cloned()).collect();
+            pooled.extend(server_demos.iter().cloned());
+            let steps = config.rounds * (k * config.local_steps + config.server_steps);
+            let (d, _) = crate::centralized::train_centralized(
+                &base,
+                config.lora.clone(),
+                pooled.into(),
+                config.optim(steps),
+                steps,
+                config.client_batch_size,
+                seed,
+            )?;
+            (d, Vec::new())
+        } else {
+            let mut strategy: Box<dyn Strategy> = match method.as_str() {
+                "fedavg" => Box::new(FedAvg::new(
+                    config.lora.clone(),
+                    &base,
+                    server_demos.clone(),
+                    config.optim(server_total),
+                    config.server_steps,
+                    config.server_batch_size,
+                    seed,
+                )?),
+                "fedmoe" => Box::new(FedMoe::new(
+                    config.lora.clone(),
+                    k,
+                    experts,
+                    client_experts,
+                    config.mosaic.top_k,
+                    &base,
+                    server_demos.clone(),
+                    config.optim(server_total),
+                    config.server_steps,
+                    config.server_batch_size,
+                    seed,
+                )?),
+                mosaic => {
+                    let mosaic_config = MosaicConfig {
+                        fard: mosaic != "mosaic",
+                        pcea: mosaic == "mosaic-fard-pcea",
+                        ..config.mosaic.clone()
+                    };
+                    Box::new(Mosaic::new(
+                        mosaic,
+                        mosaic_config,
+                        config.lora.clone(),
+                        k,
+                        &base,
+                        server_demos.clone(),
+                        config.optim(server_total),
+                        config.server_steps,
+                        config.server_batch_size,
+                        seed,
+                    )?)
+                }
+            };
+            let mut clients = Vec::new();
+            for (id, ((name, _), demos)) in silos.clients.iter().zip(&client_demos).enumerate() {
+                let client_seed = derive_seed(seed, &format!("client{id}"));
+                let learner = Learner::new(
+                    &base,
+                    &robofl_adapters::AdapterKind::None,
+                    demos.clone(),
+                    config.optim(client_total),
+                    config.client_batch_size,
+                    client_seed,
+                )?;
+                clients.push(Client::new(
+                    id,
+                    name.clone(),
+                    learner,
+                    config.local_steps,
+                    config.mosaic.lambda_aux,
+                    client_seed,
+                ));
+            }
+            let mut transport = InMemoryTransport::new(clients);
+            let engine = EngineConfig {
+                rounds: config.rounds,
+                clients: k,
+                min_participants: config.min_participants.min(k),
+            };
+            let mut artifacts = RunArtifacts { dir: method_dir.clone() };
+            let records = run_rounds(strategy.as_mut(), &mut transport, &engine, &mut artifacts, |r| {
+                progress(Progress::Round { method, record: r })
+            })?;
+            (strategy.deployment(), records)
+        };
+        let train_seconds = started.elapsed().as_secs_f64();
+        progress(Progress::Stage(format!("{method}: evaluating")));
+        let mut result =
+            summarize(method, evaluate_deployment(&eval_base, Some(&deployment), &silos, &suite, config)?);
+        let res = resources(&base.config, comm_method(method), &config.lora, experts, client_experts);
+        result.mib_per_round =
+            rounds.first().map(|r| r.mib_down_per_client + r.mib_up_per_client).unwrap_or(0.0);
+        result.trainable_client_params = res.trainable_client_params;
+        result.train_seconds = train_seconds;
+        result.rounds = rounds;
+        std::fs::create_dir_all(&method_dir)
+            .map_err(|source| SimulateError::Io { file: method_dir.clone(), source })?;
+        write_json(&method_dir.join("result.json"), &result)?;
+        results.push(result);
+    }
+    let report = SimulationReport {
+        config: config.clone(),
+        base: base_result,
+        methods: results,
+        peak_rss_mib: peak_rss_mib(),
+    };
+    write_json(&run_dir.join("report.json"), &report)?;
+    Ok(report)
+}
+
+/// The process's peak resident set (Linux `VmHWM`).
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}

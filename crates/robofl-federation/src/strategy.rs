@@ -1,0 +1,133 @@
+//! Strategies are verbs, transport-blind (Flower's shape): a strategy configures a
+//! round (one download per client), aggregates its uploads, and says what to deploy.
+
+use std::path::PathBuf;
+
+use robofl_adapters::pcea::PceaError;
+use robofl_adapters::{AdapterKind, HostTensor, TensorMap, TensorStoreError};
+use robofl_model::trainer::StepLog;
+
+use crate::client::ClientError;
+use crate::conversion::ConversionError;
+use crate::messages::{ClientId, Download, Upload};
+use crate::moe_checkpoint::MoeCheckpoint;
+use crate::slot::SlotError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum FederationError {
+    #[error(transparent)]
+    Slot(#[from] SlotError),
+    #[error("global adapter conversion: {0}")]
+    Conversion(#[from] ConversionError),
+    #[error("PCEA: {0}")]
+    Pcea(#[from] PceaError),
+    #[error("server state: {0}")]
+    Store(#[from] TensorStoreError),
+    #[error(transparent)]
+    Client(#[from] ClientError),
+    #[error("model config: {0}")]
+    Config(#[from] robofl_model::config::ConfigError),
+    #[error("{file}: {message}")]
+    Artifact { file: PathBuf, message: String },
+    #[error("round {round}: {received} of {needed} required clients reported")]
+    TooFewParticipants { round: usize, received: usize, needed: usize },
+    #[error("round {round}: upload from client {client} is for round {claimed}")]
+    WrongRound { round: usize, client: ClientId, claimed: usize },
+    #[error("round {round}: client {client} uploaded twice")]
+    DuplicateUpload { round: usize, client: ClientId },
+    #[error("round {round}: client {client} has no slot (the federation has {clients} clients)")]
+    UnknownClient { round: usize, client: ClientId, clients: usize },
+}
+
+/// Where a strategy writes what a round produces (the server MoE checkpoint is saved
+/// before conversion and redistribution).
+pub trait ArtifactSink {
+    fn save_moe(&mut self, checkpoint: &MoeCheckpoint) -> Result<(), FederationError>;
+}
+
+/// Keeps nothing (tests, dry runs).
+pub struct NoArtifacts;
+
+impl ArtifactSink for NoArtifacts {
+    fn save_moe(&mut self, _: &MoeCheckpoint) -> Result<(), FederationError> {
+        Ok(())
+    }
+}
+
+/// One deployable adapter: what a client runs after the federation.
+#[derive(Clone, Debug)]
+pub struct DeployedAdapter {
+    pub kind: AdapterKind,
+    pub adapter: TensorMap,
+    pub head: TensorMap,
+}
+
+/// The adapter each task owner evaluates with: client k's tasks use `clients[k]`, the
+/// server's residual tasks use `server`; a method with one global model leaves
+/// `clients` empty.
+#[derive(Clone, Debug)]
+pub struct Deployment {
+    pub clients: Vec<DeployedAdapter>,
+    pub server: DeployedAdapter,
+}
+
+impl Deployment {
+    /// The adapter that evaluates the tasks of `owner` (`None`: the server group).
+    pub fn for_owner(&self, owner: Option<ClientId>) -> &DeployedAdapter {
+        owner.and_then(|k| self.clients.get(k)).unwrap_or(&self.server)
+    }
+}
+
+/// What the server did in a round.
+#[derive(Clone, Debug, Default)]
+pub struct AggregateReport {
+    pub server_logs: Vec<StepLog>,
+    /// Free-form facts for the round log (conversion weights, slots installed, …).
+    pub notes: Vec<(String, String)>,
+}
+
+pub trait Strategy {
+    fn name(&self) -> &str;
+    /// The round's download for each of `clients`.
+    fn configure_round(
+        &mut self,
+        round: usize,
+        clients: &[ClientId],
+    ) -> Result<Vec<Download>, FederationError>;
+    /// Consume the uploads that arrived (validated by the engine: right round, one per
+    /// client, known slots).
+    fn aggregate(
+        &mut self,
+        round: usize,
+        uploads: &[Upload],
+        artifacts: &mut dyn ArtifactSink,
+    ) -> Result<AggregateReport, FederationError>;
+    fn deployment(&self) -> Deployment;
+}
+
+/// `Σ_i w_i T_i / Σ_i w_i` key by key over maps with identical keys and shapes.
+pub fn weighted_average(maps: &[(&TensorMap, f64)]) -> TensorMap {
+    let total: f64 = maps.iter().map(|(_, w)| w).sum();
+    let mut out = TensorMap::new();
+    let Some((first, _)) = maps.first() else { return out };
+    for (key, t) in first.iter() {
+        let mut acc = vec![0f64; t.data.len()];
+        for (m, w) in maps {
+            for (a, v) in acc.iter_mut().zip(&m[key].data) {
+                *a += *v as f64 * w / total;
+            }
+        }
+        out.insert(
+            key.clone(),
+            HostTensor::new(t.shape.clone(), acc.into_iter().map(|v| v as f32).collect()),
+        );
+    }
+    out
+}
+
+/// The shared action head: uniform average of the uploads (paper, "Routed Expert
+/// Integration" and appendix "Parameter exchange").
+pub fn average_heads(uploads: &[Upload]) -> TensorMap {
+    let maps: Vec<(&TensorMap, f64)> = uploads.iter().map(|u| (&u.head, 1.0)).collect();
+    weighted_average(&maps)
+}

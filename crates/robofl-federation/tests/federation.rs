@@ -1,0 +1,365 @@
+//! Federation behaviour: slotting, conversion, redistribution, the round engine, a short
+//! federation end to end, and the communication accounting of the paper's Table 3.
+
+use std::sync::Arc;
+
+use burn::tensor::Device;
+use robofl_adapters::lowrank::LoraFactors;
+use robofl_adapters::pcea::Evidence;
+use robofl_adapters::{AdapterKind, HostTensor, LoraConfig, TensorMap};
+use robofl_data::frames::collect_demonstrations;
+use robofl_data::suite::TaskSuite;
+use robofl_data::Demonstration;
+use robofl_federation::client::Client;
+use robofl_federation::comm::{resources, CommMethod};
+use robofl_federation::conversion::{global_adapter, personalized_adapter, ConversionWeights};
+use robofl_federation::engine::{run_rounds, validate_upload, EngineConfig, InMemoryTransport};
+use robofl_federation::fedavg::FedAvg;
+use robofl_federation::fedmoe::FedMoe;
+use robofl_federation::learner::Learner;
+use robofl_federation::messages::Download;
+use robofl_federation::moe_checkpoint::MoeCheckpoint;
+use robofl_federation::mosaic::{Mosaic, MosaicConfig};
+use robofl_federation::simulate::SimulateConfig;
+use robofl_federation::slot::{install_slot, slot_factors, SlotError};
+use robofl_federation::strategy::{ArtifactSink, FederationError, NoArtifacts, Strategy};
+use robofl_model::optim::OptimConfig;
+use robofl_model::{ModelConfig, WorldActionModel};
+
+fn bank(experts: usize, r: usize, d_in: usize, d_out: usize, offset: f32) -> TensorMap {
+    let mut m = TensorMap::new();
+    let a: Vec<f32> = (0..experts * r * d_in).map(|i| offset + (i as f32 * 0.37).sin()).collect();
+    let b: Vec<f32> = (0..experts * d_out * r).map(|i| offset + (i as f32 * 0.91).cos()).collect();
+    m.insert("layers.0.und.mlp.up_proj.experts.lora_a".into(), HostTensor::new(vec![experts, r, d_in], a));
+    m.insert("layers.0.und.mlp.up_proj.experts.lora_b".into(), HostTensor::new(vec![experts, d_out, r], b));
+    m.insert(
+        "layers.0.und.mlp.up_proj.experts.router.weight".into(),
+        HostTensor::new(vec![experts, d_in], vec![0.5; experts * d_in]),
+    );
+    m
+}
+
+fn lora_upload(r: usize, d_in: usize, d_out: usize, seed: f32) -> TensorMap {
+    let mut m = TensorMap::new();
+    m.insert(
+        "layers.0.und.mlp.up_proj.lora.lora_a".into(),
+        HostTensor::new(vec![r, d_in], (0..r * d_in).map(|i| seed * i as f32).collect()),
+    );
+    m.insert(
+        "layers.0.und.mlp.up_proj.lora.lora_b".into(),
+        HostTensor::new(vec![d_out, r], (0..d_out * r).map(|i| seed - i as f32).collect()),
+    );
+    m
+}
+
+/// Paper, "Adapter Slotting": upload k overwrites slot k bit for bit; nothing is averaged.
+#[test]
+fn slot_install_does_not_average() {
+    let mut experts = bank(3, 2, 5, 4, 0.0);
+    let before = experts.clone();
+    let upload = lora_upload(2, 5, 4, 0.125);
+    install_slot(&mut experts, 1, &upload).unwrap();
+    let got = slot_factors(&experts, "layers.0.und.mlp.up_proj", 1).unwrap();
+    assert_eq!(got.a.data, upload["layers.0.und.mlp.up_proj.lora.lora_a"].data);
+    assert_eq!(got.b.data, upload["layers.0.und.mlp.up_proj.lora.lora_b"].data);
+    for e in [0, 2] {
+        let old = slot_factors(&before, "layers.0.und.mlp.up_proj", e).unwrap();
+        let now = slot_factors(&experts, "layers.0.und.mlp.up_proj", e).unwrap();
+        assert_eq!((old.a.data, old.b.data), (now.a.data, now.b.data), "slot {e} untouched");
+    }
+    let router = "layers.0.und.mlp.up_proj.experts.router.weight";
+    assert_eq!(experts[router], before[router], "routers stay on the server, untouched");
+}
+
+#[test]
+fn a_bad_upload_leaves_every_slot_as_it_was() {
+    let mut experts = bank(3, 2, 5, 4, 0.0);
+    let before = experts.clone();
+    let wrong = lora_upload(2, 6, 4, 1.0);
+    assert!(matches!(install_slot(&mut experts, 0, &wrong), Err(SlotError::Shape { client: 0, .. })));
+    assert!(matches!(
+        install_slot(&mut experts, 5, &lora_upload(2, 5, 4, 1.0)),
+        Err(SlotError::NoSlot { client: 5, .. })
+    ));
+    assert!(matches!(install_slot(&mut experts, 0, &TensorMap::new()), Err(SlotError::MissingModule { .. })));
+    assert_eq!(experts, before);
+}
+
+fn dense(f: &LoraFactors, gamma: f64) -> Vec<f64> {
+    let (r, d_in, d_out) = (f.rank(), f.d_in(), f.d_out());
+    let mut out = vec![0.0; d_out * d_in];
+    for i in 0..d_out {
+        for j in 0..d_in {
+            for k in 0..r {
+                out[i * d_in + j] += gamma * f.b.data[i * r + k] as f64 * f.a.data[k * d_in + j] as f64;
+            }
+        }
+    }
+    out
+}
+
+fn assert_dense_close(got: &[f64], want: &[f64]) {
+    let scale = want.iter().map(|v| v.abs()).fold(0.0, f64::max).max(1.0);
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() <= 1e-4 * scale, "got {g}, want {w}");
+    }
+}
+
+fn adapter_factors(m: &TensorMap, module: &str) -> LoraFactors {
+    LoraFactors {
+        a: m[&format!("{module}.lora.lora_a")].clone(),
+        b: m[&format!("{module}.lora.lora_b")].clone(),
+    }
+}
+
+/// Paper, "Global Adapter Conversion" (uniform weights, vanilla MoSAIC) and
+/// "Personalized Adapter Redistribution": `Π_r(½ ΔW_k + ½ ΔW_glob)`. Ranks are chosen so
+/// that `Π_r` is exact, which makes the dense sums the reference.
+#[test]
+fn conversion_and_redistribution_match_dense_sums() {
+    let (e, r, d_in, d_out, gamma) = (2, 2, 7, 5, 2.0);
+    let experts = bank(e, r, d_in, d_out, 0.1);
+    let module = "layers.0.und.mlp.up_proj";
+    let global = global_adapter(&experts, gamma, 4, &ConversionWeights::Uniform).unwrap();
+    let slots: Vec<Vec<f64>> =
+        (0..e).map(|k| dense(&slot_factors(&experts, module, k).unwrap(), gamma)).collect();
+    let mean: Vec<f64> = (0..d_out * d_in).map(|i| (slots[0][i] + slots[1][i]) / 2.0).collect();
+    let g = dense(&adapter_factors(&global, module), gamma);
+    assert_dense_close(&g, &mean);
+    let personal = personalized_adapter(&experts, &global, 1, gamma, 4).unwrap();
+    let p = dense(&adapter_factors(&personal, module), gamma);
+    let want: Vec<f64> = (0..d_out * d_in).map(|i| 0.5 * slots[1][i] + 0.5 * mean[i]).collect();
+    assert_dense_close(&p, &want);
+    assert_eq!(
+        personal[&format!("{module}.lora.lora_a")].shape,
+        vec![4, d_in],
+        "standard LoRA factors of rank r"
+    );
+}
+
+/// Paper, §PCEA: matched modules use their triplet's w̃, the state projection is
+/// uniform.
+#[test]
+fn pcea_conversion_uses_triplet_weights_and_uniform_state_projection() {
+    let mut ev = Evidence::new(2);
+    ev.add("layers.0.mlp.up_proj", &[0.9, 0.1], &[0.8, 0.2], &[0.7, 0.3]);
+    let w = robofl_adapters::pcea::pcea_weights(&ev).unwrap();
+    let conv = ConversionWeights::Pcea(w.clone());
+    assert_eq!(conv.for_module("layers.0.act.mlp.up_proj", 2), w.triplets["layers.0.mlp.up_proj"]);
+    assert_eq!(conv.for_module("layers.0.und.mlp.up_proj", 2), w.triplets["layers.0.mlp.up_proj"]);
+    assert_eq!(conv.for_module("layers.1.gen.self_attn.q_proj", 2), w.global, "unobserved triplet uses w̄");
+    assert_eq!(conv.for_module("state_proj", 2), vec![0.5, 0.5]);
+    // The weighted conversion is Π_r of Σ w̃_e ΔW_e.
+    let experts = bank(2, 2, 6, 4, 0.3);
+    let global = global_adapter(&experts, 2.0, 4, &conv).unwrap();
+    let module = "layers.0.und.mlp.up_proj";
+    let wt = &w.triplets["layers.0.mlp.up_proj"];
+    let s: Vec<Vec<f64>> = (0..2).map(|k| dense(&slot_factors(&experts, module, k).unwrap(), 2.0)).collect();
+    let want: Vec<f64> = (0..24).map(|i| wt[0] * s[0][i] + wt[1] * s[1][i]).collect();
+    assert_dense_close(&dense(&adapter_factors(&global, module), 2.0), &want);
+}
+
+type Demos = Arc<[Demonstration]>;
+
+fn tiny_world() -> (WorldActionModel, Vec<Demos>, Demos) {
+    let config = ModelConfig::preset("tiny").unwrap();
+    let base = WorldActionModel::new(&config, &AdapterKind::None, 7, &Device::flex().autodiff());
+    let suite = TaskSuite::builtin();
+    let clients = (0..4).map(|k| collect_demonstrations(&suite, &[k * 4], 1, 11, 0.0).into()).collect();
+    let server = collect_demonstrations(&suite, &[3, 7], 1, 11, 0.0).into();
+    (base, clients, server)
+}
+
+fn lora() -> LoraConfig {
+    LoraConfig { rank: 4, alpha: 8.0, dropout: 0.05 }
+}
+
+fn clients(base: &WorldActionModel, demos: &[Arc<[Demonstration]>]) -> Vec<Client> {
+    demos
+        .iter()
+        .enumerate()
+        .map(|(k, d)| {
+            let learner =
+                Learner::new(base, &AdapterKind::None, d.clone(), OptimConfig::default(), 2, k as u64)
+                    .unwrap();
+            Client::new(k, format!("client {k}"), learner, 2, 0.001, k as u64)
+        })
+        .collect()
+}
+
+fn mosaic(base: &WorldActionModel, server: &Arc<[Demonstration]>, pcea: bool) -> Mosaic {
+    let config = MosaicConfig { fard: true, pcea, ..MosaicConfig::default() };
+    Mosaic::new("robofl", config, lora(), 4, base, server.clone(), OptimConfig::default(), 2, 2, 3).unwrap()
+}
+
+struct Keep(Vec<MoeCheckpoint>);
+
+impl ArtifactSink for Keep {
+    fn save_moe(&mut self, c: &MoeCheckpoint) -> Result<(), FederationError> {
+        self.0.push(c.clone());
+        Ok(())
+    }
+}
+
+/// Two rounds of MoSAIC + FARD + PCEA with four clients: uploads carry adapter factors
+/// and head only; the checkpoint saved before conversion reproduces the deployed global
+/// adapter offline; the same seed gives the same result.
+#[test]
+fn mosaic_federation_runs_and_is_deterministic() {
+    let (base, client_demos, server_demos) = tiny_world();
+    let run = || {
+        let mut strategy = mosaic(&base, &server_demos, true);
+        let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
+        let mut keep = Keep(Vec::new());
+        let engine = EngineConfig { rounds: 2, clients: 4, min_participants: 4 };
+        let records = run_rounds(&mut strategy, &mut transport, &engine, &mut keep, |_| {}).unwrap();
+        (strategy.deployment(), records, keep.0)
+    };
+    let (deployment, records, checkpoints) = run();
+    assert_eq!(records.len(), 2);
+    assert!(records.iter().all(|r| r.participants == vec![0, 1, 2, 3] && r.server_steps == 2));
+    assert!(records[1].server_terms.iter().any(|(k, _)| k == "fard"));
+    assert_eq!(checkpoints.len(), 2);
+    let last = &checkpoints[1];
+    let ev = last.evidence.as_ref().expect("PCEA collected evidence");
+    assert!(ev.triplets.values().all(|t| t.samples > 0));
+    // Offline conversion of the saved checkpoint gives the deployed global adapter.
+    let experts: TensorMap = last
+        .tensors
+        .iter()
+        .filter(|(k, _)| k.contains(".experts."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let weights = ConversionWeights::Pcea(robofl_adapters::pcea::pcea_weights(ev).unwrap());
+    let offline = global_adapter(&experts, lora().scale() as f64, 4, &weights).unwrap();
+    assert_eq!(offline, deployment.server.adapter);
+    let (again, _, _) = run();
+    assert_eq!(again.server.adapter, deployment.server.adapter, "same seed, same global adapter");
+    assert_eq!(again.clients[2].adapter, deployment.clients[2].adapter);
+}
+
+/// Uploads carry only adapter factors and the action head; a dropped client keeps its
+/// previous expert in its slot.
+#[test]
+fn dropped_client_keeps_its_slot_and_uploads_hold_no_base_weights() {
+    let (base, client_demos, server_demos) = tiny_world();
+    let mut strategy = mosaic(&base, &server_demos, false);
+    let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
+    let downloads = strategy.configure_round(1, &[0, 1, 2, 3]).unwrap();
+    let uploads: Vec<_> = transport.exchange_all(&downloads);
+    for u in &uploads {
+        assert!(u.adapter.keys().all(|k| k.contains(".lora.")), "only LoRA factors");
+        assert!(u.head.keys().all(|k| k.starts_with("action_")), "only the action head");
+    }
+    let mut keep = Keep(Vec::new());
+    strategy.aggregate(1, &uploads, &mut keep).unwrap();
+    let slot3_after_round1 = slot_factors(&keep.0[0].tensors, "layers.1.act.mlp.down_proj", 3).unwrap();
+    // Round 2 without client 3: its slot is not overwritten by anyone.
+    let downloads = strategy.configure_round(2, &[0, 1, 2]).unwrap();
+    let uploads = transport.exchange_all(&downloads);
+    let before_server = slot3_after_round1.a.data.clone();
+    strategy.aggregate(2, &uploads, &mut keep).unwrap();
+    let slot3 = slot_factors(&keep.0[1].tensors, "layers.1.act.mlp.down_proj", 3).unwrap();
+    // The server refined it for two steps, but it was not replaced by another upload.
+    let moved: f32 = slot3.a.data.iter().zip(&before_server).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    assert!(moved < 0.05, "slot 3 stays client 3's expert (max change {moved})");
+}
+
+trait ExchangeAll {
+    fn exchange_all(&mut self, d: &[Download]) -> Vec<robofl_federation::messages::Upload>;
+}
+
+impl ExchangeAll for InMemoryTransport {
+    fn exchange_all(&mut self, d: &[Download]) -> Vec<robofl_federation::messages::Upload> {
+        use robofl_federation::engine::Transport;
+        self.exchange(d).into_iter().map(|r| r.unwrap()).collect()
+    }
+}
+
+/// The engine refuses non-finite, mis-shaped and wrong-round uploads before they reach
+/// a strategy.
+#[test]
+fn engine_validates_uploads_against_their_download() {
+    let (base, client_demos, server_demos) = tiny_world();
+    let mut strategy =
+        FedAvg::new(lora(), &base, server_demos.clone(), OptimConfig::default(), 1, 2, 0).unwrap();
+    let mut transport = InMemoryTransport::new(clients(&base, &client_demos[..1]));
+    let downloads = strategy.configure_round(1, &[0]).unwrap();
+    let upload = transport.exchange_all(&downloads).remove(0);
+    assert!(validate_upload(&downloads[0], &upload).is_ok());
+    let key = upload.adapter.keys().next().unwrap().clone();
+    let mut nan = upload.clone();
+    nan.adapter.get_mut(&key).unwrap().data[0] = f32::NAN;
+    assert!(validate_upload(&downloads[0], &nan).unwrap_err().contains("non-finite"));
+    let mut shape = upload.clone();
+    shape.adapter.insert(key.clone(), HostTensor::new(vec![1], vec![0.0]));
+    assert!(validate_upload(&downloads[0], &shape).unwrap_err().contains("shape"));
+    let mut late = upload.clone();
+    late.round = 7;
+    assert!(validate_upload(&downloads[0], &late).unwrap_err().contains("round 7"));
+    let mut extra = upload;
+    extra.adapter.insert("und_token_embed".into(), HostTensor::new(vec![1], vec![0.0]));
+    assert!(validate_upload(&downloads[0], &extra).unwrap_err().contains("was not sent"));
+}
+
+/// FedMoE: each client trains a sub-MoE of its assigned experts; each expert becomes the
+/// mean of its holders.
+#[test]
+fn fedmoe_clients_train_sub_moes() {
+    let (base, client_demos, server_demos) = tiny_world();
+    let mut strategy =
+        FedMoe::new(lora(), 4, 4, 2, 2, &base, server_demos, OptimConfig::default(), 0, 2, 0).unwrap();
+    let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
+    let engine = EngineConfig { rounds: 1, clients: 4, min_participants: 4 };
+    let downloads = strategy.configure_round(1, &[0, 1, 2, 3]).unwrap();
+    assert_eq!(downloads[1].expert_ids, Some(vec![1, 2]));
+    assert_eq!(downloads[0].adapter["state_proj.experts.lora_a"].shape[0], 2);
+    let records = run_rounds(&mut strategy, &mut transport, &engine, &mut NoArtifacts, |_| {}).unwrap();
+    assert_eq!(records[0].participants.len(), 4);
+    assert!(matches!(strategy.deployment().server.kind, AdapterKind::Experts { experts: 4, .. }));
+}
+
+fn within(got: f64, want: f64, tol: f64) -> bool {
+    ((got - want) / want).abs() <= tol
+}
+
+/// Paper, Table 3 (InternVLA-A1-3B, r = 16, plus the shared action head).
+#[test]
+fn comm_accounting_reproduces_table_3() {
+    let model = ModelConfig::preset("internvla-a1-3b").unwrap();
+    let lora = LoraConfig::default();
+    let fedavg = resources(&model, CommMethod::FedAvg, &lora, 8, 4);
+    assert!(
+        within(fedavg.trainable_client_params as f64, 40.85e6, 0.005),
+        "{}",
+        fedavg.trainable_client_params
+    );
+    assert!(within(fedavg.mib_per_round, 311.63, 0.005), "{}", fedavg.mib_per_round);
+    assert_eq!(
+        resources(&model, CommMethod::Robofl, &lora, 8, 4).trainable_client_params,
+        fedavg.trainable_client_params
+    );
+    let fedmoe = resources(&model, CommMethod::FedMoe, &lora, 8, 4);
+    assert!(
+        within(fedmoe.trainable_client_params as f64, 158.11e6, 0.005),
+        "{}",
+        fedmoe.trainable_client_params
+    );
+    assert!(within(fedmoe.mib_per_round, 1206.28, 0.005), "{}", fedmoe.mib_per_round);
+    let fedvla = resources(&model, CommMethod::FedVla, &lora, 8, 4);
+    assert!(
+        within(fedvla.trainable_client_params as f64, 312.93e6, 0.005),
+        "{}",
+        fedvla.trainable_client_params
+    );
+    assert_eq!(resources(&model, CommMethod::Centralized, &lora, 8, 4).mib_per_round, 0.0);
+}
+
+#[test]
+fn embedded_simulation_config_parses_and_bad_methods_are_named() {
+    let c = SimulateConfig::embedded_default();
+    assert_eq!(c.manifest, "builtin");
+    let text = toml::to_string(&c).unwrap().replace("\"fedmoe\"", "\"fedsgd\"");
+    let err = SimulateConfig::parse(&text, "sim.toml").unwrap_err().to_string();
+    assert!(err.contains("sim.toml") && err.contains("fedsgd"), "{err}");
+}

@@ -1,0 +1,140 @@
+//! Routing summaries of one forward: the pooled pre-top-k distributions `q^P` per module
+//! triplet and sample (paper, Method §FARD / §PCEA), and the load-balancing loss.
+//!
+//! Pooling masks (paper, "Routed Expert Integration"):
+//! - U: valid observation and language positions;
+//! - G: valid visual positions;
+//! - A: every action position, excluding the state token.
+//!
+//! A module triplet is one layer and projection in the three paths
+//! (`layers.3.und.self_attn.q_proj`, `layers.3.gen.…`, `layers.3.act.…` form the
+//! triplet `layers.3.self_attn.q_proj`). The state projection has no partners.
+
+use std::collections::BTreeMap;
+
+use burn::tensor::{Tensor, TensorData};
+use robofl_adapters::fard::TripletRoutes;
+use robofl_adapters::load_balance;
+use robofl_adapters::RouteRecord;
+
+use crate::batch::ObservationBatch;
+
+/// The triplet of a path module (`layers.3.act.mlp.up_proj` → (`layers.3.mlp.up_proj`,
+/// 2)); `None` for modules outside the three paths (the state projection).
+pub fn triplet_of(module: &str) -> Option<(String, usize)> {
+    let mut parts = module.splitn(4, '.');
+    let (layers, layer, path, rest) = (parts.next()?, parts.next()?, parts.next()?, parts.next()?);
+    if layers != "layers" {
+        return None;
+    }
+    let index = crate::config::PATHS.iter().position(|p| *p == path)?;
+    Some((format!("layers.{layer}.{rest}"), index))
+}
+
+/// The module of `triplet` in path `index` (inverse of [`triplet_of`]).
+pub fn path_module(triplet: &str, index: usize) -> String {
+    let mut parts = triplet.splitn(3, '.');
+    let (layers, layer, rest) =
+        (parts.next().unwrap_or(""), parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    format!("{layers}.{layer}.{}.{rest}", crate::config::PATHS[index])
+}
+
+/// Per-token masks of one batch, row-major `(B, T)`.
+pub struct PoolingMasks {
+    batch: usize,
+    /// U tokens pooled into q^U.
+    pub und: Vec<bool>,
+    /// G tokens pooled into q^G.
+    pub gen: Vec<bool>,
+    /// A segment tokens (state, then actions) pooled into q^A: the actions only.
+    pub act: Vec<bool>,
+    /// Every token of the A segment (the load-balancing loss sees the state token too).
+    pub act_all: Vec<bool>,
+}
+
+impl PoolingMasks {
+    pub fn new(obs: &ObservationBatch, chunk: usize) -> Self {
+        let b = obs.batch;
+        let mut act = Vec::with_capacity(b * (1 + chunk));
+        for _ in 0..b {
+            act.push(false);
+            act.extend(std::iter::repeat_n(true, chunk));
+        }
+        PoolingMasks {
+            batch: b,
+            und: obs.und_valid.concat(),
+            gen: obs.gen_valid.concat(),
+            act,
+            act_all: vec![true; b * (1 + chunk)],
+        }
+    }
+
+    fn pooling(&self, path: usize) -> &[bool] {
+        [&self.und, &self.gen, &self.act][path]
+    }
+
+    fn load_balance(&self, path: Option<usize>) -> Vec<bool> {
+        match path {
+            Some(0) => self.und.clone(),
+            Some(1) => self.gen.clone(),
+            Some(_) => self.act_all.clone(),
+            // the state projection: one always-valid token per sample
+            None => vec![true; self.batch],
+        }
+    }
+}
+
+/// Mean of `probs: (B, T, E)` over the masked tokens of each sample → `(B, E)`, and
+/// whether each sample had any masked-in token.
+pub fn pool(probs: Tensor<3>, mask: &[bool]) -> (Tensor<2>, Vec<bool>) {
+    let [b, t, e] = probs.dims();
+    assert_eq!(mask.len(), b * t, "one mask entry per token");
+    let device = probs.device();
+    let weights: Vec<f32> = mask.iter().map(|m| if *m { 1.0 } else { 0.0 }).collect();
+    let counts: Vec<f32> = weights.chunks(t).map(|c| c.iter().sum()).collect();
+    let valid = counts.iter().map(|c| *c > 0.0).collect();
+    let norm: Vec<f32> =
+        weights.chunks(t).zip(&counts).flat_map(|(c, n)| c.iter().map(move |w| w / n.max(1.0))).collect();
+    let norm = Tensor::<3>::from_data(TensorData::new(norm, [b, t, 1]), &device);
+    ((probs * norm).sum_dim(1).reshape([b, e]), valid)
+}
+
+/// One path's pooled `(B, E)` distribution and its per-sample validity.
+type Pooled = (Tensor<2>, Vec<bool>);
+
+/// What the MoSAIC objective needs from one forward's route records.
+pub struct RoutingSummary {
+    /// Pooled `q^U, q^G, q^A` of every triplet whose three modules carry routers.
+    pub triplets: BTreeMap<String, TripletRoutes>,
+    /// `L_aux`, the mean of the module-level load-balancing losses.
+    pub load_balance: Tensor<1>,
+}
+
+/// Pool every recorded route of one forward (see the module doc for the masks).
+pub fn summarize(routes: &[RouteRecord], masks: &PoolingMasks, top_k: usize) -> RoutingSummary {
+    let mut parts: BTreeMap<String, [Option<Pooled>; 3]> = BTreeMap::new();
+    let mut balance = Vec::new();
+    let mut device = None;
+    for r in routes {
+        device.get_or_insert_with(|| r.probs.device());
+        let triplet = triplet_of(&r.module);
+        balance.push(load_balance::module_load_balance(
+            r.probs.clone(),
+            &masks.load_balance(triplet.as_ref().map(|t| t.1)),
+            top_k,
+        ));
+        if let Some((name, path)) = triplet {
+            let pooled = pool(r.probs.clone(), masks.pooling(path));
+            parts.entry(name).or_default()[path] = Some(pooled);
+        }
+    }
+    let device = device.unwrap_or_default();
+    let mut triplets = BTreeMap::new();
+    for (name, [u, g, a]) in parts {
+        if let (Some((und, vu)), Some((gen, vg)), Some((act, va))) = (u, g, a) {
+            let valid = vu.iter().zip(&vg).zip(&va).map(|((x, y), z)| *x && *y && *z).collect();
+            triplets.insert(name, TripletRoutes { und, gen, act, valid });
+        }
+    }
+    RoutingSummary { triplets, load_balance: load_balance::load_balance_loss(balance, &device) }
+}
