@@ -17,7 +17,8 @@ use robofl_model::WorldActionModel;
 use crate::learner::{fresh_adapter, Learner};
 use crate::messages::{ClientId, Download, Upload};
 use crate::strategy::{
-    weighted_average, AggregateReport, ArtifactSink, DeployedAdapter, Deployment, FederationError, Strategy,
+    downloads_for, weighted_average, AggregateReport, ArtifactSink, DeployedAdapter, Deployment,
+    FederationError, Strategy,
 };
 
 pub struct FedAvg {
@@ -58,17 +59,7 @@ impl Strategy for FedAvg {
         round: usize,
         clients: &[ClientId],
     ) -> Result<Vec<Download>, FederationError> {
-        Ok(clients
-            .iter()
-            .map(|&k| Download {
-                round,
-                client: k,
-                adapter_kind: self.kind.clone(),
-                adapter: self.global.clone(),
-                head: self.head.clone(),
-                expert_ids: None,
-            })
-            .collect())
+        Ok(downloads_for(round, clients, &self.kind, &self.head, |_| (self.global.clone(), None)))
     }
 
     fn aggregate(

@@ -23,7 +23,8 @@ use crate::learner::{fresh_adapter, Learner};
 use crate::messages::{ClientId, Download, Upload};
 use crate::objective::RoutedObjective;
 use crate::strategy::{
-    average_heads, AggregateReport, ArtifactSink, DeployedAdapter, Deployment, FederationError, Strategy,
+    average_heads, downloads_for, AggregateReport, ArtifactSink, DeployedAdapter, Deployment,
+    FederationError, Strategy,
 };
 
 pub struct FedMoe {
@@ -116,17 +117,10 @@ impl Strategy for FedMoe {
         round: usize,
         clients: &[ClientId],
     ) -> Result<Vec<Download>, FederationError> {
-        Ok(clients
-            .iter()
-            .map(|&k| Download {
-                round,
-                client: k,
-                adapter_kind: self.client_kind(),
-                adapter: select_rows(&self.bank, &self.assignment[k]),
-                head: self.head.clone(),
-                expert_ids: Some(self.assignment[k].clone()),
-            })
-            .collect())
+        let kind = self.client_kind();
+        Ok(downloads_for(round, clients, &kind, &self.head, |k| {
+            (select_rows(&self.bank, &self.assignment[k]), Some(self.assignment[k].clone()))
+        }))
     }
 
     fn aggregate(

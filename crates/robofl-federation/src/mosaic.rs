@@ -27,7 +27,8 @@ use crate::moe_checkpoint::MoeCheckpoint;
 use crate::objective::RoutedObjective;
 use crate::slot::install_slot;
 use crate::strategy::{
-    average_heads, AggregateReport, ArtifactSink, DeployedAdapter, Deployment, FederationError, Strategy,
+    average_heads, downloads_for, AggregateReport, ArtifactSink, DeployedAdapter, Deployment,
+    FederationError, Strategy,
 };
 
 /// MoSAIC's settings (paper, "MoSAIC Configuration"); E = K is the client count.
@@ -125,17 +126,10 @@ impl Strategy for Mosaic {
         round: usize,
         clients: &[ClientId],
     ) -> Result<Vec<Download>, FederationError> {
-        Ok(clients
-            .iter()
-            .map(|&k| Download {
-                round,
-                client: k,
-                adapter_kind: self.client_kind(),
-                adapter: self.personalized[k].clone().unwrap_or_else(|| self.initial.clone()),
-                head: self.head.clone(),
-                expert_ids: None,
-            })
-            .collect())
+        let kind = self.client_kind();
+        Ok(downloads_for(round, clients, &kind, &self.head, |k| {
+            (self.personalized[k].clone().unwrap_or_else(|| self.initial.clone()), None)
+        }))
     }
 
     fn aggregate(

@@ -105,6 +105,24 @@ pub trait Strategy {
     fn deployment(&self) -> Deployment;
 }
 
+/// One download per client of the round: the same adapter kind and head for all, each
+/// client's adapter (and, for client-side sub-MoEs, its expert ids) from `adapter_of`.
+pub fn downloads_for(
+    round: usize,
+    clients: &[ClientId],
+    kind: &AdapterKind,
+    head: &TensorMap,
+    mut adapter_of: impl FnMut(ClientId) -> (TensorMap, Option<Vec<usize>>),
+) -> Vec<Download> {
+    clients
+        .iter()
+        .map(|&client| {
+            let (adapter, expert_ids) = adapter_of(client);
+            Download { round, client, adapter_kind: kind.clone(), adapter, head: head.clone(), expert_ids }
+        })
+        .collect()
+}
+
 /// `Σ_i w_i T_i / Σ_i w_i` key by key over maps with identical keys and shapes.
 pub fn weighted_average(maps: &[(&TensorMap, f64)]) -> TensorMap {
     let total: f64 = maps.iter().map(|(_, w)| w).sum();
