@@ -464,7 +464,18 @@ pub fn simulate(
                 min_participants: config.min_participants.min(k),
             };
             let mut artifacts = RunArtifacts { dir: method_dir.clone() };
+            std::fs::create_dir_all(&method_dir)
+                .map_err(|source| SimulateError::Io { file: method_dir.clone(), source })?;
+            let log_file = method_dir.join("rounds.jsonl");
+            let mut log = String::new();
             let records = run_rounds(strategy.as_mut(), &mut transport, &engine, &mut artifacts, |r| {
+                log.push_str(&serde_json::to_string(r).expect("serializable"));
+                log.push('\n');
+                // Rewritten whole each round (temporary file, then rename): a crash
+                // leaves the last finished round's log intact.
+                if let Err(e) = tensor_store::write_atomically(&log_file, log.as_bytes()) {
+                    progress(Progress::Stage(format!("warning: {}: {e}", log_file.display())));
+                }
                 progress(Progress::Round { method, record: r })
             })?;
             (strategy.deployment(), records)

@@ -233,6 +233,26 @@ fn mosaic_federation_runs_and_is_deterministic() {
     let weights = ConversionWeights::Pcea(robofl_adapters::pcea::pcea_weights(ev).unwrap());
     let offline = global_adapter(&experts, lora().scale() as f64, 4, &weights).unwrap();
     assert_eq!(offline, deployment.server.adapter);
+    // Routers live on the server and persist: round 2 continues from round 1's routers
+    // instead of a fresh initialisation.
+    let kind = AdapterKind::Experts { lora: lora(), experts: 4, top_k: 2 };
+    let (fresh, _) = robofl_federation::learner::fresh_adapter(
+        &base,
+        &kind,
+        robofl_adapters::init::derive_seed(3, "server"),
+    );
+    let router = "layers.0.act.self_attn.q_proj.experts.router.weight";
+    assert_ne!(checkpoints[0].tensors[router], fresh[router], "round 1 trained the router");
+    assert_ne!(checkpoints[1].tensors[router], checkpoints[0].tensors[router], "round 2 trained it further");
+    let step = |x: &HostTensor, y: &HostTensor| {
+        x.data.iter().zip(&y.data).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max)
+    };
+    let from_round1 = step(&checkpoints[1].tensors[router], &checkpoints[0].tensors[router]);
+    let from_fresh = step(&checkpoints[1].tensors[router], &fresh[router]);
+    assert!(
+        from_fresh > from_round1,
+        "round 2 started from round 1's router ({from_round1} vs {from_fresh})"
+    );
     let (again, _, _) = run();
     assert_eq!(again.server.adapter, deployment.server.adapter, "same seed, same global adapter");
     assert_eq!(again.clients[2].adapter, deployment.clients[2].adapter);
@@ -362,4 +382,17 @@ fn embedded_simulation_config_parses_and_bad_methods_are_named() {
     let text = toml::to_string(&c).unwrap().replace("\"fedmoe\"", "\"fedsgd\"");
     let err = SimulateConfig::parse(&text, "sim.toml").unwrap_err().to_string();
     assert!(err.contains("sim.toml") && err.contains("fedsgd"), "{err}");
+}
+
+/// FedAvg: factors averaged separately, weighted by n_k (hand-computed).
+#[test]
+fn fedavg_weights_factors_by_client_frames() {
+    use robofl_federation::strategy::weighted_average;
+    let mut a = TensorMap::new();
+    a.insert("m.lora.lora_a".into(), HostTensor::new(vec![2], vec![1.0, 4.0]));
+    let mut b = TensorMap::new();
+    b.insert("m.lora.lora_a".into(), HostTensor::new(vec![2], vec![3.0, -2.0]));
+    // weights 1 : 3 → (1·1 + 3·3) / 4 = 2.5, (1·4 + 3·(−2)) / 4 = −0.5
+    let avg = weighted_average(&[(&a, 10.0), (&b, 30.0)]);
+    assert_eq!(avg["m.lora.lora_a"].data, vec![2.5, -0.5]);
 }
