@@ -14,7 +14,7 @@ use robofl_model::batch::Batcher;
 use robofl_model::checkpoint::{self, ADAPTER_FILE, BASE_FILE, OPTIMIZER_FILE};
 use robofl_model::optim::{AdamW, OptimConfig};
 use robofl_model::policy::{self, EvalConfig, TaskResult};
-use robofl_model::trainer::{self, FrameLoader, StepLog, TrainConfig};
+use robofl_model::trainer::{self, StepLog, TrainConfig};
 use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
 
 #[derive(Parser)]
@@ -238,25 +238,47 @@ fn write_log(file: &Path, logs: &[StepLog]) -> Result<()> {
         .with_context(|| format!("writing {}", file.display()))
 }
 
+/// A step schedule from the command line (pretraining and LoRA differ in defaults only).
+struct Schedule {
+    steps: usize,
+    batch_size: usize,
+    lr: f64,
+    warmup: usize,
+    seed: u64,
+}
+
+impl From<&PretrainSteps> for Schedule {
+    fn from(s: &PretrainSteps) -> Self {
+        Schedule { steps: s.steps, batch_size: s.batch_size, lr: s.lr, warmup: s.warmup, seed: s.seed }
+    }
+}
+
+impl From<&TrainSteps> for Schedule {
+    fn from(s: &TrainSteps) -> Self {
+        Schedule { steps: s.steps, batch_size: s.batch_size, lr: s.lr, warmup: s.warmup, seed: s.seed }
+    }
+}
+
 fn run_training(
     model: WorldActionModel,
     demos: &[robofl_data::Demonstration],
-    optim: OptimConfig,
-    train: TrainConfig,
+    schedule: Schedule,
     label: &str,
 ) -> Result<(WorldActionModel, AdamW, Vec<StepLog>)> {
-    let spec = model.config.frame_spec()?;
-    let batcher = Batcher::new(&model.config, ACTION_DIM);
-    let mut loader = FrameLoader::new(demos, spec, train.seed);
-    let mut opt = AdamW::new(optim);
+    let optim = OptimConfig {
+        lr: schedule.lr,
+        warmup_steps: schedule.warmup,
+        decay_steps: schedule.steps,
+        ..OptimConfig::default()
+    };
+    let train = TrainConfig { steps: schedule.steps, batch_size: schedule.batch_size, seed: schedule.seed };
     let bar = progress(train.steps, label);
-    let objective = &mut trainer::FlowMatchingOnly;
-    let (model, logs) = trainer::train(model, &mut loader, &batcher, &mut opt, &train, objective, |l| {
+    let out = trainer::fit(model, demos, optim, &train, |l| {
         bar.inc(1);
         bar.set_prefix(format!("loss {:.4} action {:.4}", l.loss, l.action_loss));
-    });
+    })?;
     bar.finish();
-    Ok((model, opt, logs))
+    Ok(out)
 }
 
 fn print_results(title: &str, results: &[TaskResult]) {
@@ -318,15 +340,7 @@ fn run(cli: Cli) -> Result<()> {
             let model =
                 WorldActionModel::new(&config, &AdapterKind::None, schedule.seed, &device.clone().autodiff())
                     .with_scope(TrainScope::Full);
-            let optim = OptimConfig {
-                lr: schedule.lr,
-                warmup_steps: schedule.warmup,
-                decay_steps: schedule.steps,
-                ..OptimConfig::default()
-            };
-            let train =
-                TrainConfig { steps: schedule.steps, batch_size: schedule.batch_size, seed: schedule.seed };
-            let (model, opt, logs) = run_training(model, &demos, optim, train, "pretrain")?;
+            let (model, opt, logs) = run_training(model, &demos, (&schedule).into(), "pretrain")?;
             checkpoint::save_base(&out.join(BASE_FILE), &model)?;
             opt.save(&out.join(OPTIMIZER_FILE))?;
             write_log(&out.join("train_log.jsonl"), &logs)?;
@@ -340,15 +354,7 @@ fn run(cli: Cli) -> Result<()> {
             let model =
                 base_model.with_adapters(&kind, schedule.seed).with_scope(TrainScope::AdaptersAndHead);
             let started = Instant::now();
-            let optim = OptimConfig {
-                lr: schedule.lr,
-                warmup_steps: schedule.warmup,
-                decay_steps: schedule.steps,
-                ..OptimConfig::default()
-            };
-            let train =
-                TrainConfig { steps: schedule.steps, batch_size: schedule.batch_size, seed: schedule.seed };
-            let (model, opt, logs) = run_training(model, &demos, optim, train, "lora")?;
+            let (model, opt, logs) = run_training(model, &demos, (&schedule).into(), "lora")?;
             checkpoint::save_adapter(&out.join(ADAPTER_FILE), &model, &kind)?;
             opt.save(&out.join(OPTIMIZER_FILE))?;
             write_log(&out.join("train_log.jsonl"), &logs)?;

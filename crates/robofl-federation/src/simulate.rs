@@ -257,25 +257,12 @@ fn base_model(
         decay_steps: b.pretrain_steps,
         ..OptimConfig::default()
     };
-    let mut learner_model = Some(model);
-    let spec = model_config.frame_spec()?;
-    let mut loader = robofl_model::trainer::FrameLoader::new(demos, spec, config.seed);
-    let batcher = Batcher::new(&model_config, ACTION_DIM);
-    let mut opt = robofl_model::optim::AdamW::new(optim);
     let train = robofl_model::trainer::TrainConfig {
         steps: b.pretrain_steps,
         batch_size: b.pretrain_batch_size,
         seed: config.seed,
     };
-    let (model, _) = robofl_model::trainer::train(
-        learner_model.take().expect("model"),
-        &mut loader,
-        &batcher,
-        &mut opt,
-        &train,
-        &mut robofl_model::trainer::FlowMatchingOnly,
-        |_| {},
-    );
+    let (model, _, _) = robofl_model::trainer::fit(model, demos, optim, &train, |_| {})?;
     std::fs::create_dir_all(&dir).map_err(|source| SimulateError::Io { file: dir.clone(), source })?;
     save_base(&file, &model)?;
     Ok(load_base(&file, device)?)

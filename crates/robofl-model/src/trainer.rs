@@ -15,8 +15,9 @@ use robofl_data::{frames::frame_index, Demonstration, FrameSpec, TrainingFrame};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Batcher, TrainingBatch};
+use crate::config::ConfigError;
 use crate::model::WorldActionModel;
-use crate::optim::AdamW;
+use crate::optim::{AdamW, OptimConfig};
 
 /// Cycles through a shuffled list of (demonstration, step) frames, reshuffling at the end
 /// of each pass. The epoch setting repeats the step loop; it does not promise a full pass.
@@ -154,4 +155,23 @@ pub fn train(
         logs.push(log);
     }
     (model, logs)
+}
+
+/// Train `model` on `demos` under plain flow matching with a fresh optimizer: the whole
+/// of pretraining and of centralized LoRA. Fails only if the model's views are not ones
+/// the built-in suite renders.
+pub fn fit(
+    model: WorldActionModel,
+    demos: impl Into<Arc<[Demonstration]>>,
+    optim: OptimConfig,
+    config: &TrainConfig,
+    on_step: impl FnMut(&StepLog),
+) -> Result<(WorldActionModel, AdamW, Vec<StepLog>), ConfigError> {
+    let spec = model.config.frame_spec()?;
+    let batcher = Batcher::new(&model.config, robofl_data::suite::ACTION_DIM);
+    let mut loader = FrameLoader::new(demos, spec, config.seed);
+    let mut optimizer = AdamW::new(optim);
+    let (model, logs) =
+        train(model, &mut loader, &batcher, &mut optimizer, config, &mut FlowMatchingOnly, on_step);
+    Ok((model, optimizer, logs))
 }
