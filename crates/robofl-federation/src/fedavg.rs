@@ -5,16 +5,11 @@
 //! "Configuration": all FL baselines follow the same training procedure); set
 //! `server_steps = 0` for the textbook algorithm.
 
-use std::sync::Arc;
-
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::{AdapterKind, LoraConfig, TensorMap};
-use robofl_data::Demonstration;
-use robofl_model::optim::OptimConfig;
 use robofl_model::trainer::FlowMatchingOnly;
-use robofl_model::WorldActionModel;
 
-use crate::learner::{fresh_adapter, Learner};
+use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
 use crate::strategy::{
     downloads_for, weighted_average, AggregateReport, ArtifactSink, DeployedAdapter, Deployment,
@@ -31,21 +26,11 @@ pub struct FedAvg {
 }
 
 impl FedAvg {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        lora: LoraConfig,
-        base: &WorldActionModel,
-        server_demos: Arc<[Demonstration]>,
-        server_optim: OptimConfig,
-        server_steps: usize,
-        batch_size: usize,
-        seed: u64,
-    ) -> Result<Self, FederationError> {
+    pub fn new(lora: LoraConfig, setup: ServerSetup<'_>) -> Result<Self, FederationError> {
         let kind = AdapterKind::Lora(lora);
-        let server =
-            Learner::new(base, &kind, server_demos, server_optim, batch_size, derive_seed(seed, "server"))?;
-        let (global, head) = fresh_adapter(base, &kind, seed);
-        Ok(FedAvg { kind, server, server_steps, global, head, seed })
+        let server = setup.learner(&kind)?;
+        let (global, head) = fresh_adapter(setup.base, &kind, setup.seed);
+        Ok(FedAvg { kind, server, server_steps: setup.steps, global, head, seed: setup.seed })
     }
 }
 

@@ -10,16 +10,11 @@
 //! client k holding experts `(k·E/K + j) mod E` for `j < E_c` (neighbouring clients
 //! share experts); clients route top-`max(1, E_c/2)`.
 
-use std::sync::Arc;
-
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::load_balance::LAMBDA_AUX;
 use robofl_adapters::{AdapterKind, HostTensor, LoraConfig, TensorMap};
-use robofl_data::Demonstration;
-use robofl_model::optim::OptimConfig;
-use robofl_model::WorldActionModel;
 
-use crate::learner::{fresh_adapter, Learner};
+use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
 use crate::objective::RoutedObjective;
 use crate::strategy::{
@@ -61,25 +56,19 @@ fn select_rows(bank: &TensorMap, ids: &[usize]) -> TensorMap {
 }
 
 impl FedMoe {
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         lora: LoraConfig,
         clients: usize,
         experts: usize,
         client_experts: usize,
         top_k: usize,
-        base: &WorldActionModel,
-        server_demos: Arc<[Demonstration]>,
-        server_optim: OptimConfig,
-        server_steps: usize,
-        batch_size: usize,
-        seed: u64,
+        setup: ServerSetup<'_>,
     ) -> Result<Self, FederationError> {
         let client_experts = client_experts.clamp(1, experts);
         let kind = AdapterKind::Experts { lora: lora.clone(), experts, top_k: top_k.min(experts) };
-        let server =
-            Learner::new(base, &kind, server_demos, server_optim, batch_size, derive_seed(seed, "server"))?;
-        let (bank, head) = fresh_adapter(base, &kind, seed);
+        let server = setup.learner(&kind)?;
+        let (server_steps, seed) = (setup.steps, setup.seed);
+        let (bank, head) = fresh_adapter(setup.base, &kind, seed);
         Ok(FedMoe {
             lora,
             experts,

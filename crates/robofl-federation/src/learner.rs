@@ -3,6 +3,7 @@
 
 use std::sync::Arc;
 
+use robofl_adapters::init::derive_seed;
 use robofl_adapters::{tensor_store, AdapterKind, TensorMap, TensorStoreError};
 use robofl_data::suite::ACTION_DIM;
 use robofl_data::Demonstration;
@@ -17,6 +18,33 @@ use robofl_model::{TrainScope, WorldActionModel};
 pub fn fresh_adapter(base: &WorldActionModel, kind: &AdapterKind, seed: u64) -> (TensorMap, TensorMap) {
     let model = base.clone().with_adapters(kind, seed);
     (tensor_store::collect(&model, is_adapter_path), tensor_store::collect(&model, is_action_head_path))
+}
+
+/// What every strategy's server refinement stage is built from: the frozen base, the
+/// server's residual task group, its optimizer schedule, M steps per round, the
+/// server batch size and the strategy's seed.
+pub struct ServerSetup<'a> {
+    pub base: &'a WorldActionModel,
+    pub demos: Arc<[Demonstration]>,
+    pub optim: OptimConfig,
+    /// M, server steps per round.
+    pub steps: usize,
+    pub batch_size: usize,
+    pub seed: u64,
+}
+
+impl ServerSetup<'_> {
+    /// The server's learner carrying adapters of `kind`.
+    pub fn learner(&self, kind: &AdapterKind) -> Result<Learner, robofl_model::config::ConfigError> {
+        Learner::new(
+            self.base,
+            kind,
+            self.demos.clone(),
+            self.optim.clone(),
+            self.batch_size,
+            derive_seed(self.seed, "server"),
+        )
+    }
 }
 
 pub struct Learner {

@@ -7,21 +7,16 @@
 //! save the server MoE checkpoint, convert the experts into one rank-r global adapter
 //! (PCEA or uniform weights), and send client k `Π_r(½ ΔW^srv_k + ½ ΔW^glob)`.
 
-use std::sync::Arc;
-
 use robofl_adapters::fard::{lambda_fard, FARD_WARMUP_ROUNDS, LAMBDA_FARD};
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::load_balance::LAMBDA_AUX;
 use robofl_adapters::pcea::{pcea_weights, Evidence};
 use robofl_adapters::{AdapterKind, LoraConfig, TensorMap};
-use robofl_data::Demonstration;
 use robofl_model::model::is_adapter_path;
-use robofl_model::optim::OptimConfig;
-use robofl_model::WorldActionModel;
 use serde::{Deserialize, Serialize};
 
 use crate::conversion::{global_adapter, personalized_adapter, ConversionWeights};
-use crate::learner::{fresh_adapter, Learner};
+use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
 use crate::moe_checkpoint::MoeCheckpoint;
 use crate::objective::RoutedObjective;
@@ -78,24 +73,18 @@ pub struct Mosaic {
 }
 
 impl Mosaic {
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         name: &str,
         config: MosaicConfig,
         lora: LoraConfig,
         clients: usize,
-        base: &WorldActionModel,
-        server_demos: Arc<[Demonstration]>,
-        server_optim: OptimConfig,
-        server_steps: usize,
-        batch_size: usize,
-        seed: u64,
+        setup: ServerSetup<'_>,
     ) -> Result<Self, FederationError> {
         let kind =
             AdapterKind::Experts { lora: lora.clone(), experts: clients, top_k: config.top_k.min(clients) };
-        let server =
-            Learner::new(base, &kind, server_demos, server_optim, batch_size, derive_seed(seed, "server"))?;
-        let (initial, head) = fresh_adapter(base, &AdapterKind::Lora(lora.clone()), seed);
+        let server = setup.learner(&kind)?;
+        let (server_steps, seed) = (setup.steps, setup.seed);
+        let (initial, head) = fresh_adapter(setup.base, &AdapterKind::Lora(lora.clone()), seed);
         Ok(Mosaic {
             name: name.to_string(),
             config,

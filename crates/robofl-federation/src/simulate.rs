@@ -27,7 +27,7 @@ use crate::comm::{resources, CommMethod};
 use crate::engine::{run_rounds, EngineConfig, InMemoryTransport, RoundRecord};
 use crate::fedavg::FedAvg;
 use crate::fedmoe::FedMoe;
-use crate::learner::Learner;
+use crate::learner::{Learner, ServerSetup};
 use crate::moe_checkpoint::{MoeCheckpoint, MOE_FILE};
 use crate::mosaic::{Mosaic, MosaicConfig};
 use crate::strategy::{ArtifactSink, Deployment, FederationError, Strategy};
@@ -381,28 +381,23 @@ pub fn simulate(
             )?;
             (d, Vec::new())
         } else {
+            let setup = ServerSetup {
+                base: &base,
+                demos: server_demos.clone(),
+                optim: config.optim(server_total),
+                steps: config.server_steps,
+                batch_size: config.server_batch_size,
+                seed,
+            };
             let mut strategy: Box<dyn Strategy> = match method.as_str() {
-                "fedavg" => Box::new(FedAvg::new(
-                    config.lora.clone(),
-                    &base,
-                    server_demos.clone(),
-                    config.optim(server_total),
-                    config.server_steps,
-                    config.server_batch_size,
-                    seed,
-                )?),
+                "fedavg" => Box::new(FedAvg::new(config.lora.clone(), setup)?),
                 "fedmoe" => Box::new(FedMoe::new(
                     config.lora.clone(),
                     k,
                     experts,
                     client_experts,
                     config.mosaic.top_k,
-                    &base,
-                    server_demos.clone(),
-                    config.optim(server_total),
-                    config.server_steps,
-                    config.server_batch_size,
-                    seed,
+                    setup,
                 )?),
                 mosaic => {
                     let mosaic_config = MosaicConfig {
@@ -410,18 +405,7 @@ pub fn simulate(
                         pcea: mosaic == "mosaic-fard-pcea",
                         ..config.mosaic.clone()
                     };
-                    Box::new(Mosaic::new(
-                        mosaic,
-                        mosaic_config,
-                        config.lora.clone(),
-                        k,
-                        &base,
-                        server_demos.clone(),
-                        config.optim(server_total),
-                        config.server_steps,
-                        config.server_batch_size,
-                        seed,
-                    )?)
+                    Box::new(Mosaic::new(mosaic, mosaic_config, config.lora.clone(), k, setup)?)
                 }
             };
             let mut clients = Vec::new();

@@ -16,7 +16,7 @@ use robofl_federation::conversion::{global_adapter, personalized_adapter, Conver
 use robofl_federation::engine::{run_rounds, validate_upload, EngineConfig, InMemoryTransport};
 use robofl_federation::fedavg::FedAvg;
 use robofl_federation::fedmoe::FedMoe;
-use robofl_federation::learner::Learner;
+use robofl_federation::learner::{Learner, ServerSetup};
 use robofl_federation::messages::Download;
 use robofl_federation::moe_checkpoint::MoeCheckpoint;
 use robofl_federation::mosaic::{Mosaic, MosaicConfig};
@@ -187,9 +187,14 @@ fn clients(base: &WorldActionModel, demos: &[Arc<[Demonstration]>]) -> Vec<Clien
         .collect()
 }
 
+/// Server refinement of `steps` steps at batch 2 on the server's demonstrations.
+fn setup<'a>(base: &'a WorldActionModel, server: &Demos, steps: usize, seed: u64) -> ServerSetup<'a> {
+    ServerSetup { base, demos: server.clone(), optim: OptimConfig::default(), steps, batch_size: 2, seed }
+}
+
 fn mosaic(base: &WorldActionModel, server: &Arc<[Demonstration]>, pcea: bool) -> Mosaic {
     let config = MosaicConfig { fard: true, pcea, ..MosaicConfig::default() };
-    Mosaic::new("robofl", config, lora(), 4, base, server.clone(), OptimConfig::default(), 2, 2, 3).unwrap()
+    Mosaic::new("robofl", config, lora(), 4, setup(base, server, 2, 3)).unwrap()
 }
 
 struct Keep(Vec<MoeCheckpoint>);
@@ -301,8 +306,7 @@ impl ExchangeAll for InMemoryTransport {
 #[test]
 fn engine_validates_uploads_against_their_download() {
     let (base, client_demos, server_demos) = tiny_world();
-    let mut strategy =
-        FedAvg::new(lora(), &base, server_demos.clone(), OptimConfig::default(), 1, 2, 0).unwrap();
+    let mut strategy = FedAvg::new(lora(), setup(&base, &server_demos, 1, 0)).unwrap();
     let mut transport = InMemoryTransport::new(clients(&base, &client_demos[..1]));
     let downloads = strategy.configure_round(1, &[0]).unwrap();
     let upload = transport.exchange_all(&downloads).remove(0);
@@ -327,8 +331,7 @@ fn engine_validates_uploads_against_their_download() {
 #[test]
 fn fedmoe_clients_train_sub_moes() {
     let (base, client_demos, server_demos) = tiny_world();
-    let mut strategy =
-        FedMoe::new(lora(), 4, 4, 2, 2, &base, server_demos, OptimConfig::default(), 0, 2, 0).unwrap();
+    let mut strategy = FedMoe::new(lora(), 4, 4, 2, 2, setup(&base, &server_demos, 0, 0)).unwrap();
     let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
     let engine = EngineConfig { rounds: 1, clients: 4, min_participants: 4 };
     let downloads = strategy.configure_round(1, &[0, 1, 2, 3]).unwrap();
