@@ -95,6 +95,19 @@ impl<F: Fn(&str) -> bool> ModuleVisitor for Collector<'_, F> {
     }
 }
 
+/// The union of two maps with disjoint keys (an adapter and the action head, say); on a
+/// shared key `b` wins.
+pub fn merged(a: &TensorMap, b: &TensorMap) -> TensorMap {
+    let mut out = a.clone();
+    out.extend(b.iter().map(|(k, v)| (k.clone(), v.clone())));
+    out
+}
+
+/// The entries of `tensors` whose key satisfies `keep`.
+pub fn filtered(tensors: &TensorMap, keep: impl Fn(&str) -> bool) -> TensorMap {
+    tensors.iter().filter(|(k, _)| keep(k)).map(|(k, v)| (k.clone(), v.clone())).collect()
+}
+
 /// Every float parameter of `module` whose path satisfies `keep`.
 pub fn collect<M: Module>(module: &M, keep: impl Fn(&str) -> bool) -> TensorMap {
     let mut c = Collector { path: PathTracker::default(), keep: &keep, out: TensorMap::new() };

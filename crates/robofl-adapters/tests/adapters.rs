@@ -1,6 +1,10 @@
 //! Equation tests of the adapter layer. Reference values: `tests/reference/equations.py`
 //! (printed output in `tests/reference/equations.out`).
 
+mod common;
+
+use common::{assert_close, values};
+
 use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};
 use robofl_adapters::router::top_k_renormalized;
@@ -14,17 +18,6 @@ fn t2(v: &[f32], shape: [usize; 2], d: &Device) -> Tensor<2> {
 
 fn t3(v: &[f32], shape: [usize; 3], d: &Device) -> Tensor<3> {
     Tensor::from_data(TensorData::new(v.to_vec(), shape), d)
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
-}
-
-fn assert_close(got: &[f32], want: &[f64], tol: f64) {
-    assert_eq!(got.len(), want.len());
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!((*g as f64 - w).abs() <= tol, "index {i}: got {g}, want {w}");
-    }
 }
 
 /// Paper, "Routed Expert Integration": π holds the renormalised top-k weights.

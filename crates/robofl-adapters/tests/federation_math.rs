@@ -1,7 +1,10 @@
 //! FARD, load balancing and PCEA against independently computed values:
 //! `tests/reference/federation.py`, printed output in `tests/reference/federation.out`.
 
-use burn::optim::GradientsParams;
+mod common;
+
+use common::{assert_close, values};
+
 use burn::tensor::{Device, Tensor, TensorData};
 use robofl_adapters::fard::{self, TripletRoutes};
 use robofl_adapters::load_balance::module_load_balance;
@@ -14,17 +17,6 @@ const QA: [[f64; 4]; 3] = [[0.10, 0.20, 0.30, 0.40], [0.25, 0.25, 0.25, 0.25], [
 fn tensor(rows: &[[f64; 4]; 3], d: &Device) -> Tensor<2> {
     let flat: Vec<f32> = rows.iter().flatten().map(|v| *v as f32).collect();
     Tensor::from_data(TensorData::new(flat, [3, 4]), d)
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
-}
-
-fn assert_close(got: &[f32], want: &[f64], tol: f64) {
-    assert_eq!(got.len(), want.len());
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!((*g as f64 - w).abs() <= tol, "index {i}: got {g}, want {w}");
-    }
 }
 
 fn routes(valid: [bool; 3], d: &Device) -> TripletRoutes {
@@ -84,7 +76,6 @@ fn fard_gradient_flows_through_action_routing_only() {
     assert!(zero_or_absent(&gen), "no gradient reaches q^G through the teacher");
     let g_act = values(act.grad(&grads).expect("q^A receives a gradient"));
     assert!(g_act.iter().any(|v| v.abs() > 1e-6), "{g_act:?}");
-    let _ = GradientsParams::new();
 }
 
 #[test]
@@ -114,7 +105,6 @@ fn load_balance_matches_reference() {
     let probs = Tensor::<3>::from_data(TensorData::new(p, [2, 3, 4]), &d);
     let valid = [true, true, false, true, true, true];
     assert_close(&values(module_load_balance(probs, &valid, 2)), &[1.0896000000000001], 1e-6);
-    let uniform = Tensor::<3>::ones([1, 4, 4], &d).div_scalar(4.0);
     let balanced: Vec<f32> =
         [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
             .iter()
@@ -123,7 +113,6 @@ fn load_balance_matches_reference() {
             .collect();
     let one_hot = Tensor::<3>::from_data(TensorData::new(balanced, [1, 4, 4]), &d);
     assert_close(&values(module_load_balance(one_hot, &[true; 4], 1)), &[1.0], 1e-6);
-    let _ = uniform;
 }
 
 /// Paper, Method §PCEA: evidence sums, agreement, global weights and Hellinger midpoint.

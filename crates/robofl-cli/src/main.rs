@@ -508,11 +508,10 @@ fn comm(model: &str, method: &str, experts: usize, client_experts: usize, rank: 
 
 fn convert(moe: &Path, out: &Path, rank: Option<usize>, weights: WeightsChoice) -> Result<()> {
     use robofl_adapters::pcea::pcea_weights;
-    use robofl_federation::conversion::{global_adapter, personalized_adapter, ConversionWeights};
+    use robofl_federation::conversion::{convert_experts, ConversionWeights};
     use robofl_federation::moe_checkpoint::MoeCheckpoint;
-    use robofl_model::model::{is_action_head_path, is_adapter_path};
     let ckpt = MoeCheckpoint::load(moe)?;
-    let AdapterKind::Experts { lora, experts, .. } = &ckpt.adapter_kind else {
+    let AdapterKind::Experts { lora, .. } = &ckpt.adapter_kind else {
         bail!("{}: not an expert-bank checkpoint", moe.display());
     };
     let rank = rank.unwrap_or(lora.rank);
@@ -526,20 +525,8 @@ fn convert(moe: &Path, out: &Path, rank: Option<usize>, weights: WeightsChoice) 
             ),
         },
     };
-    let experts_only: robofl_adapters::TensorMap = ckpt
-        .tensors
-        .iter()
-        .filter(|(k, _)| is_adapter_path(k))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let head: robofl_adapters::TensorMap = ckpt
-        .tensors
-        .iter()
-        .filter(|(k, _)| is_action_head_path(k))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let gamma = lora.scale() as f64;
-    let global = global_adapter(&experts_only, gamma, rank, &conversion)?;
+    let (experts_only, head) = ckpt.split();
+    let (global, personalized) = convert_experts(&experts_only, lora.scale() as f64, rank, &conversion)?;
     // Converted factors of rank r keep the experts' γ = α / r_expert: scale α with the rank.
     let kind = AdapterKind::Lora(LoraConfig {
         rank,
@@ -548,16 +535,14 @@ fn convert(moe: &Path, out: &Path, rank: Option<usize>, weights: WeightsChoice) 
     });
     let write = |dir: PathBuf, adapter: &robofl_adapters::TensorMap| -> Result<()> {
         std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
-        let mut all = adapter.clone();
-        all.extend(head.iter().map(|(k, v)| (k.clone(), v.clone())));
+        let all = robofl_adapters::tensor_store::merged(adapter, &head);
         checkpoint::save_adapter_tensors(&dir.join(ADAPTER_FILE), &all, &kind, &ckpt.model_config)?;
         println!("wrote {}", dir.join(ADAPTER_FILE).display());
         Ok(())
     };
     write(out.join("global"), &global)?;
-    for k in 0..*experts {
-        let personal = personalized_adapter(&experts_only, &global, k, gamma, rank)?;
-        write(out.join(format!("client_{k}")), &personal)?;
+    for (k, personal) in personalized.iter().enumerate() {
+        write(out.join(format!("client_{k}")), personal)?;
     }
     println!(
         "converted {} (method {}, round {}) with {} weights at rank {rank}",

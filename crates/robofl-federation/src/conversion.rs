@@ -104,3 +104,23 @@ pub fn personalized_adapter(
     }
     Ok(out)
 }
+
+/// The whole conversion of one round: the global adapter, then every slot's
+/// personalized adapter (`result.1[k]` is client k's).
+pub fn convert_experts(
+    experts: &TensorMap,
+    gamma: f64,
+    rank: usize,
+    weights: &ConversionWeights,
+) -> Result<(TensorMap, Vec<TensorMap>), ConversionError> {
+    let global = global_adapter(experts, gamma, rank, weights)?;
+    let slots = expert_modules(experts)
+        .iter()
+        .next()
+        .map(|m| experts[&format!("{m}.experts.lora_a")].shape[0])
+        .unwrap_or(0);
+    let personalized = (0..slots)
+        .map(|k| personalized_adapter(experts, &global, k, gamma, rank))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((global, personalized))
+}

@@ -30,12 +30,11 @@ pub struct InMemoryTransport {
     pub clients: Vec<Client>,
     /// Clients that fail this round (fault injection in tests and `simulate`).
     pub drop_out: BTreeSet<(usize, ClientId)>,
-    round: usize,
 }
 
 impl InMemoryTransport {
     pub fn new(clients: Vec<Client>) -> Self {
-        InMemoryTransport { clients, drop_out: BTreeSet::new(), round: 0 }
+        InMemoryTransport { clients, drop_out: BTreeSet::new() }
     }
 }
 
@@ -44,7 +43,6 @@ impl Transport for InMemoryTransport {
         downloads
             .iter()
             .map(|d| {
-                self.round = d.round;
                 if self.drop_out.contains(&(d.round, d.client)) {
                     return Err(PeerFailure { client: d.client, reason: "dropped out".into() });
                 }

@@ -117,17 +117,8 @@ impl Learner {
     /// Overwrite adapter and head parameters; every adapter parameter must be present.
     /// On error the learner keeps its previous parameters.
     pub fn load(&mut self, adapter: &TensorMap, head: &TensorMap) -> Result<(), TensorStoreError> {
-        let mut all = adapter.clone();
-        all.extend(head.iter().map(|(k, v)| (k.clone(), v.clone())));
-        let current = self.model().clone();
-        let updated = tensor_store::apply(current, &all, is_adapter_path)?;
-        self.model = Some(updated);
-        Ok(())
-    }
-
-    /// Only some parameters (e.g. the head); nothing else is required.
-    pub fn load_partial(&mut self, tensors: &TensorMap) -> Result<(), TensorStoreError> {
-        let updated = tensor_store::apply(self.model().clone(), tensors, |_| false)?;
+        let all = tensor_store::merged(adapter, head);
+        let updated = tensor_store::apply(self.model().clone(), &all, is_adapter_path)?;
         self.model = Some(updated);
         Ok(())
     }

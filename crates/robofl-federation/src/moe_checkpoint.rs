@@ -13,6 +13,7 @@ use std::path::Path;
 
 use robofl_adapters::pcea::Evidence;
 use robofl_adapters::{tensor_store, AdapterKind, TensorMap, TensorStoreError};
+use robofl_model::model::{is_action_head_path, is_adapter_path};
 use robofl_model::ModelConfig;
 
 pub const MOE_FILE: &str = "server_moe.safetensors";
@@ -38,6 +39,14 @@ pub enum MoeCheckpointError {
 }
 
 impl MoeCheckpoint {
+    /// The expert banks and routers, and the action head, apart.
+    pub fn split(&self) -> (TensorMap, TensorMap) {
+        (
+            tensor_store::filtered(&self.tensors, is_adapter_path),
+            tensor_store::filtered(&self.tensors, is_action_head_path),
+        )
+    }
+
     pub fn save(&self, file: &Path) -> Result<(), MoeCheckpointError> {
         let mut meta = BTreeMap::new();
         meta.insert("format".to_string(), FORMAT.to_string());

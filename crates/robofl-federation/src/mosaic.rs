@@ -11,11 +11,10 @@ use robofl_adapters::fard::{lambda_fard, FARD_WARMUP_ROUNDS, LAMBDA_FARD};
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::load_balance::LAMBDA_AUX;
 use robofl_adapters::pcea::{pcea_weights, Evidence};
-use robofl_adapters::{AdapterKind, LoraConfig, TensorMap};
-use robofl_model::model::is_adapter_path;
+use robofl_adapters::{tensor_store, AdapterKind, LoraConfig, TensorMap};
 use serde::{Deserialize, Serialize};
 
-use crate::conversion::{global_adapter, personalized_adapter, ConversionWeights};
+use crate::conversion::{convert_experts, ConversionWeights};
 use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
 use crate::moe_checkpoint::MoeCheckpoint;
@@ -154,14 +153,12 @@ impl Strategy for Mosaic {
         report.server_logs = self.server.train(self.server_steps, seed, &mut objective);
         let (moe, head) = self.server.exchanged();
         // 4. the server MoE checkpoint, before conversion
-        let mut tensors = moe.clone();
-        tensors.extend(head.iter().map(|(k, v)| (k.clone(), v.clone())));
         artifacts.save_moe(&MoeCheckpoint {
             method: self.name.clone(),
             round,
             adapter_kind: self.server.kind().clone(),
             model_config: self.server.config().clone(),
-            tensors,
+            tensors: tensor_store::merged(&moe, &head),
             evidence: objective.evidence.clone(),
         })?;
         // 5. conversion and personalized redistribution
@@ -173,12 +170,9 @@ impl Strategy for Mosaic {
             let fmt: Vec<String> = w.global.iter().map(|v| format!("{v:.3}")).collect();
             report.notes.push(("pcea_global_weights".into(), fmt.join(" ")));
         }
-        let experts_only: TensorMap = moe.into_iter().filter(|(k, _)| is_adapter_path(k)).collect();
-        let (gamma, rank) = (self.lora.scale() as f64, self.lora.rank);
-        let global = global_adapter(&experts_only, gamma, rank, &weights)?;
-        for k in 0..self.clients {
-            self.personalized[k] = Some(personalized_adapter(&experts_only, &global, k, gamma, rank)?);
-        }
+        let (global, personalized) =
+            convert_experts(&moe, self.lora.scale() as f64, self.lora.rank, &weights)?;
+        self.personalized = personalized.into_iter().map(Some).collect();
         self.global = Some(global);
         self.head = head;
         report.notes.push((

@@ -10,7 +10,7 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::tensor::Device;
 use robofl_adapters::init::derive_seed;
-use robofl_adapters::{tensor_store, LoraConfig, TensorMap};
+use robofl_adapters::{tensor_store, LoraConfig};
 use robofl_data::frames::collect_demonstrations;
 use robofl_data::manifest::{Manifest, ManifestError};
 use robofl_data::suite::{TaskId, TaskSuite, ACTION_DIM};
@@ -292,8 +292,7 @@ fn evaluate_deployment(
             None => base.clone(),
             Some(d) => {
                 let a = d.for_owner(owner);
-                let mut all: TensorMap = a.adapter.clone();
-                all.extend(a.head.iter().map(|(k, v)| (k.clone(), v.clone())));
+                let all = tensor_store::merged(&a.adapter, &a.head);
                 let m = base.clone().with_adapters(&a.kind, 0);
                 tensor_store::apply(m, &all, |p| is_adapter_path(p) || is_action_head_path(p))
                     .map_err(FederationError::from)?
