@@ -43,14 +43,15 @@ impl Objective for RoutedObjective {
             return None;
         }
         let masks = PoolingMasks::new(&batch.obs, self.chunk);
-        let summary = summarize(&ctx.routes, &masks, self.top_k);
+        let pool_triplets = self.lambda_fard > 0.0 || self.evidence.is_some();
+        let summary = summarize(&ctx.routes, &masks, self.top_k, pool_triplets);
         let device = batch.actions.device();
         let mut terms = BTreeMap::new();
         let aux = summary.load_balance.clone();
         terms.insert("aux".to_string(), aux.clone().into_scalar::<f32>() as f64);
         let mut weighted = aux.mul_scalar(self.lambda_aux);
-        let triplets: Vec<_> = summary.triplets.values().cloned().collect();
         if self.lambda_fard > 0.0 {
+            let triplets: Vec<_> = summary.triplets.values().cloned().collect();
             let fard = fard_loss(&triplets, &device);
             terms.insert("fard".to_string(), fard.clone().into_scalar::<f32>() as f64);
             weighted = weighted + fard.mul_scalar(self.lambda_fard);

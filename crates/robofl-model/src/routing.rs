@@ -110,8 +110,15 @@ pub struct RoutingSummary {
     pub load_balance: Tensor<1>,
 }
 
-/// Pool every recorded route of one forward (see the module doc for the masks).
-pub fn summarize(routes: &[RouteRecord], masks: &PoolingMasks, top_k: usize) -> RoutingSummary {
+/// The load-balancing loss of every recorded route of one forward and, when
+/// `pool_triplets` (FARD or PCEA needs them), the pooled triplets (see the module doc
+/// for the masks). Without it `triplets` is empty and no pooling runs.
+pub fn summarize(
+    routes: &[RouteRecord],
+    masks: &PoolingMasks,
+    top_k: usize,
+    pool_triplets: bool,
+) -> RoutingSummary {
     let mut parts: BTreeMap<String, [Option<Pooled>; 3]> = BTreeMap::new();
     let mut balance = Vec::new();
     let mut device = None;
@@ -123,7 +130,7 @@ pub fn summarize(routes: &[RouteRecord], masks: &PoolingMasks, top_k: usize) -> 
             &masks.load_balance(triplet.as_ref().map(|t| t.1)),
             top_k,
         ));
-        if let Some((name, path)) = triplet {
+        if let Some((name, path)) = triplet.filter(|_| pool_triplets) {
             let pooled = pool(r.probs.clone(), masks.pooling(path));
             parts.entry(name).or_default()[path] = Some(pooled);
         }

@@ -316,7 +316,8 @@ fn pooled_routes_follow_the_path_masks() {
     let mut ctx = ForwardContext::eval();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let _ = model.loss(&batch, &mut rng, &mut ctx);
-    let summary = summarize(&ctx.routes, &masks, 2);
+    let summary = summarize(&ctx.routes, &masks, 2, true);
+    assert!(summarize(&ctx.routes, &masks, 2, false).triplets.is_empty());
     assert_eq!(summary.triplets.len(), f.config.num_layers * 7);
     let aux = values(summary.load_balance)[0];
     assert!(aux.is_finite() && aux > 0.0, "{aux}");
