@@ -11,6 +11,7 @@ use robofl_model::trainer::FlowMatchingOnly;
 use crate::learner::Learner;
 use crate::messages::{ClientId, ClientMetrics, Download, Upload};
 use crate::objective::RoutedObjective;
+use crate::state::{StateBlob, StateError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -44,6 +45,22 @@ impl Client {
 
     pub fn frames(&self) -> usize {
         self.learner.frames
+    }
+
+    /// The client's learner (adapter, head, optimizer, loader position).
+    pub fn save_state(&self) -> StateBlob {
+        let mut s = StateBlob::new();
+        s.put_json("client", &self.id);
+        self.learner.save_state(&mut s, "learner");
+        s
+    }
+
+    pub fn restore_state(&mut self, state: &StateBlob) -> Result<(), StateError> {
+        let id: ClientId = state.json("client")?;
+        if id != self.id {
+            return Err(state.error("client", format!("saved by client {id}, not client {}", self.id)));
+        }
+        self.learner.restore_state(state, "learner")
     }
 
     /// Install the download, train `local_steps`, upload.

@@ -64,6 +64,10 @@ pub struct EngineConfig {
     pub clients: usize,
     /// Fewest uploads a round needs to be aggregated.
     pub min_participants: usize,
+    /// Rounds already finished (a resumed run restored their state); the engine runs
+    /// rounds `completed_rounds + 1 ..= rounds`.
+    #[serde(default)]
+    pub completed_rounds: usize,
 }
 
 /// What one round did, for logs and reports.
@@ -112,17 +116,19 @@ pub fn validate_upload(download: &Download, upload: &Upload) -> Result<(), Strin
     same(&download.head, &upload.head, "head")
 }
 
-/// Run `config.rounds` rounds (1-based) of `strategy` over `transport`.
-pub fn run_rounds(
+/// Run rounds `config.completed_rounds + 1 ..= config.rounds` (1-based) of `strategy`
+/// over `transport`. After each round `on_round` sees its record and the strategy and
+/// transport as the round left them (logs, state checkpoints); its error stops the run.
+pub fn run_rounds<T: Transport>(
     strategy: &mut dyn Strategy,
-    transport: &mut dyn Transport,
+    transport: &mut T,
     config: &EngineConfig,
     artifacts: &mut dyn ArtifactSink,
-    mut on_round: impl FnMut(&RoundRecord),
+    mut on_round: impl FnMut(&RoundRecord, &dyn Strategy, &T) -> Result<(), FederationError>,
 ) -> Result<Vec<RoundRecord>, FederationError> {
     let all: Vec<ClientId> = (0..config.clients).collect();
     let mut records = Vec::new();
-    for round in 1..=config.rounds {
+    for round in config.completed_rounds + 1..=config.rounds {
         let started = Instant::now();
         let downloads = strategy.configure_round(round, &all)?;
         let results = transport.exchange(&downloads);
@@ -179,7 +185,7 @@ pub fn run_rounds(
             notes: report.notes,
             seconds: started.elapsed().as_secs_f64(),
         };
-        on_round(&record);
+        on_round(&record, &*strategy, &*transport)?;
         records.push(record);
     }
     Ok(records)

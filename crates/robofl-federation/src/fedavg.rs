@@ -11,9 +11,10 @@ use robofl_model::trainer::FlowMatchingOnly;
 
 use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
+use crate::state::StateBlob;
 use crate::strategy::{
-    downloads_for, weighted_average, AggregateReport, ArtifactSink, DeployedAdapter, Deployment,
-    FederationError, Strategy,
+    check_strategy_name, downloads_for, weighted_average, AggregateReport, ArtifactSink, DeployedAdapter,
+    Deployment, FederationError, Strategy,
 };
 
 pub struct FedAvg {
@@ -77,5 +78,22 @@ impl Strategy for FedAvg {
             head: self.head.clone(),
         };
         Deployment { clients: Vec::new(), server: global }
+    }
+
+    fn save_state(&self) -> StateBlob {
+        let mut s = StateBlob::new();
+        s.put_json("strategy", &self.name());
+        self.server.save_state(&mut s, "server");
+        s.put_tensors("global", &self.global);
+        s.put_tensors("head", &self.head);
+        s
+    }
+
+    fn restore_state(&mut self, state: &StateBlob) -> Result<(), FederationError> {
+        check_strategy_name(state, self.name())?;
+        let (global, head) = (state.required_tensors("global")?, state.required_tensors("head")?);
+        self.server.restore_state(state, "server")?;
+        (self.global, self.head) = (global, head);
+        Ok(())
     }
 }

@@ -17,9 +17,10 @@ use robofl_adapters::{AdapterKind, HostTensor, LoraConfig, TensorMap};
 use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
 use crate::objective::RoutedObjective;
+use crate::state::StateBlob;
 use crate::strategy::{
-    average_heads, downloads_for, AggregateReport, ArtifactSink, DeployedAdapter, Deployment,
-    FederationError, Strategy,
+    average_heads, check_strategy_name, downloads_for, AggregateReport, ArtifactSink, DeployedAdapter,
+    Deployment, FederationError, Strategy,
 };
 
 pub struct FedMoe {
@@ -187,5 +188,22 @@ impl Strategy for FedMoe {
         let global =
             DeployedAdapter { kind: self.server_kind(), adapter: self.bank.clone(), head: self.head.clone() };
         Deployment { clients: Vec::new(), server: global }
+    }
+
+    fn save_state(&self) -> StateBlob {
+        let mut s = StateBlob::new();
+        s.put_json("strategy", &self.name());
+        self.server.save_state(&mut s, "server");
+        s.put_tensors("bank", &self.bank);
+        s.put_tensors("head", &self.head);
+        s
+    }
+
+    fn restore_state(&mut self, state: &StateBlob) -> Result<(), FederationError> {
+        check_strategy_name(state, self.name())?;
+        let (bank, head) = (state.required_tensors("bank")?, state.required_tensors("head")?);
+        self.server.restore_state(state, "server")?;
+        (self.bank, self.head) = (bank, head);
+        Ok(())
     }
 }

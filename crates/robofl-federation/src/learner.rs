@@ -10,8 +10,10 @@ use robofl_data::Demonstration;
 use robofl_model::batch::Batcher;
 use robofl_model::model::{is_action_head_path, is_adapter_path};
 use robofl_model::optim::{AdamW, OptimConfig};
-use robofl_model::trainer::{self, FrameLoader, Objective, StepLog, TrainConfig};
+use robofl_model::trainer::{self, FrameLoader, LoaderState, Objective, StepLog, TrainConfig};
 use robofl_model::{TrainScope, WorldActionModel};
+
+use crate::state::{StateBlob, StateError};
 
 /// A freshly initialised adapter of `kind` (A Kaiming-uniform, B zero) and the base's
 /// action head: what every client starts round 1 from.
@@ -120,6 +122,45 @@ impl Learner {
         let all = tensor_store::merged(adapter, head);
         let updated = tensor_store::apply(self.model().clone(), &all, is_adapter_path)?;
         self.model = Some(updated);
+        Ok(())
+    }
+
+    /// Parameters (`{prefix}.param.*`), optimizer moments (`{prefix}.optim.*`) and the
+    /// loader's position: everything a resumed learner needs besides its data.
+    pub fn save_state(&self, blob: &mut StateBlob, prefix: &str) {
+        let (adapter, head) = self.exchanged();
+        blob.put_tensors(&format!("{prefix}.param"), &tensor_store::merged(&adapter, &head));
+        let (moments, meta) = self.optimizer.state_tensors();
+        blob.put_tensors(&format!("{prefix}.optim"), &moments);
+        for (k, v) in meta {
+            blob.put_meta(&format!("{prefix}.optim.{k}"), v);
+        }
+        blob.put_json(&format!("{prefix}.kind"), &self.kind);
+        blob.put_json(&format!("{prefix}.loader"), &self.loader.state());
+    }
+
+    /// Continue from [`Learner::save_state`]'s output. On error nothing changes.
+    pub fn restore_state(&mut self, blob: &StateBlob, prefix: &str) -> Result<(), StateError> {
+        let kind: AdapterKind = blob.json(&format!("{prefix}.kind"))?;
+        let loader_state: LoaderState = blob.json(&format!("{prefix}.loader"))?;
+        let params = blob.required_tensors(&format!("{prefix}.param"))?;
+        let device = self.base.und_token_embed.val().inner().device();
+        let optimizer = AdamW::from_state_tensors(
+            &blob.tensors_under(&format!("{prefix}.optim")),
+            &blob.meta_under(&format!("{prefix}.optim")),
+            self.optimizer.config.clone(),
+            &device,
+        )
+        .map_err(|e| blob.error(&format!("{prefix}.optim"), e))?;
+        let model = self.base.clone().with_adapters(&kind, 0).with_scope(TrainScope::AdaptersAndHead);
+        let model = tensor_store::apply(model, &params, is_adapter_path)
+            .map_err(|e| blob.error(&format!("{prefix}.param"), e))?;
+        let mut loader = self.loader.clone();
+        loader.restore(&loader_state).map_err(|e| blob.error(&format!("{prefix}.loader"), e))?;
+        self.kind = kind;
+        self.model = Some(model);
+        self.optimizer = optimizer;
+        self.loader = loader;
         Ok(())
     }
 

@@ -12,6 +12,7 @@
 //! - [`engine`]: the round engine and its transport seam;
 //! - [`moe_checkpoint`]: the server MoE checkpoint;
 //! - [`comm`]: communication and resource accounting;
+//! - [`state`]: what a participant carries between rounds, for resuming a run;
 //! - [`simulate`]: a whole federation in one process.
 
 pub mod centralized;
@@ -28,4 +29,5 @@ pub mod mosaic;
 pub mod objective;
 pub mod simulate;
 pub mod slot;
+pub mod state;
 pub mod strategy;

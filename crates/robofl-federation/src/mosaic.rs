@@ -20,9 +20,10 @@ use crate::messages::{ClientId, Download, Upload};
 use crate::moe_checkpoint::MoeCheckpoint;
 use crate::objective::RoutedObjective;
 use crate::slot::install_slot;
+use crate::state::StateBlob;
 use crate::strategy::{
-    average_heads, downloads_for, AggregateReport, ArtifactSink, DeployedAdapter, Deployment,
-    FederationError, Strategy,
+    average_heads, check_strategy_name, downloads_for, AggregateReport, ArtifactSink, DeployedAdapter,
+    Deployment, FederationError, Strategy,
 };
 
 /// MoSAIC's settings (paper, "MoSAIC Configuration"); E = K is the client count.
@@ -194,5 +195,33 @@ impl Strategy for Mosaic {
                 .collect(),
             server: lora(self.global.as_ref().unwrap_or(&self.initial)),
         }
+    }
+
+    fn save_state(&self) -> StateBlob {
+        let mut s = StateBlob::new();
+        s.put_json("strategy", &self.name);
+        self.server.save_state(&mut s, "server");
+        s.put_tensors("head", &self.head);
+        if let Some(g) = &self.global {
+            s.put_tensors("global", g);
+        }
+        for (k, p) in self.personalized.iter().enumerate() {
+            if let Some(p) = p {
+                s.put_tensors(&format!("personalized.{k}"), p);
+            }
+        }
+        s
+    }
+
+    fn restore_state(&mut self, state: &StateBlob) -> Result<(), FederationError> {
+        check_strategy_name(state, &self.name)?;
+        let head = state.required_tensors("head")?;
+        let present = |m: TensorMap| (!m.is_empty()).then_some(m);
+        let global = present(state.tensors_under("global"));
+        let personalized: Vec<Option<TensorMap>> =
+            (0..self.clients).map(|k| present(state.tensors_under(&format!("personalized.{k}")))).collect();
+        self.server.restore_state(state, "server")?;
+        (self.head, self.global, self.personalized) = (head, global, personalized);
+        Ok(())
     }
 }

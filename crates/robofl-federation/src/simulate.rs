@@ -328,7 +328,122 @@ fn comm_method(method: &str) -> CommMethod {
     CommMethod::parse(method).expect("validated method names")
 }
 
-/// Run every configured method; artifacts go under `run_dir`.
+/// The run directory's saved config must match `config` (the method list may differ:
+/// each method's outcome depends only on its own name and the rest of the config).
+fn check_run_config(config: &SimulateConfig, run_dir: &Path) -> Result<(), SimulateError> {
+    let file = run_dir.join("config.json");
+    let Ok(text) = std::fs::read_to_string(&file) else { return Ok(()) };
+    let saved: SimulateConfig = serde_json::from_str(&text).map_err(|e| SimulateError::Config {
+        file: file.display().to_string(),
+        message: format!("unreadable saved config: {e}"),
+    })?;
+    let comparable = |c: &SimulateConfig| SimulateConfig { methods: Vec::new(), ..c.clone() };
+    if comparable(&saved) != comparable(config) {
+        return Err(SimulateError::Config {
+            file: file.display().to_string(),
+            message: "this run directory was started with a different config; resume it with the same \
+                      config or choose another --out"
+                .into(),
+        });
+    }
+    Ok(())
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(file: &Path) -> Result<Option<T>, SimulateError> {
+    match std::fs::read_to_string(file) {
+        Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| SimulateError::Config {
+            file: file.display().to_string(),
+            message: format!("unreadable: {e}"),
+        }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(source) => Err(SimulateError::Io { file: file.into(), source }),
+    }
+}
+
+/// `<method>/state/latest.json`: the last round whose state is complete on disk.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct LatestRound {
+    round: usize,
+    train_seconds: f64,
+    records: Vec<RoundRecord>,
+}
+
+fn round_state_dir(method_dir: &Path, round: usize) -> PathBuf {
+    method_dir.join("state").join(format!("round_{round:03}"))
+}
+
+/// Persist the state after `latest.round`: every participant's file first, then
+/// `latest.json` (the commit point), then older rounds' state is removed.
+fn save_round_state(
+    method_dir: &Path,
+    latest: &LatestRound,
+    strategy: &dyn Strategy,
+    clients: &[Client],
+) -> Result<(), FederationError> {
+    let dir = round_state_dir(method_dir, latest.round);
+    let artifact = |file: &Path, e: &dyn std::fmt::Display| FederationError::Artifact {
+        file: file.to_path_buf(),
+        message: e.to_string(),
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| artifact(&dir, &e))?;
+    strategy.save_state().save(&dir.join("strategy.safetensors"))?;
+    for c in clients {
+        c.save_state().save(&dir.join(format!("client_{}.safetensors", c.id)))?;
+    }
+    let file = method_dir.join("state").join("latest.json");
+    let text = serde_json::to_string(latest).expect("serializable");
+    tensor_store::write_atomically(&file, text.as_bytes()).map_err(|e| artifact(&file, &e))?;
+    for entry in std::fs::read_dir(method_dir.join("state")).map_err(|e| artifact(&dir, &e))?.flatten() {
+        let path = entry.path();
+        if path.is_dir() && path != dir {
+            std::fs::remove_dir_all(&path).map_err(|e| artifact(&path, &e))?;
+        }
+    }
+    Ok(())
+}
+
+/// Restore the strategy and clients from the last complete round, if any.
+fn restore_round_state(
+    method_dir: &Path,
+    strategy: &mut dyn Strategy,
+    clients: &mut [Client],
+) -> Result<Option<LatestRound>, SimulateError> {
+    let Some(latest) = read_json::<LatestRound>(&method_dir.join("state").join("latest.json"))? else {
+        return Ok(None);
+    };
+    let dir = round_state_dir(method_dir, latest.round);
+    let load = |file: PathBuf| crate::state::StateBlob::load(&file).map_err(FederationError::from);
+    strategy.restore_state(&load(dir.join("strategy.safetensors"))?)?;
+    for c in clients.iter_mut() {
+        let state = load(dir.join(format!("client_{}.safetensors", c.id)))?;
+        c.restore_state(&state).map_err(FederationError::from)?;
+    }
+    Ok(Some(latest))
+}
+
+/// Write what each task owner deploys to `<method>/deployment/` (`server.safetensors`,
+/// `client_K.safetensors`), in the adapter-checkpoint layout `robofl eval --adapter` reads.
+fn save_deployment(
+    method_dir: &Path,
+    deployment: &Deployment,
+    config: &ModelConfig,
+) -> Result<(), SimulateError> {
+    use robofl_model::checkpoint::save_adapter_tensors;
+    let dir = method_dir.join("deployment");
+    let save = |name: String, a: &crate::strategy::DeployedAdapter| {
+        save_adapter_tensors(&dir.join(name), &tensor_store::merged(&a.adapter, &a.head), &a.kind, config)
+    };
+    save("server.safetensors".into(), &deployment.server)?;
+    for (k, a) in deployment.clients.iter().enumerate() {
+        save(format!("client_{k}.safetensors"), a)?;
+    }
+    Ok(())
+}
+
+/// Run every configured method; artifacts go under `run_dir`. A run directory that
+/// already holds part of a run with the same config is resumed: the base checkpoint and
+/// its evaluation are reused, finished methods are read back from their `result.json`,
+/// and a method interrupted mid-federation continues after its last finished round.
 pub fn simulate(
     config: &SimulateConfig,
     run_dir: &Path,
@@ -339,12 +454,21 @@ pub fn simulate(
     let silos = silos(&manifest, &suite)?;
     let k = silos.clients.len();
     std::fs::create_dir_all(run_dir).map_err(|source| SimulateError::Io { file: run_dir.into(), source })?;
+    check_run_config(config, run_dir)?;
     write_json(&run_dir.join("config.json"), config)?;
     let device = robofl_model::default_device();
     let base = base_model(config, &suite, run_dir, &device.clone().autodiff(), &mut progress)?;
     let eval_base = base.clone().valid();
-    progress(Progress::Stage("base: evaluating".into()));
-    let base_result = summarize("base", evaluate_deployment(&eval_base, None, &silos, &suite, config)?);
+    let base_result_file = run_dir.join("base").join("result.json");
+    let base_result = match read_json::<MethodResult>(&base_result_file)? {
+        Some(r) => r,
+        None => {
+            progress(Progress::Stage("base: evaluating".into()));
+            let r = summarize("base", evaluate_deployment(&eval_base, None, &silos, &suite, config)?);
+            write_json(&base_result_file, &r)?;
+            r
+        }
+    };
 
     let data_seed = derive_seed(config.seed, "demonstrations");
     let demos_of = |tasks: &[TaskId]| -> Arc<[Demonstration]> {
@@ -360,11 +484,22 @@ pub fn simulate(
 
     let mut results = Vec::new();
     for method in &config.methods {
-        let started = Instant::now();
         let method_dir = run_dir.join(method);
+        let result_file = method_dir.join("result.json");
+        if let Some(done) = read_json::<MethodResult>(&result_file)? {
+            progress(Progress::Stage(format!(
+                "{method}: finished earlier, read from {}",
+                result_file.display()
+            )));
+            results.push(done);
+            continue;
+        }
+        let started = Instant::now();
+        std::fs::create_dir_all(&method_dir)
+            .map_err(|source| SimulateError::Io { file: method_dir.clone(), source })?;
         progress(Progress::Stage(format!("{method}: training")));
         let seed = derive_seed(config.seed, method);
-        let (deployment, rounds) = if method == "centralized" {
+        let (deployment, rounds, earlier_seconds) = if method == "centralized" {
             let mut pooled: Vec<Demonstration> =
                 client_demos.iter().flat_map(|d| d.iter().cloned()).collect();
             pooled.extend(server_demos.iter().cloned());
@@ -378,7 +513,7 @@ pub fn simulate(
                 config.client_batch_size,
                 seed,
             )?;
-            (d, Vec::new())
+            (d, Vec::new(), 0.0)
         } else {
             let setup = ServerSetup {
                 base: &base,
@@ -427,30 +562,53 @@ pub fn simulate(
                     client_seed,
                 ));
             }
+            let mut latest = match restore_round_state(&method_dir, strategy.as_mut(), &mut clients)? {
+                Some(l) => {
+                    progress(Progress::Stage(format!("{method}: resuming after round {}", l.round)));
+                    l
+                }
+                None => LatestRound { round: 0, train_seconds: 0.0, records: Vec::new() },
+            };
+            let earlier_seconds = latest.train_seconds;
             let mut transport = InMemoryTransport::new(clients);
             let engine = EngineConfig {
                 rounds: config.rounds,
                 clients: k,
                 min_participants: config.min_participants.min(k),
+                completed_rounds: latest.round.min(config.rounds),
             };
             let mut artifacts = RunArtifacts { dir: method_dir.clone() };
-            std::fs::create_dir_all(&method_dir)
-                .map_err(|source| SimulateError::Io { file: method_dir.clone(), source })?;
             let log_file = method_dir.join("rounds.jsonl");
-            let mut log = String::new();
-            let records = run_rounds(strategy.as_mut(), &mut transport, &engine, &mut artifacts, |r| {
-                log.push_str(&serde_json::to_string(r).expect("serializable"));
-                log.push('\n');
-                // Rewritten whole each round (temporary file, then rename): a crash
-                // leaves the last finished round's log intact.
-                if let Err(e) = tensor_store::write_atomically(&log_file, log.as_bytes()) {
-                    progress(Progress::Stage(format!("warning: {}: {e}", log_file.display())));
-                }
-                progress(Progress::Round { method, record: r })
-            })?;
-            (strategy.deployment(), records)
+            let mut log: String = latest
+                .records
+                .iter()
+                .map(|r| serde_json::to_string(r).expect("serializable") + "\n")
+                .collect();
+            run_rounds(
+                strategy.as_mut(),
+                &mut transport,
+                &engine,
+                &mut artifacts,
+                |r, strategy, transport| {
+                    latest.round = r.round;
+                    latest.train_seconds = earlier_seconds + started.elapsed().as_secs_f64();
+                    latest.records.push(r.clone());
+                    save_round_state(&method_dir, &latest, strategy, &transport.clients)?;
+                    log.push_str(&serde_json::to_string(r).expect("serializable"));
+                    log.push('\n');
+                    // Rewritten whole each round (temporary file, then rename): a crash
+                    // leaves the last finished round's log intact.
+                    tensor_store::write_atomically(&log_file, log.as_bytes()).map_err(|e| {
+                        FederationError::Artifact { file: log_file.clone(), message: e.to_string() }
+                    })?;
+                    progress(Progress::Round { method, record: r });
+                    Ok(())
+                },
+            )?;
+            (strategy.deployment(), latest.records, earlier_seconds)
         };
-        let train_seconds = started.elapsed().as_secs_f64();
+        let train_seconds = earlier_seconds + started.elapsed().as_secs_f64();
+        save_deployment(&method_dir, &deployment, &base.config)?;
         progress(Progress::Stage(format!("{method}: evaluating")));
         let mut result =
             summarize(method, evaluate_deployment(&eval_base, Some(&deployment), &silos, &suite, config)?);
@@ -460,9 +618,7 @@ pub fn simulate(
         result.trainable_client_params = res.trainable_client_params;
         result.train_seconds = train_seconds;
         result.rounds = rounds;
-        std::fs::create_dir_all(&method_dir)
-            .map_err(|source| SimulateError::Io { file: method_dir.clone(), source })?;
-        write_json(&method_dir.join("result.json"), &result)?;
+        write_json(&result_file, &result)?;
         results.push(result);
     }
     let report = SimulationReport {

@@ -12,6 +12,7 @@ use crate::conversion::ConversionError;
 use crate::messages::{ClientId, Download, Upload};
 use crate::moe_checkpoint::MoeCheckpoint;
 use crate::slot::SlotError;
+use crate::state::{StateBlob, StateError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum FederationError {
@@ -25,6 +26,8 @@ pub enum FederationError {
     Store(#[from] TensorStoreError),
     #[error(transparent)]
     Client(#[from] ClientError),
+    #[error("saved state: {0}")]
+    State(#[from] StateError),
     #[error("model config: {0}")]
     Config(#[from] robofl_model::config::ConfigError),
     #[error("{file}: {message}")]
@@ -103,6 +106,20 @@ pub trait Strategy {
         artifacts: &mut dyn ArtifactSink,
     ) -> Result<AggregateReport, FederationError>;
     fn deployment(&self) -> Deployment;
+    /// Everything the strategy carries from one round to the next (server learner,
+    /// aggregates, what it will send), so a run can resume after a finished round.
+    fn save_state(&self) -> StateBlob;
+    /// Continue from [`Strategy::save_state`]'s output of the same configuration.
+    fn restore_state(&mut self, state: &StateBlob) -> Result<(), FederationError>;
+}
+
+/// The saved state's `strategy` entry must name `name`.
+pub fn check_strategy_name(state: &StateBlob, name: &str) -> Result<(), FederationError> {
+    let saved: String = state.json("strategy")?;
+    if saved != name {
+        return Err(state.error("strategy", format!("saved by '{saved}', not '{name}'")).into());
+    }
+    Ok(())
 }
 
 /// One download per client of the round: the same adapter kind and head for all, each

@@ -216,8 +216,9 @@ fn mosaic_federation_runs_and_is_deterministic() {
         let mut strategy = mosaic(&base, &server_demos, true);
         let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
         let mut keep = Keep(Vec::new());
-        let engine = EngineConfig { rounds: 2, clients: 4, min_participants: 4 };
-        let records = run_rounds(&mut strategy, &mut transport, &engine, &mut keep, |_| {}).unwrap();
+        let engine = EngineConfig { rounds: 2, clients: 4, min_participants: 4, completed_rounds: 0 };
+        let records =
+            run_rounds(&mut strategy, &mut transport, &engine, &mut keep, |_, _, _| Ok(())).unwrap();
         (strategy.deployment(), records, keep.0)
     };
     let (deployment, records, checkpoints) = run();
@@ -333,11 +334,12 @@ fn fedmoe_clients_train_sub_moes() {
     let (base, client_demos, server_demos) = tiny_world();
     let mut strategy = FedMoe::new(lora(), 4, 4, 2, 2, setup(&base, &server_demos, 0, 0)).unwrap();
     let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
-    let engine = EngineConfig { rounds: 1, clients: 4, min_participants: 4 };
+    let engine = EngineConfig { rounds: 1, clients: 4, min_participants: 4, completed_rounds: 0 };
     let downloads = strategy.configure_round(1, &[0, 1, 2, 3]).unwrap();
     assert_eq!(downloads[1].expert_ids, Some(vec![1, 2]));
     assert_eq!(downloads[0].adapter["state_proj.experts.lora_a"].shape[0], 2);
-    let records = run_rounds(&mut strategy, &mut transport, &engine, &mut NoArtifacts, |_| {}).unwrap();
+    let records =
+        run_rounds(&mut strategy, &mut transport, &engine, &mut NoArtifacts, |_, _, _| Ok(())).unwrap();
     assert_eq!(records[0].participants.len(), 4);
     assert!(matches!(strategy.deployment().server.kind, AdapterKind::Experts { experts: 4, .. }));
 }
@@ -398,4 +400,69 @@ fn fedavg_weights_factors_by_client_frames() {
     // weights 1 : 3 → (1·1 + 3·3) / 4 = 2.5, (1·4 + 3·(−2)) / 4 = −0.5
     let avg = weighted_average(&[(&a, 10.0), (&b, 30.0)]);
     assert_eq!(avg["m.lora.lora_a"].data, vec![2.5, -0.5]);
+}
+
+/// A federation stopped after round 1 and rebuilt from its saved state (strategy and
+/// every client through files) ends with the same bits as one that never stopped, for
+/// each strategy; a client's state refuses to load into another client.
+#[test]
+fn a_run_resumed_from_saved_state_matches_an_uninterrupted_one() {
+    use robofl_federation::state::StateBlob;
+    let (base, client_demos, server_demos) = tiny_world();
+    let make = |name: &str| -> Box<dyn Strategy> {
+        match name {
+            "fedavg" => Box::new(FedAvg::new(lora(), setup(&base, &server_demos, 2, 5)).unwrap()),
+            "fedmoe" => Box::new(FedMoe::new(lora(), 4, 4, 2, 2, setup(&base, &server_demos, 2, 5)).unwrap()),
+            _ => Box::new(mosaic(&base, &server_demos, true)),
+        }
+    };
+    let engine =
+        |completed_rounds| EngineConfig { rounds: 2, clients: 4, min_participants: 4, completed_rounds };
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["fedavg", "fedmoe", "robofl"] {
+        let mut whole = make(name);
+        let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
+        run_rounds(whole.as_mut(), &mut transport, &engine(0), &mut NoArtifacts, |_, _, _| Ok(())).unwrap();
+
+        let mut first = make(name);
+        let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
+        let one = EngineConfig { rounds: 1, ..engine(0) };
+        run_rounds(first.as_mut(), &mut transport, &one, &mut NoArtifacts, |_, s, t| {
+            s.save_state().save(&dir.path().join("strategy.safetensors")).unwrap();
+            for c in &t.clients {
+                c.save_state().save(&dir.path().join(format!("client_{}.safetensors", c.id))).unwrap();
+            }
+            Ok(())
+        })
+        .unwrap();
+        drop((first, transport));
+
+        let mut resumed = make(name);
+        resumed.restore_state(&StateBlob::load(&dir.path().join("strategy.safetensors")).unwrap()).unwrap();
+        let mut fresh_clients = clients(&base, &client_demos);
+        for c in fresh_clients.iter_mut() {
+            let file = dir.path().join(format!("client_{}.safetensors", c.id));
+            c.restore_state(&StateBlob::load(&file).unwrap()).unwrap();
+        }
+        let wrong = StateBlob::load(&dir.path().join("client_0.safetensors")).unwrap();
+        let err = fresh_clients[1].restore_state(&wrong).unwrap_err().to_string();
+        assert!(err.contains("client_0.safetensors") && err.contains("client 0"), "{err}");
+        let mut transport = InMemoryTransport::new(fresh_clients);
+        let records =
+            run_rounds(resumed.as_mut(), &mut transport, &engine(1), &mut NoArtifacts, |_, _, _| Ok(()))
+                .unwrap();
+        assert_eq!(records.iter().map(|r| r.round).collect::<Vec<_>>(), vec![2], "{name}");
+        let (a, b) = (whole.deployment(), resumed.deployment());
+        assert_eq!(a.server.adapter, b.server.adapter, "{name}: resumed global adapter differs");
+        assert_eq!(a.server.head, b.server.head, "{name}: resumed head differs");
+        for (x, y) in a.clients.iter().zip(&b.clients) {
+            assert_eq!(x.adapter, y.adapter, "{name}: resumed personalized adapter differs");
+        }
+        let other = if name == "fedavg" { "fedmoe" } else { "fedavg" };
+        let err = make(other)
+            .restore_state(&StateBlob::load(&dir.path().join("strategy.safetensors")).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("strategy.safetensors") && err.contains(name), "{err}");
+    }
 }

@@ -170,23 +170,34 @@ impl AdamW {
     /// Restore state written by [`AdamW::save`]; the schedule settings come from `config`.
     pub fn load(file: &Path, config: OptimConfig, device: &Device) -> Result<Self, TensorStoreError> {
         let (tensors, meta) = tensor_store::load(file)?;
-        let bad =
-            |reason: &str| TensorStoreError::Format { file: file.to_path_buf(), reason: reason.to_string() };
+        Self::from_state_tensors(&tensors, &meta, config, device)
+            .map_err(|reason| TensorStoreError::Format { file: file.to_path_buf(), reason })
+    }
+
+    /// Restore what [`AdamW::state_tensors`] returned; the error says which entry is bad.
+    pub fn from_state_tensors(
+        tensors: &TensorMap,
+        meta: &BTreeMap<String, String>,
+        config: OptimConfig,
+        device: &Device,
+    ) -> Result<Self, String> {
         if meta.get("format").map(String::as_str) != Some("robofl-adamw-v1") {
-            return Err(bad("metadata 'format' is not robofl-adamw-v1"));
+            return Err("metadata 'format' is not robofl-adamw-v1".into());
         }
-        let step =
-            meta.get("step").and_then(|s| s.parse().ok()).ok_or_else(|| bad("metadata 'step' missing"))?;
+        let step = meta
+            .get("step")
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| "metadata 'step' missing".to_string())?;
         let steps: BTreeMap<String, u64> = meta
             .get("param_steps")
             .and_then(|s| serde_json::from_str(s).ok())
-            .ok_or_else(|| bad("metadata 'param_steps' missing"))?;
+            .ok_or_else(|| "metadata 'param_steps' missing".to_string())?;
         let mut state = BTreeMap::new();
         for (path, param_step) in steps {
             let get = |suffix: &str| {
                 tensors
                     .get(&format!("{path}.{suffix}"))
-                    .ok_or_else(|| TensorStoreError::Missing { key: format!("{path}.{suffix}") })
+                    .ok_or_else(|| format!("tensor '{path}.{suffix}' missing"))
             };
             let (m, v) = (get("exp_avg")?, get("exp_avg_sq")?);
             state.insert(

@@ -21,6 +21,7 @@ use crate::optim::{AdamW, OptimConfig};
 
 /// Cycles through a shuffled list of (demonstration, step) frames, reshuffling at the end
 /// of each pass. The epoch setting repeats the step loop; it does not promise a full pass.
+#[derive(Clone)]
 pub struct FrameLoader {
     demos: Arc<[Demonstration]>,
     spec: FrameSpec,
@@ -43,6 +44,45 @@ impl FrameLoader {
         self.order.len()
     }
 
+    /// Where the loader is in its shuffled pass: enough to continue bit-identically
+    /// after a restart.
+    pub fn state(&self) -> LoaderState {
+        LoaderState {
+            order: self.order.clone(),
+            cursor: self.cursor,
+            rng_seed: self.rng.get_seed(),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos().to_string(),
+        }
+    }
+
+    /// Continue from `state`, which must describe this loader's demonstrations.
+    pub fn restore(&mut self, state: &LoaderState) -> Result<(), String> {
+        let mut expected = frame_index(&self.demos);
+        let mut got = state.order.clone();
+        expected.sort_unstable();
+        got.sort_unstable();
+        if expected != got {
+            return Err(format!(
+                "the saved frame order covers {} frames, not this loader's {} frames",
+                state.order.len(),
+                self.order.len()
+            ));
+        }
+        if state.cursor > state.order.len() {
+            return Err(format!("cursor {} is past the {} frames", state.cursor, state.order.len()));
+        }
+        let word_pos: u128 =
+            state.rng_word_pos.parse().map_err(|_| format!("rng word position '{}'", state.rng_word_pos))?;
+        let mut rng = ChaCha8Rng::from_seed(state.rng_seed);
+        rng.set_stream(state.rng_stream);
+        rng.set_word_pos(word_pos);
+        self.order = state.order.clone();
+        self.cursor = state.cursor;
+        self.rng = rng;
+        Ok(())
+    }
+
     pub fn next_batch(&mut self, size: usize) -> Vec<TrainingFrame> {
         let mut out = Vec::with_capacity(size);
         while out.len() < size {
@@ -56,6 +96,17 @@ impl FrameLoader {
         }
         out
     }
+}
+
+/// A [`FrameLoader`]'s position (the ChaCha word position is a decimal string: JSON
+/// numbers cannot hold a u128).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoaderState {
+    pub order: Vec<(usize, usize)>,
+    pub cursor: usize,
+    pub rng_seed: [u8; 32],
+    pub rng_stream: u64,
+    pub rng_word_pos: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -1,0 +1,122 @@
+//! `robofl simulate` killed in the middle of a federation and started again with the
+//! same command continues after its last finished round and ends where an uninterrupted
+//! run ends.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use robofl_adapters::tensor_store;
+
+const CONFIG: &str = r#"
+model = "tiny"
+manifest = "builtin"
+seed = 3
+methods = ["fedavg", "mosaic-fard-pcea"]
+rounds = 3
+local_steps = 2
+server_steps = 2
+client_batch_size = 4
+server_batch_size = 4
+lr = 1e-3
+final_lr = 1e-4
+warmup_fraction = 0.0
+episodes_per_task = 1
+min_participants = 4
+eval_episodes = 1
+eval_execute = 4
+
+[base]
+checkpoint = ""
+pretrain_steps = 2
+pretrain_batch_size = 4
+pretrain_lr = 1e-3
+pretrain_noise = 0.6
+pretrain_episodes = 1
+
+[lora]
+rank = 4
+alpha = 8.0
+dropout = 0.05
+
+[mosaic]
+top_k = 2
+
+[fedmoe]
+experts = 0
+client_experts = 0
+"#;
+
+fn robofl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_robofl"))
+}
+
+fn simulate(config: &Path, out: &Path) -> String {
+    let o = robofl().arg("simulate").arg("--config").arg(config).arg("--out").arg(out).output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(o.status.success(), "simulate failed: {stderr}");
+    stderr
+}
+
+#[test]
+fn killed_simulation_resumes_after_its_last_finished_round() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("sim.toml");
+    std::fs::write(&config, CONFIG).unwrap();
+    let whole = dir.path().join("whole");
+    simulate(&config, &whole);
+
+    // Kill the second run as soon as MoSAIC reports its first round.
+    let killed = dir.path().join("killed");
+    let mut child = robofl()
+        .arg("simulate")
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&killed)
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    loop {
+        let line = lines.next().expect("simulate ended before MoSAIC's first round").unwrap();
+        if line.contains("mosaic-fard-pcea round 1:") {
+            break;
+        }
+        assert!(started.elapsed() < Duration::from_secs(600), "no MoSAIC round within 10 minutes");
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let method = killed.join("mosaic-fard-pcea");
+    assert!(method.join("state/latest.json").exists(), "round 1's state was committed");
+    assert!(!method.join("result.json").exists(), "the run was interrupted before it finished");
+
+    let resumed = simulate(&config, &killed);
+    assert!(resumed.contains("fedavg: finished earlier"), "{resumed}");
+    assert!(resumed.contains("mosaic-fard-pcea: resuming after round"), "{resumed}");
+    assert!(!resumed.contains("base: pretraining"), "the base checkpoint is reused: {resumed}");
+
+    for file in ["server.safetensors", "client_0.safetensors", "client_3.safetensors"] {
+        let a = tensor_store::load(&whole.join("mosaic-fard-pcea/deployment").join(file)).unwrap().0;
+        let b = tensor_store::load(&method.join("deployment").join(file)).unwrap().0;
+        assert_eq!(a, b, "{file}: the resumed run deploys different weights");
+    }
+    let rounds = std::fs::read_to_string(method.join("rounds.jsonl")).unwrap();
+    assert_eq!(rounds.lines().count(), 3, "one log line per round, none repeated");
+    let result = |root: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(root.join("mosaic-fard-pcea/result.json")).unwrap())
+            .unwrap()
+    };
+    assert_eq!(result(&whole)["per_task"], result(&killed)["per_task"]);
+
+    // A different config is refused, naming the run's saved config.
+    let changed = dir.path().join("changed.toml");
+    std::fs::write(&changed, CONFIG.replace("rounds = 3", "rounds = 4")).unwrap();
+    let o = robofl().arg("simulate").arg("--config").arg(&changed).arg("--out").arg(&killed).output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(stderr.contains("config.json") && stderr.contains("different config"), "{stderr}");
+}
