@@ -115,7 +115,8 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
     // A different config is refused, naming the run's saved config.
     let changed = dir.path().join("changed.toml");
     std::fs::write(&changed, CONFIG.replace("rounds = 3", "rounds = 4")).unwrap();
-    let o = robofl().arg("simulate").arg("--config").arg(&changed).arg("--out").arg(&killed).output().unwrap();
+    let o =
+        robofl().arg("simulate").arg("--config").arg(&changed).arg("--out").arg(&killed).output().unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(stderr.contains("config.json") && stderr.contains("different config"), "{stderr}");

@@ -1,7 +1,8 @@
 //! Demonstrations and the frame sampler.
 //!
-//! A [`Demonstration`] keeps every world state of one episode; frames are cut from it on
-//! demand. A [`TrainingFrame`] is what one sample of the model sees (paper, Method
+//! A [`Demonstration`] keeps one episode: the built-in suite's world states (views are
+//! rendered on demand) or recorded observations (a LeRobot dataset); frames are cut from
+//! it on demand. A [`TrainingFrame`] is what one sample of the model sees (paper, Method
 //! "Three-Path World-Action Architecture" and "Flow-Matching Action Policy"):
 //!
 //! - understanding path: the instruction and the current views (view slots may be masked);
@@ -16,16 +17,38 @@ use serde::{Deserialize, Serialize};
 
 use crate::suite::{perturb, TaskId, TaskSuite, View, World, ACTION_DIM, STATE_DIM};
 
-/// One recorded episode: `worlds[i]` is the state before `actions[i]`; the last world is
-/// the state after the final action.
+/// One episode and the actions taken in it (`actions[t]` is taken at frame `t`; each
+/// action has the data source's real action width).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Demonstration {
+    /// Index into the data source's task list (the suite's tasks, a dataset's tasks).
     pub task: TaskId,
     pub seed: u64,
     pub instruction: String,
-    pub worlds: Vec<World>,
-    pub actions: Vec<[f32; ACTION_DIM]>,
+    pub frames: EpisodeFrames,
+    pub actions: Vec<Vec<f32>>,
     pub succeeded: bool,
+}
+
+/// Where a demonstration's observations come from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum EpisodeFrames {
+    /// The built-in suite: `worlds[t]` is the state before `actions[t]`, the last world
+    /// the state after the final action.
+    Simulated(Vec<World>),
+    /// Recorded observations, one per action.
+    Recorded(RecordedFrames),
+}
+
+/// Observations recorded with an episode, already laid out for the model: images at the
+/// model's size in view-slot order, states normalized.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RecordedFrames {
+    /// Per view slot, one `size × size × 3` image per frame; `None`: the dataset does not
+    /// fill this slot (it stays masked).
+    pub views: Vec<Option<Vec<Vec<u8>>>>,
+    /// Per frame, the (normalized) robot state at its real width.
+    pub states: Vec<Vec<f32>>,
 }
 
 impl Demonstration {
@@ -36,6 +59,24 @@ impl Demonstration {
     pub fn is_empty(&self) -> bool {
         self.actions.is_empty()
     }
+
+    /// Real width of the actions (0 for an empty episode).
+    pub fn action_width(&self) -> usize {
+        self.actions.first().map_or(0, Vec::len)
+    }
+
+    /// Index of the last observation (future frames clamp to it).
+    fn last_frame(&self) -> usize {
+        match &self.frames {
+            EpisodeFrames::Simulated(worlds) => worlds.len() - 1,
+            EpisodeFrames::Recorded(r) => r.states.len() - 1,
+        }
+    }
+}
+
+/// Real action width of a corpus (widest episode; the built-in suite's is `ACTION_DIM`).
+pub fn action_width(demos: &[Demonstration]) -> usize {
+    demos.iter().map(Demonstration::action_width).max().unwrap_or(ACTION_DIM)
 }
 
 /// Which split an episode seed belongs to. Training and evaluation seeds are disjoint by
@@ -87,7 +128,7 @@ pub fn collect_demonstrations(
             while !world.done() {
                 let a = perturb(world.expert_action(), noise, &mut rng);
                 world.step(a);
-                actions.push(a);
+                actions.push(a.to_vec());
                 worlds.push(world.clone());
             }
             if noise <= 0.0 && !world.succeeded {
@@ -97,7 +138,7 @@ pub fn collect_demonstrations(
                 task,
                 seed,
                 instruction: suite.task(task).instruction.clone(),
-                worlds,
+                frames: EpisodeFrames::Simulated(worlds),
                 actions,
                 succeeded: world.succeeded,
             });
@@ -147,20 +188,37 @@ pub struct TrainingFrame {
 }
 
 impl FrameSpec {
-    pub fn real_action_dims(&self) -> usize {
-        ACTION_DIM.min(self.action_dim)
-    }
-
     fn render(&self, world: &World) -> Vec<Option<Vec<u8>>> {
         self.views.iter().map(|v| v.map(|v| world.render(v, self.image_size))).collect()
     }
 
-    pub fn pad_state(&self, world: &World) -> Vec<f32> {
+    /// The recorded views of frame `t`: slots masked by the model stay masked.
+    fn recorded_views(&self, frames: &RecordedFrames, t: usize) -> Vec<Option<Vec<u8>>> {
+        self.views
+            .iter()
+            .enumerate()
+            .map(|(slot, v)| v.and(frames.views.get(slot)?.as_ref()).map(|images| images[t].clone()))
+            .collect()
+    }
+
+    fn views_at(&self, demo: &Demonstration, t: usize) -> Vec<Option<Vec<u8>>> {
+        match &demo.frames {
+            EpisodeFrames::Simulated(worlds) => self.render(&worlds[t]),
+            EpisodeFrames::Recorded(r) => self.recorded_views(r, t),
+        }
+    }
+
+    /// A real state zero-padded (or cut) to the model's state width.
+    pub fn pad(&self, real: &[f32]) -> Vec<f32> {
         let mut s = vec![0.0; self.state_dim];
-        let real = world.state();
-        let n = STATE_DIM.min(self.state_dim);
+        let n = real.len().min(self.state_dim);
         s[..n].copy_from_slice(&real[..n]);
         s
+    }
+
+    pub fn pad_state(&self, world: &World) -> Vec<f32> {
+        let real: [f32; STATE_DIM] = world.state();
+        self.pad(&real)
     }
 
     /// The observation at a live world, given the world `history_stride` steps earlier.
@@ -175,21 +233,29 @@ impl FrameSpec {
 
     /// Frame `t` of a demonstration (`t < demo.len()`).
     pub fn frame(&self, demo: &Demonstration, t: usize) -> TrainingFrame {
-        let last = demo.worlds.len() - 1;
         let past = t.saturating_sub(self.history_stride);
-        let future = (t + self.history_stride).min(last);
+        let future = (t + self.history_stride).min(demo.last_frame());
         let mut actions = vec![0.0; self.chunk * self.action_dim];
         let mut action_valid = vec![false; self.chunk];
-        let real = self.real_action_dims();
         for h in 0..self.chunk {
             if let Some(a) = demo.actions.get(t + h) {
+                let real = a.len().min(self.action_dim);
                 actions[h * self.action_dim..h * self.action_dim + real].copy_from_slice(&a[..real]);
                 action_valid[h] = true;
             }
         }
+        let state = match &demo.frames {
+            EpisodeFrames::Simulated(worlds) => self.pad_state(&worlds[t]),
+            EpisodeFrames::Recorded(r) => self.pad(&r.states[t]),
+        };
         TrainingFrame {
-            observation: self.observe(&demo.instruction, &demo.worlds[t], &demo.worlds[past]),
-            future_views: self.render(&demo.worlds[future]),
+            observation: Observation {
+                instruction: demo.instruction.clone(),
+                views: self.views_at(demo, t),
+                past_views: self.views_at(demo, past),
+                state,
+            },
+            future_views: self.views_at(demo, future),
             actions,
             action_valid,
         }
@@ -224,9 +290,10 @@ mod tests {
         assert_eq!(demos.len(), 12);
         for d in &demos {
             assert!(d.succeeded);
-            assert!(d.worlds.last().unwrap().succeeded);
-            assert!(d.worlds[..d.worlds.len() - 1].iter().all(|w| !w.succeeded));
-            assert_eq!(d.worlds.len(), d.actions.len() + 1);
+            let EpisodeFrames::Simulated(worlds) = &d.frames else { panic!("suite episodes are simulated") };
+            assert!(worlds.last().unwrap().succeeded);
+            assert!(worlds[..worlds.len() - 1].iter().all(|w| !w.succeeded));
+            assert_eq!(worlds.len(), d.actions.len() + 1);
         }
     }
 
@@ -256,8 +323,9 @@ mod tests {
         assert_eq!(f.observation.state.len(), 16);
         assert!(f.observation.views[1].is_none(), "masked view slot stays masked");
         // Future frame clamps to the last world; past frame to t - stride.
-        assert_eq!(f.future_views[0], Some(demo.worlds.last().unwrap().render(View::Top, 16)));
-        assert_eq!(f.observation.past_views[0], Some(demo.worlds[t - 3].render(View::Top, 16)));
+        let EpisodeFrames::Simulated(worlds) = &demo.frames else { panic!("suite episodes are simulated") };
+        assert_eq!(f.future_views[0], Some(worlds.last().unwrap().render(View::Top, 16)));
+        assert_eq!(f.observation.past_views[0], Some(worlds[t - 3].render(View::Top, 16)));
         let first = s.frame(demo, 0);
         assert_eq!(first.observation.past_views, first.observation.views);
     }

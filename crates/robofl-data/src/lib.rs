@@ -5,15 +5,17 @@
 //!   closed-loop success check, deterministic by seed.
 //! - [`tokenizer`]: the instruction tokenizer of the understanding path.
 //! - [`manifest`]: task-silo manifests (which client owns which tasks).
+//! - [`io`]: a policy's input/output contract (observation keys, normalization).
 //! - [`frames`]: demonstrations cut into model-ready frames (views, history for the
 //!   generation path, action chunks with padding masks, padded state/action).
 
 pub mod frames;
+pub mod io;
 pub mod manifest;
 pub mod suite;
 pub mod tokenizer;
 
-pub use frames::{Demonstration, FrameSpec, Observation, TrainingFrame};
+pub use frames::{Demonstration, EpisodeFrames, FrameSpec, Observation, RecordedFrames, TrainingFrame};
 pub use manifest::{Manifest, Owner};
 pub use suite::{Family, TaskId, TaskSuite, World};
 pub use tokenizer::InstructionTokenizer;

@@ -5,7 +5,6 @@ use std::sync::Arc;
 
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::{tensor_store, AdapterKind, TensorMap, TensorStoreError};
-use robofl_data::suite::ACTION_DIM;
 use robofl_data::Demonstration;
 use robofl_model::batch::Batcher;
 use robofl_model::model::{is_action_head_path, is_adapter_path};
@@ -71,6 +70,7 @@ impl Learner {
         seed: u64,
     ) -> Result<Self, robofl_model::config::ConfigError> {
         let spec = base.config.frame_spec()?;
+        let action_width = robofl_data::frames::action_width(&demos);
         let loader = FrameLoader::new(demos, spec, seed);
         let mut l = Learner {
             base: base.clone(),
@@ -79,7 +79,7 @@ impl Learner {
             optimizer: AdamW::new(optim),
             frames: loader.frames(),
             loader,
-            batcher: Batcher::new(&base.config, ACTION_DIM),
+            batcher: Batcher::new(&base.config, action_width),
             batch_size,
         };
         l.set_kind(kind, seed);

@@ -219,7 +219,8 @@ pub fn fit(
     on_step: impl FnMut(&StepLog),
 ) -> Result<(WorldActionModel, AdamW, Vec<StepLog>), ConfigError> {
     let spec = model.config.frame_spec()?;
-    let batcher = Batcher::new(&model.config, robofl_data::suite::ACTION_DIM);
+    let demos: Arc<[Demonstration]> = demos.into();
+    let batcher = Batcher::new(&model.config, robofl_data::frames::action_width(&demos));
     let mut loader = FrameLoader::new(demos, spec, config.seed);
     let mut optimizer = AdamW::new(optim);
     let (model, logs) =

@@ -1,0 +1,617 @@
+//! A LeRobot dataset's metadata and raw frames.
+//!
+//! | | v3.0 | v2.1 |
+//! |---|---|---|
+//! | frames | `data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet`, many episodes per file | `data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet`, one per episode |
+//! | episodes | `meta/episodes/chunk-*/file-*.parquet` (`episode_index`, `tasks`, `length`, `data/chunk_index`, `data/file_index`) | `meta/episodes.jsonl` (`episode_index`, `tasks`, `length`) |
+//! | tasks | `meta/tasks.parquet` (task string as the pandas index, `task_index`) | `meta/tasks.jsonl` (`task_index`, `task`) |
+//! | stats | `meta/stats.json` | `meta/stats.json` if present, else `meta/episodes_stats.jsonl` aggregated |
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use robofl_data::io::FeatureStats;
+use serde::Deserialize;
+
+use crate::table::{cell, read_rows, Value};
+use crate::LeRobotError;
+
+/// Dtypes robofl reads; anything else in `info.json` is refused by name.
+pub const KNOWN_DTYPES: &str = "float32, float64, int64, int32, bool, string, image, video";
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct Feature {
+    pub dtype: String,
+    pub shape: Vec<usize>,
+    #[serde(default)]
+    pub names: Option<serde_json::Value>,
+}
+
+impl Feature {
+    pub fn is_image(&self) -> bool {
+        self.dtype == "image" || self.dtype == "video"
+    }
+
+    /// (height, width, channels) of an image feature, from its shape and axis names.
+    pub fn image_hwc(&self) -> Option<(usize, usize, usize)> {
+        if self.shape.len() != 3 {
+            return None;
+        }
+        let names: Vec<String> = match &self.names {
+            Some(serde_json::Value::Array(a)) => {
+                a.iter().filter_map(|v| v.as_str().map(str::to_string)).collect()
+            }
+            _ => Vec::new(),
+        };
+        let channels_first = names.first().is_some_and(|n| n.starts_with('c'))
+            || (names.is_empty() && self.shape[0] <= 4 && self.shape[2] > 4);
+        let s = &self.shape;
+        Some(if channels_first { (s[1], s[2], s[0]) } else { (s[0], s[1], s[2]) })
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct DatasetInfo {
+    pub codebase_version: String,
+    pub fps: f64,
+    pub total_episodes: usize,
+    pub total_frames: usize,
+    #[serde(default)]
+    pub total_tasks: usize,
+    pub chunks_size: usize,
+    pub data_path: String,
+    #[serde(default)]
+    pub video_path: Option<String>,
+    #[serde(default)]
+    pub robot_type: Option<String>,
+    pub features: BTreeMap<String, Feature>,
+}
+
+/// Dataset layout generation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Version {
+    V21,
+    V30,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeMeta {
+    pub index: usize,
+    pub tasks: Vec<String>,
+    pub length: usize,
+    /// Data file holding the episode's frames, relative to the dataset root.
+    pub data_file: String,
+}
+
+/// The frames of one episode, columns as read (before any normalization).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeFrames {
+    pub episode: usize,
+    pub frame_index: Vec<usize>,
+    pub task_index: Vec<usize>,
+    /// Numeric features by key, one vector per frame.
+    pub vectors: BTreeMap<String, Vec<Vec<f32>>>,
+    /// Image features by key, one encoded image (PNG/JPEG bytes) per frame.
+    pub images: BTreeMap<String, Vec<Vec<u8>>>,
+}
+
+pub struct LeRobotDataset {
+    pub root: PathBuf,
+    pub info: DatasetInfo,
+    pub version: Version,
+    /// task_index → task string (the instruction).
+    pub tasks: Vec<String>,
+    pub episodes: Vec<EpisodeMeta>,
+    pub stats: BTreeMap<String, FeatureStats>,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(file: &Path) -> Result<T, LeRobotError> {
+    let text =
+        std::fs::read_to_string(file).map_err(|source| LeRobotError::Io { file: file.into(), source })?;
+    serde_json::from_str(&text).map_err(|e| LeRobotError::Json { file: file.into(), message: e.to_string() })
+}
+
+fn read_jsonl(file: &Path) -> Result<Vec<serde_json::Value>, LeRobotError> {
+    let text =
+        std::fs::read_to_string(file).map_err(|source| LeRobotError::Io { file: file.into(), source })?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| LeRobotError::Json {
+                file: file.into(),
+                message: format!("line {}: {e}", i + 1),
+            })
+        })
+        .collect()
+}
+
+/// Fill `{name:0Nd}` / `{name}` placeholders of a LeRobot path template.
+pub fn format_path(template: &str, values: &[(&str, u64)], file: &Path) -> Result<String, LeRobotError> {
+    let mut out = String::new();
+    let mut rest = template;
+    while let Some(open) = rest.find('{') {
+        out.push_str(&rest[..open]);
+        let close = rest[open..].find('}').ok_or_else(|| {
+            LeRobotError::field(file, "data_path", format!("unterminated placeholder in '{template}'"))
+        })? + open;
+        let spec = &rest[open + 1..close];
+        let (name, format) = spec.split_once(':').unwrap_or((spec, ""));
+        let value = values.iter().find(|(n, _)| *n == name).map(|(_, v)| *v).ok_or_else(|| {
+            LeRobotError::field(
+                file,
+                "data_path",
+                format!("unknown placeholder '{{{name}}}' in '{template}'"),
+            )
+        })?;
+        let width: usize = format.trim_start_matches('0').trim_end_matches('d').parse().unwrap_or(0);
+        out.push_str(&format!("{value:0width$}"));
+        rest = &rest[close + 1..];
+    }
+    out.push_str(rest);
+    Ok(out)
+}
+
+fn stats_from_json(
+    file: &Path,
+    value: &serde_json::Value,
+) -> Result<BTreeMap<String, FeatureStats>, LeRobotError> {
+    let obj = value
+        .as_object()
+        .ok_or_else(|| LeRobotError::Json { file: file.into(), message: "stats must be an object".into() })?;
+    let mut out = BTreeMap::new();
+    for (key, s) in obj {
+        let get = |name: &str| -> Result<Vec<f32>, LeRobotError> {
+            let v =
+                s.get(name).ok_or_else(|| LeRobotError::field(file, format!("{key}.{name}"), "missing"))?;
+            flatten_numbers(v)
+                .ok_or_else(|| LeRobotError::field(file, format!("{key}.{name}"), "not numeric"))
+        };
+        if s.get("mean").is_none() {
+            continue;
+        }
+        out.insert(
+            key.clone(),
+            FeatureStats { mean: get("mean")?, std: get("std")?, min: get("min")?, max: get("max")? },
+        );
+    }
+    Ok(out)
+}
+
+fn flatten_numbers(v: &serde_json::Value) -> Option<Vec<f32>> {
+    match v {
+        serde_json::Value::Number(n) => Some(vec![n.as_f64()? as f32]),
+        serde_json::Value::Array(a) => {
+            let mut out = Vec::new();
+            for x in a {
+                out.extend(flatten_numbers(x)?);
+            }
+            Some(out)
+        }
+        _ => None,
+    }
+}
+
+/// Pool per-episode statistics (counts as weights; the variance of the union).
+fn aggregate_stats(episodes: &[(f64, BTreeMap<String, FeatureStats>)]) -> BTreeMap<String, FeatureStats> {
+    let mut out = BTreeMap::new();
+    let Some((_, first)) = episodes.first() else { return out };
+    for key in first.keys() {
+        let parts: Vec<(f64, &FeatureStats)> =
+            episodes.iter().filter_map(|(n, m)| m.get(key).map(|s| (*n, s))).collect();
+        let d = parts[0].1.dims();
+        let total: f64 = parts.iter().map(|(n, _)| n).sum();
+        let mut mean = vec![0f64; d];
+        for (n, s) in &parts {
+            for (acc, m) in mean.iter_mut().zip(&s.mean) {
+                *acc += n * *m as f64 / total;
+            }
+        }
+        let mut var = vec![0f64; d];
+        for (n, s) in &parts {
+            for i in 0..d.min(s.dims()) {
+                let (m, sd) = (s.mean[i] as f64, s.std[i] as f64);
+                var[i] += n * (sd * sd + (m - mean[i]).powi(2)) / total;
+            }
+        }
+        let fold = |pick: fn(&FeatureStats) -> &Vec<f32>, f: fn(f32, f32) -> f32| -> Vec<f32> {
+            (0..d).map(|i| parts.iter().map(|(_, s)| pick(s)[i]).reduce(f).unwrap_or(0.0)).collect()
+        };
+        out.insert(
+            key.clone(),
+            FeatureStats {
+                mean: mean.iter().map(|&v| v as f32).collect(),
+                std: var.iter().map(|v| v.sqrt() as f32).collect(),
+                min: fold(|s| &s.min, f32::min),
+                max: fold(|s| &s.max, f32::max),
+            },
+        );
+    }
+    out
+}
+
+impl LeRobotDataset {
+    /// Read the metadata of the dataset at `root` (frames are read per episode).
+    pub fn open(root: &Path) -> Result<Self, LeRobotError> {
+        let info_file = root.join("meta/info.json");
+        let info: DatasetInfo = read_json(&info_file)?;
+        let version = match info.codebase_version.as_str() {
+            "v3.0" => Version::V30,
+            "v2.1" => Version::V21,
+            other => return Err(LeRobotError::Version { file: info_file, found: other.to_string() }),
+        };
+        for (key, f) in &info.features {
+            let known = ["float32", "float64", "int64", "int32", "bool", "string", "image", "video"];
+            if !known.contains(&f.dtype.as_str()) {
+                return Err(LeRobotError::UnknownDtype {
+                    file: info_file.clone(),
+                    feature: key.clone(),
+                    dtype: f.dtype.clone(),
+                    known: KNOWN_DTYPES,
+                });
+            }
+            if f.is_image() && f.image_hwc().is_none() {
+                return Err(LeRobotError::field(
+                    &info_file,
+                    format!("features.{key}.shape"),
+                    format!("an image needs 3 axes, found {:?}", f.shape),
+                ));
+            }
+        }
+        if info.chunks_size == 0 {
+            return Err(LeRobotError::field(&info_file, "chunks_size", "must be at least 1"));
+        }
+        let (tasks, episodes) = match version {
+            Version::V30 => (Self::tasks_v30(root)?, Self::episodes_v30(root)?),
+            Version::V21 => (Self::tasks_v21(root)?, Self::episodes_v21(root, &info, &info_file)?),
+        };
+        let stats_file = root.join("meta/stats.json");
+        let stats = if stats_file.exists() {
+            stats_from_json(&stats_file, &read_json(&stats_file)?)?
+        } else if version == Version::V21 {
+            let file = root.join("meta/episodes_stats.jsonl");
+            let mut per_episode = Vec::new();
+            for line in read_jsonl(&file)? {
+                let s = line.get("stats").ok_or_else(|| LeRobotError::field(&file, "stats", "missing"))?;
+                let stats = stats_from_json(&file, s)?;
+                let count = s
+                    .as_object()
+                    .and_then(|o| o.values().find_map(|v| v.get("count")))
+                    .and_then(flatten_numbers)
+                    .and_then(|c| c.first().copied())
+                    .unwrap_or(1.0) as f64;
+                per_episode.push((count, stats));
+            }
+            aggregate_stats(&per_episode)
+        } else {
+            return Err(LeRobotError::Io {
+                file: stats_file,
+                source: std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "normalization statistics are missing",
+                ),
+            });
+        };
+        Ok(LeRobotDataset { root: root.to_path_buf(), info, version, tasks, episodes, stats })
+    }
+
+    fn tasks_v30(root: &Path) -> Result<Vec<String>, LeRobotError> {
+        let file = root.join("meta/tasks.parquet");
+        let (columns, rows) = read_rows(&file, None)?;
+        // pandas writes the task string as the index column; newer writers may name it.
+        let text_column = ["task", "__index_level_0__"]
+            .into_iter()
+            .find(|c| columns.iter().any(|x| x == c))
+            .ok_or_else(|| LeRobotError::field(&file, "task", "no task string column"))?;
+        Self::task_table(
+            &file,
+            rows.iter().map(|r| (r.get("task_index").cloned(), r.get(text_column).cloned())),
+        )
+    }
+
+    fn tasks_v21(root: &Path) -> Result<Vec<String>, LeRobotError> {
+        let file = root.join("meta/tasks.jsonl");
+        let lines = read_jsonl(&file)?;
+        let rows = lines.iter().map(|l| {
+            (
+                l.get("task_index").and_then(|v| v.as_i64()).map(Value::Int),
+                l.get("task").and_then(|v| v.as_str()).map(|s| Value::Str(s.into())),
+            )
+        });
+        Self::task_table(&file, rows)
+    }
+
+    fn task_table(
+        file: &Path,
+        rows: impl Iterator<Item = (Option<Value>, Option<Value>)>,
+    ) -> Result<Vec<String>, LeRobotError> {
+        let mut by_index = BTreeMap::new();
+        for (index, text) in rows {
+            let index = index
+                .and_then(|v| v.as_i64())
+                .ok_or_else(|| LeRobotError::field(file, "task_index", "missing or not an integer"))?;
+            let text = text
+                .and_then(|v| v.as_str().map(str::to_string))
+                .ok_or_else(|| LeRobotError::field(file, "task", "missing or not a string"))?;
+            by_index.insert(index as usize, text);
+        }
+        if by_index.keys().copied().ne(0..by_index.len()) {
+            return Err(LeRobotError::field(file, "task_index", "indices are not 0..n"));
+        }
+        Ok(by_index.into_values().collect())
+    }
+
+    fn episodes_v30(root: &Path) -> Result<Vec<EpisodeMeta>, LeRobotError> {
+        let dir = root.join("meta/episodes");
+        let mut files = Vec::new();
+        let chunks =
+            std::fs::read_dir(&dir).map_err(|source| LeRobotError::Io { file: dir.clone(), source })?;
+        for chunk in chunks.flatten() {
+            for f in std::fs::read_dir(chunk.path()).into_iter().flatten().flatten() {
+                if f.path().extension().is_some_and(|e| e == "parquet") {
+                    files.push(f.path());
+                }
+            }
+        }
+        files.sort();
+        let wanted = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index"];
+        let mut out = Vec::new();
+        for file in files {
+            let (_, rows) = read_rows(&file, Some(&wanted))?;
+            for r in &rows {
+                let int = |c: &str| -> Result<usize, LeRobotError> {
+                    cell(&file, r, c)?
+                        .as_i64()
+                        .map(|v| v as usize)
+                        .ok_or_else(|| LeRobotError::field(&file, c, "not an integer"))
+                };
+                let tasks = cell(&file, r, "tasks")?
+                    .as_str_vec()
+                    .ok_or_else(|| LeRobotError::field(&file, "tasks", "not a list of strings"))?;
+                let (chunk, data_file) = (int("data/chunk_index")?, int("data/file_index")?);
+                out.push(EpisodeMeta {
+                    index: int("episode_index")?,
+                    tasks,
+                    length: int("length")?,
+                    data_file: format!("data/chunk-{chunk:03}/file-{data_file:03}.parquet"),
+                });
+            }
+        }
+        Self::check_episodes(&dir, out)
+    }
+
+    fn episodes_v21(
+        root: &Path,
+        info: &DatasetInfo,
+        info_file: &Path,
+    ) -> Result<Vec<EpisodeMeta>, LeRobotError> {
+        let file = root.join("meta/episodes.jsonl");
+        let mut out = Vec::new();
+        for l in read_jsonl(&file)? {
+            let index = l
+                .get("episode_index")
+                .and_then(|v| v.as_u64())
+                .ok_or_else(|| LeRobotError::field(&file, "episode_index", "missing or not an integer"))?;
+            let length = l
+                .get("length")
+                .and_then(|v| v.as_u64())
+                .ok_or_else(|| LeRobotError::field(&file, "length", "missing or not an integer"))?;
+            let tasks = l
+                .get("tasks")
+                .and_then(|v| v.as_array())
+                .and_then(|a| a.iter().map(|t| t.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
+                .ok_or_else(|| LeRobotError::field(&file, "tasks", "missing or not a list of strings"))?;
+            let chunk = index / info.chunks_size as u64;
+            let data_file = format_path(
+                &info.data_path,
+                &[("episode_chunk", chunk), ("episode_index", index)],
+                info_file,
+            )?;
+            out.push(EpisodeMeta { index: index as usize, tasks, length: length as usize, data_file });
+        }
+        Self::check_episodes(&file, out)
+    }
+
+    fn check_episodes(file: &Path, mut episodes: Vec<EpisodeMeta>) -> Result<Vec<EpisodeMeta>, LeRobotError> {
+        episodes.sort_by_key(|e| e.index);
+        if episodes.is_empty() {
+            return Err(LeRobotError::Invalid {
+                file: file.into(),
+                message: "the dataset has no episodes".into(),
+            });
+        }
+        if let Some(w) = episodes.windows(2).find(|w| w[0].index == w[1].index) {
+            return Err(LeRobotError::field(
+                file,
+                "episode_index",
+                format!("episode {} appears twice", w[0].index),
+            ));
+        }
+        Ok(episodes)
+    }
+
+    pub fn feature(&self, key: &str) -> Result<&Feature, LeRobotError> {
+        self.info.features.get(key).ok_or_else(|| {
+            LeRobotError::field(
+                self.root.join("meta/info.json"),
+                format!("features.{key}"),
+                format!(
+                    "no such feature (the dataset has: {})",
+                    self.info.features.keys().cloned().collect::<Vec<_>>().join(", ")
+                ),
+            )
+        })
+    }
+
+    /// Read the frames of every episode in `episodes` (indices into [`Self::episodes`]),
+    /// with the numeric features `vectors` and image features `images`. Each data file is
+    /// read once.
+    pub fn read_episodes(
+        &self,
+        episodes: &[usize],
+        vectors: &[&str],
+        images: &[&str],
+    ) -> Result<Vec<EpisodeFrames>, LeRobotError> {
+        let info_file = self.root.join("meta/info.json");
+        for key in images {
+            let f = self.feature(key)?;
+            if f.dtype == "video" {
+                return Err(LeRobotError::Video { file: info_file, feature: key.to_string() });
+            }
+            if f.dtype != "image" {
+                return Err(LeRobotError::field(
+                    &info_file,
+                    format!("features.{key}"),
+                    format!("is '{}', not an image", f.dtype),
+                ));
+            }
+        }
+        for key in vectors {
+            let f = self.feature(key)?;
+            if !matches!(f.dtype.as_str(), "float32" | "float64" | "int64" | "int32" | "bool") {
+                return Err(LeRobotError::field(
+                    &info_file,
+                    format!("features.{key}"),
+                    format!("is '{}', not numeric", f.dtype),
+                ));
+            }
+        }
+        let mut by_file: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+        for &e in episodes {
+            by_file.entry(self.episodes[e].data_file.as_str()).or_default().push(e);
+        }
+        let mut columns: Vec<&str> = vec!["episode_index", "frame_index", "task_index"];
+        columns.extend(vectors);
+        columns.extend(images);
+        let mut out: BTreeMap<usize, EpisodeFrames> = BTreeMap::new();
+        for (relative, members) in by_file {
+            let file = self.root.join(relative);
+            let (present, rows) = read_rows(&file, Some(&columns))?;
+            if let Some(missing) = columns.iter().find(|c| !present.iter().any(|p| p == *c)) {
+                return Err(LeRobotError::field(&file, *missing, "column is missing"));
+            }
+            for &e in &members {
+                let meta = &self.episodes[e];
+                let mut frames = EpisodeFrames {
+                    episode: meta.index,
+                    frame_index: Vec::new(),
+                    task_index: Vec::new(),
+                    vectors: vectors.iter().map(|k| (k.to_string(), Vec::new())).collect(),
+                    images: images.iter().map(|k| (k.to_string(), Vec::new())).collect(),
+                };
+                for r in rows
+                    .iter()
+                    .filter(|r| r.get("episode_index").and_then(Value::as_i64) == Some(meta.index as i64))
+                {
+                    let int = |c: &str| -> Result<usize, LeRobotError> {
+                        cell(&file, r, c)?
+                            .as_i64()
+                            .map(|v| v as usize)
+                            .ok_or_else(|| LeRobotError::field(&file, c, "not an integer"))
+                    };
+                    frames.frame_index.push(int("frame_index")?);
+                    frames.task_index.push(int("task_index")?);
+                    for key in vectors {
+                        let expected: usize = self.info.features[*key].shape.iter().product();
+                        let v = cell(&file, r, key)?
+                            .as_f32_vec()
+                            .ok_or_else(|| LeRobotError::field(&file, *key, "not a numeric vector"))?;
+                        if v.len() != expected {
+                            return Err(LeRobotError::field(
+                                &file,
+                                *key,
+                                format!(
+                                    "episode {} frame {}: {} values, info.json says shape {:?}",
+                                    meta.index,
+                                    frames.frame_index.len() - 1,
+                                    v.len(),
+                                    self.info.features[*key].shape
+                                ),
+                            ));
+                        }
+                        frames.vectors.get_mut(*key).expect("initialised").push(v);
+                    }
+                    for key in images {
+                        let bytes = self.image_bytes(&file, r, key)?;
+                        frames.images.get_mut(*key).expect("initialised").push(bytes);
+                    }
+                }
+                if frames.frame_index.len() != meta.length {
+                    return Err(LeRobotError::field(
+                        &file,
+                        "episode_index",
+                        format!(
+                            "episode {} has {} frames here, its metadata says {}",
+                            meta.index,
+                            frames.frame_index.len(),
+                            meta.length
+                        ),
+                    ));
+                }
+                if let Some(task) = frames.task_index.iter().find(|&&t| t >= self.tasks.len()) {
+                    return Err(LeRobotError::field(
+                        &file,
+                        "task_index",
+                        format!("task {task} is not in the task table"),
+                    ));
+                }
+                out.insert(e, frames);
+            }
+        }
+        Ok(episodes.iter().map(|e| out.remove(e).expect("every episode was read")).collect())
+    }
+
+    /// Encoded bytes of an image cell: `{bytes, path}` (bytes embedded, or a file relative
+    /// to the dataset root).
+    fn image_bytes(
+        &self,
+        file: &Path,
+        row: &BTreeMap<String, Value>,
+        key: &str,
+    ) -> Result<Vec<u8>, LeRobotError> {
+        match cell(file, row, key)? {
+            Value::Struct(s) => match (s.get("bytes"), s.get("path")) {
+                (Some(Value::Bytes(b)), _) if !b.is_empty() => Ok(b.clone()),
+                (_, Some(Value::Str(p))) => {
+                    let path = self.root.join(p);
+                    std::fs::read(&path).map_err(|source| LeRobotError::Io { file: path, source })
+                }
+                _ => Err(LeRobotError::field(file, key, "image cell has neither bytes nor a path")),
+            },
+            Value::Bytes(b) => Ok(b.clone()),
+            _ => Err(LeRobotError::field(file, key, "not an image cell ({bytes, path})")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn path_templates_fill_zero_padded_placeholders() {
+        let f = Path::new("info.json");
+        let t = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet";
+        assert_eq!(
+            format_path(t, &[("episode_chunk", 1), ("episode_index", 1042)], f).unwrap(),
+            "data/chunk-001/episode_001042.parquet"
+        );
+        let err = format_path("x/{nope}.parquet", &[], f).unwrap_err().to_string();
+        assert!(err.contains("nope") && err.contains("info.json"), "{err}");
+    }
+
+    #[test]
+    fn pooled_stats_equal_stats_of_the_union() {
+        let a = vec![vec![1.0f32], vec![3.0]];
+        let b = vec![vec![10.0f32], vec![20.0], vec![30.0]];
+        let union: Vec<Vec<f32>> = a.iter().chain(&b).cloned().collect();
+        let per = |rows: &Vec<Vec<f32>>| {
+            (rows.len() as f64, [("x".to_string(), FeatureStats::of(rows))].into_iter().collect())
+        };
+        let pooled = aggregate_stats(&[per(&a), per(&b)]);
+        let want = FeatureStats::of(&union);
+        assert!((pooled["x"].mean[0] - want.mean[0]).abs() < 1e-5);
+        assert!((pooled["x"].std[0] - want.std[0]).abs() < 1e-4);
+        assert_eq!((pooled["x"].min[0], pooled["x"].max[0]), (1.0, 30.0));
+    }
+}
