@@ -39,13 +39,52 @@ enum WeightsChoice {
 
 #[derive(clap::Args, Clone)]
 struct DataArgs {
-    /// Tasks: `all`, or a comma-separated list of task names and family names
-    /// (reach, press, push, pick-place).
+    /// Tasks: `all`, or a comma-separated list of task names (and, on the built-in suite,
+    /// family names: reach, press, push, pick-place).
     #[arg(long, default_value = "all")]
     tasks: String,
-    /// Demonstrations recorded per task.
+    /// Demonstrations recorded per task (built-in suite).
     #[arg(long, default_value_t = 24)]
     episodes: usize,
+    /// Train on this LeRobot dataset (v3.0 or v2.1 root) instead of the built-in suite.
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Dataset image feature for each model view slot, comma-separated (`masked` for an
+    /// empty slot); default: the dataset's image features in order.
+    #[arg(long)]
+    views: Option<String>,
+    /// Dataset state feature.
+    #[arg(long, default_value = "observation.state")]
+    state: String,
+    /// Dataset action feature.
+    #[arg(long, default_value = "action")]
+    action: String,
+    #[arg(long, value_enum, default_value = "mean-std")]
+    normalization: NormalizationChoice,
+    /// Absolute actions, or actions relative to the state (leading --delta-dims dims).
+    #[arg(long, value_enum, default_value = "absolute")]
+    actions: ActionChoice,
+    #[arg(long, default_value_t = 0)]
+    delta_dims: usize,
+    /// Select the tasks of one owner of this manifest (with --owner).
+    #[arg(long)]
+    manifest: Option<String>,
+    /// Manifest owner: a client name, `client<k>`, or `server`.
+    #[arg(long)]
+    owner: Option<String>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum NormalizationChoice {
+    MeanStd,
+    MinMax,
+    Identity,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ActionChoice {
+    Absolute,
+    Delta,
 }
 
 #[derive(Subcommand)]
@@ -68,6 +107,13 @@ enum Command {
         /// Use this base checkpoint directory instead of pretraining one.
         #[arg(long)]
         base: Option<PathBuf>,
+        /// Train on this LeRobot dataset instead of the built-in suite (its `[dataset]`
+        /// settings otherwise come from the config); pair it with --manifest.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        /// Task-silo manifest (embedded name or TOML file), overriding the config.
+        #[arg(long)]
+        manifest: Option<String>,
     },
     /// Communication and resource accounting per client and round.
     Comm {
@@ -160,6 +206,25 @@ enum Command {
     },
     /// List the built-in task suite.
     Tasks,
+    /// Serve a checkpoint as an openpi-compatible policy server (websocket, msgpack with
+    /// numpy arrays): `openpi_client.websocket_client_policy.WebsocketClientPolicy`
+    /// connects to it unmodified.
+    Serve {
+        /// Base checkpoint directory.
+        #[arg(long)]
+        base: PathBuf,
+        /// Adapter checkpoint (directory or adapter.safetensors).
+        #[arg(long)]
+        adapter: Option<PathBuf>,
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// 0 picks a free port (printed on the first line).
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Seed of each connection's flow-matching noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 #[derive(clap::Args, Clone)]
@@ -259,6 +324,87 @@ impl From<&TrainSteps> for Schedule {
     }
 }
 
+/// Demonstrations from the built-in suite or a LeRobot dataset, and (for a dataset) the
+/// I/O contract a policy trained on them is served under.
+fn training_data(
+    suite: &TaskSuite,
+    data: &DataArgs,
+    config: &ModelConfig,
+    seed: u64,
+    noise: f32,
+) -> Result<(Vec<robofl_data::Demonstration>, Option<robofl_data::io::PolicyIo>)> {
+    let owner_tasks = match (&data.manifest, &data.owner) {
+        (Some(m), Some(owner)) => {
+            let manifest = robofl_data::Manifest::load(m)?;
+            let tasks = if owner == "server" {
+                manifest.server.tasks.clone()
+            } else {
+                let k = (0..manifest.num_clients())
+                    .find(|&k| manifest.client_name(k) == *owner || format!("client{k}") == *owner)
+                    .with_context(|| format!("manifest '{m}' has no owner '{owner}'"))?;
+                manifest.clients[k].tasks.clone()
+            };
+            Some(tasks)
+        }
+        (None, None) => None,
+        _ => bail!("--manifest and --owner go together"),
+    };
+    let Some(path) = &data.dataset else {
+        config.frame_spec()?;
+        let tasks = match owner_tasks {
+            Some(names) => select_tasks(suite, &names.join(","))?,
+            None => select_tasks(suite, &data.tasks)?,
+        };
+        return Ok((collect_demonstrations(suite, &tasks, data.episodes, seed, noise), None));
+    };
+    use robofl_data::io::{ActionMode, Normalization};
+    let dataset = robofl_lerobot::DatasetConfig {
+        path: path.display().to_string(),
+        views: data
+            .views
+            .as_deref()
+            .map(|v| v.split(',').map(|s| s.trim().to_string()).collect())
+            .unwrap_or_default(),
+        state: data.state.clone(),
+        action: data.action.clone(),
+        normalization: match data.normalization {
+            NormalizationChoice::MeanStd => Normalization::MeanStd,
+            NormalizationChoice::MinMax => Normalization::MinMax,
+            NormalizationChoice::Identity => Normalization::Identity,
+        },
+        actions: match data.actions {
+            ActionChoice::Absolute => ActionMode::Absolute,
+            ActionChoice::Delta => ActionMode::Delta,
+        },
+        delta_dims: data.delta_dims,
+    };
+    let tasks: Option<Vec<String>> = owner_tasks.or_else(|| {
+        (data.tasks != "all").then(|| data.tasks.split(',').map(|s| s.trim().to_string()).collect())
+    });
+    // Views are slots of the model; the dataset fills them by feature key.
+    let spec = config.frame_spec_for_dataset();
+    let loaded = robofl_lerobot::load_demonstrations(&dataset, &spec, tasks.as_deref())?;
+    if loaded.io.state_dim > config.state_dim || loaded.io.action_dim > config.action_dim {
+        bail!(
+            "{}: state width {} / action width {} exceed the model's {} / {}",
+            path.display(),
+            loaded.io.state_dim,
+            loaded.io.action_dim,
+            config.state_dim,
+            config.action_dim
+        );
+    }
+    Ok((loaded.demonstrations, Some(loaded.io)))
+}
+
+/// `policy_io.json` next to a checkpoint trained on a dataset.
+fn write_policy_io(dir: &Path, io: Option<&robofl_data::io::PolicyIo>) -> Result<()> {
+    let Some(io) = io else { return Ok(()) };
+    let file = dir.join(robofl_serve::POLICY_IO_FILE);
+    robofl_adapters::tensor_store::write_atomically(&file, serde_json::to_string_pretty(io)?.as_bytes())
+        .with_context(|| format!("writing {}", file.display()))
+}
+
 fn run_training(
     model: WorldActionModel,
     demos: &[robofl_data::Demonstration],
@@ -300,8 +446,12 @@ fn main() {
     if let Err(e) = run(Cli::parse()) {
         let mut msg = e.to_string();
         for cause in e.chain().skip(1) {
-            msg.push_str(": ");
-            msg.push_str(&cause.to_string());
+            // thiserror's transparent and `{0}` wrappers repeat their source's text.
+            let cause = cause.to_string();
+            if !msg.contains(&cause) {
+                msg.push_str(": ");
+                msg.push_str(&cause);
+            }
         }
         eprintln!("robofl: {msg}");
         std::process::exit(1);
@@ -312,13 +462,35 @@ fn run(cli: Cli) -> Result<()> {
     let suite = TaskSuite::builtin();
     let device = robofl_model::default_device();
     match cli.command {
-        Command::Simulate { config, out, methods, rounds, base } => {
-            simulate(config, out, methods, rounds, base)?
+        Command::Simulate { config, out, methods, rounds, base, dataset, manifest } => {
+            simulate(config, out, methods, rounds, base, dataset, manifest)?
         }
         Command::Comm { model, method, experts, client_experts, rank } => {
             comm(&model, &method, experts, client_experts, rank)?
         }
         Command::Convert { moe, out, rank, weights } => convert(&moe, &out, rank, weights)?,
+        Command::Serve { base, adapter, host, port, seed } => {
+            let policy = robofl_serve::ServedPolicy::load(&base, adapter.as_deref(), &device)?;
+            let listener = std::net::TcpListener::bind((host.as_str(), port))
+                .with_context(|| format!("binding {host}:{port}"))?;
+            let io = &policy.io;
+            println!("listening on ws://{}", listener.local_addr()?);
+            println!(
+                "model '{}' from {}; images {:?} at {}x{}, state '{}' ({}), actions {} x {}",
+                policy.model.config.name,
+                policy.checkpoint,
+                io.image_keys.iter().flatten().collect::<Vec<_>>(),
+                io.image_size,
+                io.image_size,
+                io.state_key,
+                io.state_dim,
+                policy.model.config.chunk_size,
+                io.action_dim
+            );
+            std::io::stdout().flush()?;
+            let config = robofl_serve::ServerConfig { seed, ..Default::default() };
+            robofl_serve::serve(listener, policy, config, |line| eprintln!("{line}"))?;
+        }
         Command::Tasks => {
             println!("{:<4} {:<18} {:<11} instruction", "id", "task", "family");
             for (i, t) in suite.tasks.iter().enumerate() {
@@ -327,9 +499,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Pretrain { model, out, data, schedule, noise } => {
             let config = ModelConfig::load(&model)?;
-            config.frame_spec()?;
-            let tasks = select_tasks(&suite, &data.tasks)?;
-            let demos = collect_demonstrations(&suite, &tasks, data.episodes, schedule.seed ^ 0x9e37, noise);
+            let (demos, io) = training_data(&suite, &data, &config, schedule.seed ^ 0x9e37, noise)?;
             let frames: usize = demos.iter().map(|d| d.len()).sum();
             println!(
                 "pretraining '{}' on {} demonstrations ({frames} frames), action noise {noise}",
@@ -342,20 +512,21 @@ fn run(cli: Cli) -> Result<()> {
                     .with_scope(TrainScope::Full);
             let (model, opt, logs) = run_training(model, &demos, (&schedule).into(), "pretrain")?;
             checkpoint::save_base(&out.join(BASE_FILE), &model)?;
+            write_policy_io(&out, io.as_ref())?;
             opt.save(&out.join(OPTIMIZER_FILE))?;
             write_log(&out.join("train_log.jsonl"), &logs)?;
             println!("saved {} in {:.1}s", out.join(BASE_FILE).display(), started.elapsed().as_secs_f64());
         }
         Command::Train { adapter: AdapterChoice::Lora, base, out, data, schedule, rank, alpha, dropout } => {
             let base_model = checkpoint::load_base(&base.join(BASE_FILE), &device.clone().autodiff())?;
-            let tasks = select_tasks(&suite, &data.tasks)?;
-            let demos = collect_demonstrations(&suite, &tasks, data.episodes, schedule.seed ^ 0x1a2b, 0.0);
+            let (demos, io) = training_data(&suite, &data, &base_model.config, schedule.seed ^ 0x1a2b, 0.0)?;
             let kind = AdapterKind::Lora(LoraConfig { rank, alpha, dropout });
             let model =
                 base_model.with_adapters(&kind, schedule.seed).with_scope(TrainScope::AdaptersAndHead);
             let started = Instant::now();
             let (model, opt, logs) = run_training(model, &demos, (&schedule).into(), "lora")?;
             checkpoint::save_adapter(&out.join(ADAPTER_FILE), &model, &kind)?;
+            write_policy_io(&out, io.as_ref())?;
             opt.save(&out.join(OPTIMIZER_FILE))?;
             write_log(&out.join("train_log.jsonl"), &logs)?;
             println!("saved {} in {:.1}s", out.join(ADAPTER_FILE).display(), started.elapsed().as_secs_f64());
@@ -394,6 +565,8 @@ fn simulate(
     methods: Option<String>,
     rounds: Option<usize>,
     base: Option<PathBuf>,
+    dataset: Option<PathBuf>,
+    manifest: Option<String>,
 ) -> Result<()> {
     use robofl_federation::simulate::{self, Progress, SimulateConfig};
     let mut config = match &config {
@@ -410,6 +583,14 @@ fn simulate(
     }
     if let Some(b) = base {
         config.base.checkpoint = b.display().to_string();
+    }
+    if let Some(d) = dataset {
+        let mut section = config.dataset.take().unwrap_or_default();
+        section.path = d.display().to_string();
+        config.dataset = Some(section);
+    }
+    if let Some(m) = manifest {
+        config.manifest = m;
     }
     let started = Instant::now();
     let report = simulate::simulate(&config, &out, |p| match p {
@@ -435,10 +616,18 @@ fn simulate(
         }
     })?;
     let families: Vec<String> = report.base.per_family.keys().cloned().collect();
-    println!(
-        "\nclosed-loop success on the built-in suite ({} episodes per task, manifest '{}')",
-        config.eval_episodes, config.manifest
-    );
+    let error_metric = report.base.metric != "success";
+    match &config.dataset {
+        Some(d) if error_metric => println!(
+            "\nheld-out action error (MSE, normalized units; lower is better) on {} ({} held-out episodes per task, manifest '{}', columns are owners)",
+            d.path, config.eval_holdout_episodes, config.manifest
+        ),
+        _ => println!(
+            "\nclosed-loop success on the built-in suite ({} episodes per task, manifest '{}')",
+            config.eval_episodes, config.manifest
+        ),
+    }
+    let cell = |v: f64| if error_metric { format!("{v:.4}") } else { format!("{:.1}%", 100.0 * v) };
     let mut header = format!("{:<18} {:>8}", "method", "overall");
     for f in &families {
         header.push_str(&format!(" {:>10}", f));
@@ -446,9 +635,9 @@ fn simulate(
     header.push_str(&format!(" {:>12} {:>12} {:>9}", "MiB/round", "client params", "wall s"));
     println!("{header}");
     for r in std::iter::once(&report.base).chain(&report.methods) {
-        let mut line = format!("{:<18} {:>7.1}%", r.method, 100.0 * r.overall);
+        let mut line = format!("{:<18} {:>8}", r.method, cell(r.overall));
         for f in &families {
-            line.push_str(&format!(" {:>9.1}%", 100.0 * r.per_family.get(f).copied().unwrap_or(0.0)));
+            line.push_str(&format!(" {:>10}", cell(r.per_family.get(f).copied().unwrap_or(0.0))));
         }
         line.push_str(&format!(
             " {:>12.3} {:>12} {:>9.1}",

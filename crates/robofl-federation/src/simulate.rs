@@ -12,9 +12,11 @@ use burn::tensor::Device;
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::{tensor_store, LoraConfig};
 use robofl_data::frames::collect_demonstrations;
+use robofl_data::io::PolicyIo;
 use robofl_data::manifest::{Manifest, ManifestError};
 use robofl_data::suite::{TaskId, TaskSuite, ACTION_DIM};
 use robofl_data::Demonstration;
+use robofl_lerobot::DatasetConfig;
 use robofl_model::batch::Batcher;
 use robofl_model::model::{is_action_head_path, is_adapter_path};
 use robofl_model::optim::OptimConfig;
@@ -79,6 +81,17 @@ pub struct SimulateConfig {
     pub lora: LoraConfig,
     pub mosaic: MosaicConfig,
     pub fedmoe: FedMoeConfig,
+    /// Train on a LeRobot dataset instead of the built-in suite (the manifest's task
+    /// names are the dataset's task strings). Evaluation is then the held-out action
+    /// error of `eval_holdout_episodes` episodes per task.
+    #[serde(default)]
+    pub dataset: Option<DatasetConfig>,
+    #[serde(default = "default_holdout")]
+    pub eval_holdout_episodes: usize,
+}
+
+fn default_holdout() -> usize {
+    1
 }
 
 pub const METHODS: [&str; 6] =
@@ -98,6 +111,8 @@ pub enum SimulateError {
     Checkpoint(#[from] robofl_model::checkpoint::CheckpointError),
     #[error("{file}: {source}")]
     Io { file: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Dataset(#[from] robofl_lerobot::LeRobotError),
 }
 
 impl SimulateConfig {
@@ -116,6 +131,13 @@ impl SimulateConfig {
         }
         if c.rounds == 0 {
             return bad("rounds: must be at least 1".into());
+        }
+        if c.server_steps == 0 && c.methods.iter().any(|m| m == "mosaic-fard-pcea") {
+            return bad(
+                "methods: mosaic-fard-pcea needs server_steps > 0 (PCEA's evidence is the routing of \
+                        the server's refinement steps)"
+                    .into(),
+            );
         }
         if c.client_batch_size == 0 || c.server_batch_size == 0 {
             return bad("client_batch_size and server_batch_size must be at least 1".into());
@@ -144,6 +166,10 @@ impl SimulateConfig {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MethodResult {
     pub method: String,
+    /// What `overall` and `per_family` measure: `success` (closed loop, built-in suite)
+    /// or `held_out_action_mse` (a dataset; lower is better).
+    #[serde(default = "success_metric")]
+    pub metric: String,
     pub overall: f64,
     pub per_family: BTreeMap<String, f64>,
     pub per_task: Vec<TaskResult>,
@@ -160,6 +186,10 @@ pub struct SimulationReport {
     pub base: MethodResult,
     pub methods: Vec<MethodResult>,
     pub peak_rss_mib: Option<f64>,
+}
+
+fn success_metric() -> String {
+    "success".into()
 }
 
 /// Progress events for the command line.
@@ -194,10 +224,14 @@ struct Silos {
     server: Vec<TaskId>,
 }
 
-fn silos(manifest: &Manifest, suite: &TaskSuite) -> Result<Silos, SimulateError> {
-    manifest.check_against(suite.tasks.iter().map(|t| t.name.as_str()))?;
-    let ids =
-        |names: &[String]| names.iter().map(|n| suite.find(n).expect("checked against the suite")).collect();
+fn silos(manifest: &Manifest, task_names: &[String]) -> Result<Silos, SimulateError> {
+    manifest.check_against(task_names.iter().map(String::as_str))?;
+    let ids = |names: &[String]| {
+        names
+            .iter()
+            .map(|n| task_names.iter().position(|t| t == n).expect("checked against the tasks"))
+            .collect()
+    };
     Ok(Silos {
         clients: manifest
             .clients
@@ -209,10 +243,69 @@ fn silos(manifest: &Manifest, suite: &TaskSuite) -> Result<Silos, SimulateError>
     })
 }
 
+/// What a simulation trains and evaluates on.
+enum Corpus {
+    /// The built-in suite: demonstrations recorded on demand, closed-loop evaluation.
+    Suite(TaskSuite),
+    /// A LeRobot dataset: recorded training episodes, held-out episodes per task, and the
+    /// I/O contract its policies are served under.
+    Dataset { tasks: Vec<String>, train: Vec<Demonstration>, held_out: Vec<Demonstration>, io: Box<PolicyIo> },
+}
+
+impl Corpus {
+    fn load(config: &SimulateConfig, model: &ModelConfig) -> Result<Self, SimulateError> {
+        let Some(dataset) = &config.dataset else { return Ok(Corpus::Suite(TaskSuite::builtin())) };
+        let loaded = robofl_lerobot::load_demonstrations(dataset, &model.frame_spec_for_dataset(), None)?;
+        let (mut train, mut held_out) = (Vec::new(), Vec::new());
+        for task in 0..loaded.tasks.len() {
+            let episodes: Vec<&Demonstration> =
+                loaded.demonstrations.iter().filter(|d| d.task == task).collect();
+            // Keep at least one episode of every task for training.
+            let hold = config.eval_holdout_episodes.min(episodes.len().saturating_sub(1));
+            let (t, h) = episodes.split_at(episodes.len() - hold);
+            train.extend(t.iter().map(|d| (*d).clone()));
+            held_out.extend(h.iter().map(|d| (*d).clone()));
+        }
+        Ok(Corpus::Dataset { tasks: loaded.tasks, train, held_out, io: Box::new(loaded.io) })
+    }
+
+    fn task_names(&self) -> Vec<String> {
+        match self {
+            Corpus::Suite(suite) => suite.tasks.iter().map(|t| t.name.clone()).collect(),
+            Corpus::Dataset { tasks, .. } => tasks.clone(),
+        }
+    }
+
+    /// Training demonstrations of `tasks` (the suite records `episodes` per task).
+    fn training(&self, tasks: &[TaskId], episodes: usize, seed: u64, noise: f32) -> Vec<Demonstration> {
+        match self {
+            Corpus::Suite(suite) => collect_demonstrations(suite, tasks, episodes, seed, noise),
+            Corpus::Dataset { train, .. } => {
+                train.iter().filter(|d| tasks.contains(&d.task)).cloned().collect()
+            }
+        }
+    }
+
+    fn io(&self) -> Option<&PolicyIo> {
+        match self {
+            Corpus::Suite(_) => None,
+            Corpus::Dataset { io, .. } => Some(io),
+        }
+    }
+}
+
+/// `policy_io.json` beside a checkpoint trained on a dataset (what `robofl serve` reads).
+fn write_policy_io(dir: &Path, corpus: &Corpus) -> Result<(), SimulateError> {
+    match corpus.io() {
+        Some(io) => write_json(&dir.join("policy_io.json"), io),
+        None => Ok(()),
+    }
+}
+
 /// The base model: loaded, or pretrained into `<run>/base/`.
 fn base_model(
     config: &SimulateConfig,
-    suite: &TaskSuite,
+    corpus: &Corpus,
     run_dir: &Path,
     device: &Device,
     progress: &mut dyn FnMut(Progress),
@@ -240,14 +333,9 @@ fn base_model(
         b.pretrain_steps, b.pretrain_noise
     )));
     let model_config = ModelConfig::load(&config.model)?;
-    let tasks: Vec<TaskId> = (0..suite.tasks.len()).collect();
-    let demos = collect_demonstrations(
-        suite,
-        &tasks,
-        b.pretrain_episodes,
-        derive_seed(config.seed, "pretrain"),
-        b.pretrain_noise,
-    );
+    let tasks: Vec<TaskId> = (0..corpus.task_names().len()).collect();
+    let demos =
+        corpus.training(&tasks, b.pretrain_episodes, derive_seed(config.seed, "pretrain"), b.pretrain_noise);
     let model =
         WorldActionModel::new(&model_config, &robofl_adapters::AdapterKind::None, config.seed, device)
             .with_scope(robofl_model::TrainScope::Full);
@@ -265,6 +353,7 @@ fn base_model(
     let (model, _, _) = robofl_model::trainer::fit(model, demos, optim, &train, |_| {})?;
     std::fs::create_dir_all(&dir).map_err(|source| SimulateError::Io { file: dir.clone(), source })?;
     save_base(&file, &model)?;
+    write_policy_io(&dir, corpus)?;
     Ok(load_base(&file, device)?)
 }
 
@@ -275,16 +364,15 @@ fn owner_tasks(silos: &Silos) -> Vec<(Option<usize>, Vec<TaskId>)> {
     out
 }
 
-/// Closed-loop success of a deployment: each owner's tasks with its adapter.
+/// Each owner's tasks evaluated with its adapter: closed-loop success on the built-in
+/// suite, held-out action error on a dataset.
 fn evaluate_deployment(
     base: &WorldActionModel,
     deployment: Option<&Deployment>,
     silos: &Silos,
-    suite: &TaskSuite,
+    corpus: &Corpus,
     config: &SimulateConfig,
 ) -> Result<Vec<TaskResult>, SimulateError> {
-    let batcher = Batcher::new(&base.config, ACTION_DIM);
-    let spec = base.config.frame_spec()?;
     let eval = EvalConfig { episodes: config.eval_episodes, execute: config.eval_execute, seed: config.seed };
     let mut results = Vec::new();
     for (owner, tasks) in owner_tasks(silos) {
@@ -299,12 +387,48 @@ fn evaluate_deployment(
             }
         };
         let model = model.valid();
-        results.extend(policy::evaluate(&model, &batcher, &spec, suite, &tasks, &eval));
+        match corpus {
+            Corpus::Suite(suite) => {
+                let batcher = Batcher::new(&base.config, ACTION_DIM);
+                let spec = base.config.frame_spec()?;
+                results.extend(policy::evaluate(&model, &batcher, &spec, suite, &tasks, &eval));
+            }
+            Corpus::Dataset { tasks: names, held_out, io, .. } => {
+                let batcher = Batcher::new(&base.config, io.action_dim);
+                let spec = base.config.frame_spec_for_dataset();
+                let demos: Vec<Demonstration> =
+                    held_out.iter().filter(|d| tasks.contains(&d.task)).cloned().collect();
+                let owner_name = match owner {
+                    Some(k) => silos.clients[k].0.clone(),
+                    None => "server".to_string(),
+                };
+                for (task, mse) in
+                    policy::held_out_action_error(&model, &batcher, &spec, &demos, 4, config.seed)
+                {
+                    results.push(TaskResult {
+                        task: names[task].clone(),
+                        family: owner_name.clone(),
+                        successes: 0,
+                        episodes: demos.iter().filter(|d| d.task == task).count(),
+                        action_mse: Some(mse),
+                    });
+                }
+            }
+        }
     }
-    let order: BTreeMap<&str, usize> =
-        suite.tasks.iter().enumerate().map(|(i, t)| (t.name.as_str(), i)).collect();
-    results.sort_by_key(|r| order[r.task.as_str()]);
+    let names = corpus.task_names();
+    results.sort_by_key(|r| names.iter().position(|n| *n == r.task));
     Ok(results)
+}
+
+/// Mean success, or mean held-out action error when the results carry one.
+fn mean_metric(results: &[TaskResult]) -> f64 {
+    let errors: Vec<f64> = results.iter().filter_map(|r| r.action_mse).collect();
+    if errors.is_empty() {
+        policy::mean_success(results)
+    } else {
+        errors.iter().sum::<f64>() / errors.len() as f64
+    }
 }
 
 fn summarize(method: &str, results: Vec<TaskResult>) -> MethodResult {
@@ -312,10 +436,13 @@ fn summarize(method: &str, results: Vec<TaskResult>) -> MethodResult {
     for r in &results {
         families.entry(r.family.clone()).or_default().push(r.clone());
     }
+    let metric =
+        if results.iter().any(|r| r.action_mse.is_some()) { "held_out_action_mse" } else { "success" };
     MethodResult {
         method: method.to_string(),
-        overall: policy::mean_success(&results),
-        per_family: families.into_iter().map(|(f, rs)| (f, policy::mean_success(&rs))).collect(),
+        metric: metric.to_string(),
+        overall: mean_metric(&results),
+        per_family: families.into_iter().map(|(f, rs)| (f, mean_metric(&rs))).collect(),
         per_task: results,
         mib_per_round: 0.0,
         trainable_client_params: 0,
@@ -449,22 +576,33 @@ pub fn simulate(
     run_dir: &Path,
     mut progress: impl FnMut(Progress),
 ) -> Result<SimulationReport, SimulateError> {
-    let suite = TaskSuite::builtin();
+    let model_config = ModelConfig::load(&config.model)?;
+    let corpus = Corpus::load(config, &model_config)?;
     let manifest = Manifest::load(&config.manifest)?;
-    let silos = silos(&manifest, &suite)?;
+    let silos = silos(&manifest, &corpus.task_names())?;
+    if silos.server.is_empty() && config.server_steps > 0 {
+        return Err(SimulateError::Config {
+            file: config.manifest.clone(),
+            message: format!(
+                "the server group has no tasks, but server_steps = {}: the server refines on its own data \
+                 (give it tasks or set server_steps = 0)",
+                config.server_steps
+            ),
+        });
+    }
     let k = silos.clients.len();
     std::fs::create_dir_all(run_dir).map_err(|source| SimulateError::Io { file: run_dir.into(), source })?;
     check_run_config(config, run_dir)?;
     write_json(&run_dir.join("config.json"), config)?;
     let device = robofl_model::default_device();
-    let base = base_model(config, &suite, run_dir, &device.clone().autodiff(), &mut progress)?;
+    let base = base_model(config, &corpus, run_dir, &device.clone().autodiff(), &mut progress)?;
     let eval_base = base.clone().valid();
     let base_result_file = run_dir.join("base").join("result.json");
     let base_result = match read_json::<MethodResult>(&base_result_file)? {
         Some(r) => r,
         None => {
             progress(Progress::Stage("base: evaluating".into()));
-            let r = summarize("base", evaluate_deployment(&eval_base, None, &silos, &suite, config)?);
+            let r = summarize("base", evaluate_deployment(&eval_base, None, &silos, &corpus, config)?);
             write_json(&base_result_file, &r)?;
             r
         }
@@ -472,7 +610,7 @@ pub fn simulate(
 
     let data_seed = derive_seed(config.seed, "demonstrations");
     let demos_of = |tasks: &[TaskId]| -> Arc<[Demonstration]> {
-        collect_demonstrations(&suite, tasks, config.episodes_per_task, data_seed, 0.0).into()
+        corpus.training(tasks, config.episodes_per_task, data_seed, 0.0).into()
     };
     let client_demos: Vec<Arc<[Demonstration]>> = silos.clients.iter().map(|(_, t)| demos_of(t)).collect();
     let server_demos = demos_of(&silos.server);
@@ -609,9 +747,10 @@ pub fn simulate(
         };
         let train_seconds = earlier_seconds + started.elapsed().as_secs_f64();
         save_deployment(&method_dir, &deployment, &base.config)?;
+        write_policy_io(&method_dir.join("deployment"), &corpus)?;
         progress(Progress::Stage(format!("{method}: evaluating")));
         let mut result =
-            summarize(method, evaluate_deployment(&eval_base, Some(&deployment), &silos, &suite, config)?);
+            summarize(method, evaluate_deployment(&eval_base, Some(&deployment), &silos, &corpus, config)?);
         let res = resources(&base.config, comm_method(method), &config.lora, experts, client_experts);
         result.mib_per_round =
             rounds.first().map(|r| r.mib_down_per_client + r.mib_up_per_client).unwrap_or(0.0);

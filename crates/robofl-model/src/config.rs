@@ -242,6 +242,21 @@ impl ModelConfig {
 
     /// The layout of the model's frames on the built-in suite. Fails for views the suite
     /// does not render.
+    /// The frame layout for recorded data (a LeRobot dataset), where the dataset fills
+    /// the view slots by feature key: every slot not named `masked` is open. Recorded
+    /// frames only read whether a slot is open, so open slots carry `View::Top` as a
+    /// stand-in camera.
+    pub fn frame_spec_for_dataset(&self) -> FrameSpec {
+        FrameSpec {
+            image_size: self.image_size,
+            views: self.views.iter().map(|v| (v != "masked").then_some(View::Top)).collect(),
+            history_stride: self.history_stride,
+            chunk: self.chunk_size,
+            state_dim: self.state_dim,
+            action_dim: self.action_dim,
+        }
+    }
+
     pub fn frame_spec(&self) -> Result<FrameSpec, ConfigError> {
         let views = self
             .views

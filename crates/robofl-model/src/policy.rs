@@ -37,6 +37,9 @@ pub struct TaskResult {
     pub family: String,
     pub successes: usize,
     pub episodes: usize,
+    /// Held-out action error instead of success (recorded data, no simulator).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_mse: Option<f64>,
 }
 
 impl TaskResult {
@@ -126,7 +129,61 @@ pub fn evaluate(
                 family: suite.task(task).family.name().to_string(),
                 successes: eps.iter().filter(|e| e.history.last().unwrap().succeeded).count(),
                 episodes: eps.len(),
+                action_mse: None,
             }
         })
         .collect()
+}
+
+/// Held-out action error of `model` on recorded demonstrations (datasets have no
+/// simulator to close the loop in): at every `stride`-th frame of each demonstration a
+/// chunk is sampled (seeded noise) and compared with the recorded chunk, in the model's
+/// normalized action units, over valid steps and real dimensions. Returns the mean
+/// squared error of each demonstration's task, in the order tasks first appear.
+pub fn held_out_action_error(
+    model: &WorldActionModel,
+    batcher: &Batcher,
+    spec: &FrameSpec,
+    demos: &[robofl_data::Demonstration],
+    stride: usize,
+    seed: u64,
+) -> Vec<(TaskId, f64)> {
+    let device = model.und_token_embed.val().device();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00ff_113e);
+    let (h, a) = (model.config.chunk_size, model.config.action_dim);
+    let mut per_task: Vec<(TaskId, f64, usize)> = Vec::new();
+    for demo in demos {
+        let frames: Vec<robofl_data::TrainingFrame> =
+            (0..demo.len()).step_by(stride.max(1)).map(|t| spec.frame(demo, t)).collect();
+        if frames.is_empty() {
+            continue;
+        }
+        let observations: Vec<&Observation> = frames.iter().map(|f| &f.observation).collect();
+        let obs = batcher.observations(&observations, &device);
+        let noise = sample_noise([frames.len(), h, a], &mut rng, &device);
+        let chunk = model.sample_actions(&obs, noise, &mut ForwardContext::eval());
+        let chunk: Vec<f32> = chunk.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 actions");
+        let real = demo.action_width().min(a);
+        let (mut sum, mut count) = (0f64, 0usize);
+        for (i, f) in frames.iter().enumerate() {
+            for step in 0..h {
+                if !f.action_valid[step] {
+                    continue;
+                }
+                for d in 0..real {
+                    let diff = chunk[(i * h + step) * a + d] - f.actions[step * a + d];
+                    sum += (diff as f64).powi(2);
+                    count += 1;
+                }
+            }
+        }
+        match per_task.iter_mut().find(|(t, _, _)| *t == demo.task) {
+            Some(entry) => {
+                entry.1 += sum;
+                entry.2 += count;
+            }
+            None => per_task.push((demo.task, sum, count)),
+        }
+    }
+    per_task.into_iter().map(|(t, s, n)| (t, s / n.max(1) as f64)).collect()
 }

@@ -35,7 +35,6 @@ impl FrameLoader {
         let demos = demos.into();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut order = frame_index(&demos);
-        assert!(!order.is_empty(), "a frame loader needs at least one frame");
         order.shuffle(&mut rng);
         FrameLoader { demos, spec, order, cursor: 0, rng }
     }
@@ -84,6 +83,7 @@ impl FrameLoader {
     }
 
     pub fn next_batch(&mut self, size: usize) -> Vec<TrainingFrame> {
+        assert!(!self.order.is_empty(), "a frame loader without frames cannot make a batch");
         let mut out = Vec::with_capacity(size);
         while out.len() < size {
             if self.cursor == self.order.len() {

@@ -1,0 +1,100 @@
+//! `robofl pretrain` and `robofl train` on the LeRobot fixture, then `robofl serve` driven
+//! by the unmodified `openpi-client` from PyPI (a throwaway venv the test script makes):
+//! metadata frame first, action chunks of the announced shape, the same actions on a new
+//! connection under the same seed, openpi's error convention, `/healthz`.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+fn robofl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_robofl"))
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn run(cmd: &mut Command) -> String {
+    let o = cmd.output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{cmd:?} failed: {text}");
+    text
+}
+
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn openpi_client_drives_a_policy_trained_on_a_lerobot_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = repo().join("tests/fixtures/lerobot/v30");
+    let (base, lora) = (dir.path().join("base"), dir.path().join("lora"));
+    let steps = ["--steps", "2", "--batch-size", "2", "--warmup", "1"];
+    run(robofl().arg("pretrain").arg("--out").arg(&base).arg("--dataset").arg(&dataset).args(steps));
+    assert!(base.join("policy_io.json").exists());
+    let task = "press the green button";
+    run(robofl()
+        .args(["train", "--adapter", "lora", "--rank", "4"])
+        .arg("--base")
+        .arg(&base)
+        .arg("--out")
+        .arg(&lora)
+        .arg("--dataset")
+        .arg(&dataset)
+        .args(["--tasks", task, "--actions", "delta"])
+        .args(steps));
+    let io: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(lora.join("policy_io.json")).unwrap()).unwrap();
+    assert_eq!(io["action_mode"], "delta");
+
+    let mut child = robofl()
+        .arg("serve")
+        .arg("--base")
+        .arg(&base)
+        .arg("--adapter")
+        .arg(&lora)
+        .args(["--port", "0", "--seed", "7"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    // Keep reading: a closed pipe would kill the server at its next line.
+    std::thread::spawn(move || lines.for_each(drop));
+    let _server = Server(child);
+    let port = first.rsplit(':').next().unwrap().trim().to_string();
+    assert!(first.starts_with("listening on ws://127.0.0.1:"), "{first}");
+
+    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("openpi-client-venv");
+    run(Command::new("bash").arg(repo().join("tests/openpi/setup_venv.sh")).arg(&venv));
+    let out = run(Command::new(venv.join("bin/python"))
+        .arg(repo().join("tests/openpi/drive.py"))
+        .args([&port, task]));
+    let report: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+
+    let meta = &report["metadata"];
+    assert_eq!(meta["server"], "robofl");
+    assert_eq!(meta["image_keys"], serde_json::json!(["observation/images/top"]));
+    assert_eq!(meta["image_shape"], serde_json::json!([32, 32, 3]), "the tiny model's view size");
+    assert_eq!(
+        (meta["state_key"].as_str(), meta["state_dim"].as_u64()),
+        (Some("observation/state"), Some(4))
+    );
+    assert_eq!((meta["action_horizon"].as_u64(), meta["action_dim"].as_u64()), (Some(8), Some(3)));
+    assert_eq!(report["shapes"], serde_json::json!([[8, 3], [8, 3], [8, 3]]));
+    assert_eq!(report["dtypes"], serde_json::json!(["float32", "float32", "float32"]));
+    assert_eq!(report["first"], report["second"], "same seed, same requests: same actions");
+    assert_ne!(report["first"][0], report["first"][1], "each request draws fresh noise");
+    assert!(report["timing_keys"].as_array().unwrap().iter().any(|k| k == "infer_ms"));
+    let error = report["error"].as_str().expect("a bad observation raises in the client");
+    assert!(error.contains("observation/state") && error.contains("missing"), "{error}");
+    assert_eq!(report["health"], "OK\n");
+}

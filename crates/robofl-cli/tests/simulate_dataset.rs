@@ -1,0 +1,93 @@
+//! `robofl simulate` on a LeRobot dataset: task silos by the dataset's task strings, the
+//! base pretrained on the dataset, every method evaluated by held-out action error, and
+//! deployments that `robofl serve` can load (they carry the dataset's I/O contract).
+
+use std::path::Path;
+use std::process::Command;
+
+const MANIFEST: &str = r#"
+name = "fixture"
+benchmark = "lerobot fixture"
+task_count = 2
+
+[[clients]]
+name = "pusher"
+tasks = ["push the red block to the left"]
+
+[[clients]]
+name = "presser"
+tasks = ["press the green button"]
+
+# Two tasks, two clients: the server has no residual group and no refinement steps.
+[server]
+tasks = []
+"#;
+
+#[test]
+fn simulate_trains_every_method_on_a_lerobot_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("fixture.toml");
+    std::fs::write(&manifest, MANIFEST).unwrap();
+    let config = dir.path().join("sim.toml");
+    let text = include_str!("../../../configs/simulate/builtin.toml")
+        .replace(
+            r#"methods = ["centralized", "fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]"#,
+            r#"methods = ["centralized", "fedavg", "mosaic"]"#,
+        )
+        .replace("rounds = 4", "rounds = 1")
+        .replace("local_steps = 40", "local_steps = 2")
+        .replace("server_steps = 40", "server_steps = 0")
+        .replace("min_participants = 4", "min_participants = 2")
+        .replace("pretrain_steps = 2000", "pretrain_steps = 2")
+        .replace("client_batch_size = 16", "client_batch_size = 2")
+        .replace("server_batch_size = 16", "server_batch_size = 2");
+    std::fs::write(&config, text).unwrap();
+    let dataset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/lerobot/v21");
+    let out = dir.path().join("run");
+    let o = Command::new(env!("CARGO_BIN_EXE_robofl"))
+        .arg("simulate")
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&out)
+        .arg("--dataset")
+        .arg(&dataset)
+        .arg("--manifest")
+        .arg(&manifest)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{stdout}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("held-out action error"), "{stdout}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let methods = report["methods"].as_array().unwrap();
+    assert_eq!(methods.len(), 3);
+    // PCEA's evidence comes from server refinement, which this manifest has none of.
+    let refused = Command::new(env!("CARGO_BIN_EXE_robofl"))
+        .arg("simulate")
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(dir.path().join("refused"))
+        .args(["--methods", "mosaic-fard-pcea"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && err.contains("server_steps > 0"), "{err}");
+    for m in std::iter::once(&report["base"]).chain(methods) {
+        assert_eq!(m["metric"], "held_out_action_mse");
+        let tasks: Vec<&str> =
+            m["per_task"].as_array().unwrap().iter().map(|t| t["task"].as_str().unwrap()).collect();
+        assert_eq!(tasks, ["push the red block to the left", "press the green button"]);
+        assert!(m["overall"].as_f64().unwrap().is_finite() && m["overall"].as_f64().unwrap() > 0.0);
+        let owners: Vec<&String> = m["per_family"].as_object().unwrap().keys().collect();
+        assert_eq!(owners, ["client 0 (pusher)", "client 1 (presser)"]);
+    }
+    for file in ["base/policy_io.json", "mosaic/deployment/policy_io.json"] {
+        let io: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(file)).unwrap()).unwrap();
+        assert_eq!(io["state_dim"], 4, "{file}");
+    }
+    assert!(out.join("mosaic/deployment/client_0.safetensors").exists());
+}
