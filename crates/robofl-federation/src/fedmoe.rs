@@ -9,6 +9,15 @@
 //! Choices the adaptation leaves open, fixed here: the assignment is static,
 //! client k holding experts `(k·E/K + j) mod E` for `j < E_c` (neighbouring clients
 //! share experts); clients route top-`max(1, E_c/2)`.
+//!
+//! The same engine runs the **FedVLA-style** baseline ([`FedMoe::fedvla`]; Miao et al.,
+//! 2025, as the paper adapts it: "8 / 8" experts on every client, Table 3): every client
+//! trains the whole routed bank (top-k routing as the server's) and the server aggregates
+//! expert-driven — each expert's factors become the average of the clients' copies
+//! weighted by how much routing mass each client gave that expert (its measured usage,
+//! times its frame count); router rows are averaged by frame count. FedVLA's dual gating
+//! (a gate that lets tokens skip the experts) and its instruction-oriented scene parsing
+//! are not reproduced: a single top-k router per module stands in for the dual gate.
 
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::load_balance::LAMBDA_AUX;
@@ -23,10 +32,23 @@ use crate::strategy::{
     Deployment, FederationError, Strategy,
 };
 
+/// How the server merges the clients' copies of one expert.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExpertAggregation {
+    /// Uniform mean over the clients that hold it (FedMoE).
+    HolderMean,
+    /// Mean weighted by each client's routing mass on it × its frames (FedVLA-style);
+    /// router rows by frames.
+    UsageWeighted,
+}
+
 pub struct FedMoe {
+    name: &'static str,
     lora: LoraConfig,
     experts: usize,
     client_experts: usize,
+    client_top_k: usize,
+    aggregation: ExpertAggregation,
     top_k: usize,
     assignment: Vec<Vec<usize>>,
     server: Learner,
@@ -66,14 +88,48 @@ impl FedMoe {
         setup: ServerSetup<'_>,
     ) -> Result<Self, FederationError> {
         let client_experts = client_experts.clamp(1, experts);
+        let client_top_k = (client_experts / 2).max(1);
+        Self::build("fedmoe", lora, clients, experts, client_experts, client_top_k, top_k, setup)
+    }
+
+    /// The FedVLA-style baseline: every client trains all `experts` with the server's
+    /// top-k routing; expert-driven (usage-weighted) aggregation.
+    pub fn fedvla(
+        lora: LoraConfig,
+        clients: usize,
+        experts: usize,
+        top_k: usize,
+        setup: ServerSetup<'_>,
+    ) -> Result<Self, FederationError> {
+        let mut s = Self::build("fedvla", lora, clients, experts, experts, top_k.min(experts), top_k, setup)?;
+        s.aggregation = ExpertAggregation::UsageWeighted;
+        // Aligned experts: every client's expert e is the server's expert e.
+        s.assignment = vec![(0..experts).collect(); clients];
+        Ok(s)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn build(
+        name: &'static str,
+        lora: LoraConfig,
+        clients: usize,
+        experts: usize,
+        client_experts: usize,
+        client_top_k: usize,
+        top_k: usize,
+        setup: ServerSetup<'_>,
+    ) -> Result<Self, FederationError> {
         let kind = AdapterKind::Experts { lora: lora.clone(), experts, top_k: top_k.min(experts) };
         let server = setup.learner(&kind)?;
         let (server_steps, seed) = (setup.steps, setup.seed);
         let (bank, head) = fresh_adapter(setup.base, &kind, seed);
         Ok(FedMoe {
+            name,
             lora,
             experts,
             client_experts,
+            client_top_k,
+            aggregation: ExpertAggregation::HolderMean,
             top_k: top_k.min(experts),
             assignment: static_assignment(clients, experts, client_experts),
             server,
@@ -88,7 +144,7 @@ impl FedMoe {
         AdapterKind::Experts {
             lora: self.lora.clone(),
             experts: self.client_experts,
-            top_k: (self.client_experts / 2).max(1),
+            top_k: self.client_top_k,
         }
     }
 
@@ -99,7 +155,7 @@ impl FedMoe {
 
 impl Strategy for FedMoe {
     fn name(&self) -> &str {
-        "fedmoe"
+        self.name
     }
 
     fn configure_round(
@@ -120,37 +176,34 @@ impl Strategy for FedMoe {
         _: &mut dyn ArtifactSink,
     ) -> Result<AggregateReport, FederationError> {
         let mut report = AggregateReport::default();
-        // 1. each global expert: the mean of the clients that held it
-        let mut sums: TensorMap = self
-            .bank
-            .iter()
-            .map(|(k, t)| (k.clone(), HostTensor::new(t.shape.clone(), vec![0.0; t.data.len()])))
-            .collect();
-        let mut holders = vec![0usize; self.experts];
-        for u in uploads {
-            let ids = &self.assignment[u.client];
-            for &e in ids {
-                holders[e] += 1;
-            }
-            for (key, local) in &u.adapter {
-                let n: usize = local.shape[1..].iter().product();
-                let acc = sums.get_mut(key).expect("the engine checked upload keys against the download");
-                for (j, &e) in ids.iter().enumerate() {
-                    for (a, v) in acc.data[e * n..(e + 1) * n].iter_mut().zip(&local.data[j * n..(j + 1) * n])
-                    {
-                        *a += v;
+        // 1. each global expert: the (weighted) mean of the clients that held it
+        for (key, global) in self.bank.iter_mut() {
+            let n: usize = global.shape[1..].iter().product();
+            let router = key.ends_with("router.weight");
+            let mut acc = vec![0f64; global.data.len()];
+            let mut weight = vec![0f64; self.experts];
+            for u in uploads {
+                let local = u.adapter.get(key).expect("the engine checked upload keys against the download");
+                for (j, &e) in self.assignment[u.client].iter().enumerate() {
+                    let w = match self.aggregation {
+                        ExpertAggregation::HolderMean => 1.0,
+                        ExpertAggregation::UsageWeighted if router => u.frames as f64,
+                        ExpertAggregation::UsageWeighted => {
+                            let usage =
+                                u.expert_usage.as_ref().and_then(|v| v.get(j)).copied().unwrap_or(1.0);
+                            usage * u.frames as f64
+                        }
+                    };
+                    weight[e] += w;
+                    for (a, v) in acc[e * n..(e + 1) * n].iter_mut().zip(&local.data[j * n..(j + 1) * n]) {
+                        *a += w * *v as f64;
                     }
                 }
             }
-        }
-        for (key, t) in self.bank.iter_mut() {
-            let n: usize = t.shape[1..].iter().product();
-            for (e, held) in holders.iter().enumerate() {
-                if *held > 0 {
-                    for (dst, src) in
-                        t.data[e * n..(e + 1) * n].iter_mut().zip(&sums[key].data[e * n..(e + 1) * n])
-                    {
-                        *dst = src / *held as f32;
+            for (e, &w) in weight.iter().enumerate() {
+                if w > 0.0 {
+                    for (dst, a) in global.data[e * n..(e + 1) * n].iter_mut().zip(&acc[e * n..(e + 1) * n]) {
+                        *dst = (a / w) as f32;
                     }
                 }
             }

@@ -94,8 +94,8 @@ fn default_holdout() -> usize {
     1
 }
 
-pub const METHODS: [&str; 6] =
-    ["centralized", "fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"];
+pub const METHODS: [&str; 7] =
+    ["centralized", "fedavg", "fedmoe", "fedvla", "mosaic", "mosaic-fard", "mosaic-fard-pcea"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimulateError {
@@ -671,6 +671,9 @@ pub fn simulate(
                     config.mosaic.top_k,
                     setup,
                 )?),
+                "fedvla" => {
+                    Box::new(FedMoe::fedvla(config.lora.clone(), k, experts, config.mosaic.top_k, setup)?)
+                }
                 mosaic => {
                     let mosaic_config = MosaicConfig {
                         fard: mosaic != "mosaic",

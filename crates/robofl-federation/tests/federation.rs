@@ -466,3 +466,42 @@ fn a_run_resumed_from_saved_state_matches_an_uninterrupted_one() {
         assert!(err.contains("strategy.safetensors") && err.contains(name), "{err}");
     }
 }
+
+/// FedVLA-style expert-driven aggregation: every client holds the whole bank; expert e
+/// becomes Σ_k u_ke n_k θ_ke / Σ_k u_ke n_k, router rows the frame-weighted mean.
+#[test]
+fn fedvla_weights_each_expert_by_its_clients_routing_mass() {
+    use robofl_federation::messages::{ClientMetrics, Upload};
+    let (base, _, server_demos) = tiny_world();
+    let mut strategy = FedMoe::fedvla(lora(), 2, 2, 2, setup(&base, &server_demos, 0, 0)).unwrap();
+    let downloads = strategy.configure_round(1, &[0, 1]).unwrap();
+    assert_eq!(downloads[1].expert_ids, Some(vec![0, 1]), "every client trains every expert");
+    let filled = |value: f32, client: usize, frames: usize, usage: Vec<f64>| {
+        let d = &downloads[client];
+        let fill = |m: &TensorMap| -> TensorMap {
+            m.iter()
+                .map(|(k, t)| (k.clone(), HostTensor::new(t.shape.clone(), vec![value; t.data.len()])))
+                .collect()
+        };
+        Upload {
+            round: 1,
+            client,
+            adapter: fill(&d.adapter),
+            head: fill(&d.head),
+            frames,
+            expert_usage: Some(usage),
+            metrics: ClientMetrics::default(),
+        }
+    };
+    let uploads = [filled(1.0, 0, 10, vec![0.75, 0.25]), filled(3.0, 1, 30, vec![0.25, 0.75])];
+    strategy.aggregate(1, &uploads, &mut NoArtifacts).unwrap();
+    let bank = strategy.deployment().server.adapter;
+    let a = &bank["layers.0.act.mlp.up_proj.experts.lora_a"];
+    let n = a.data.len() / 2;
+    // expert 0: (0.75·10·1 + 0.25·30·3) / (7.5 + 7.5) = 2.0; expert 1: (2.5 + 67.5) / 25 = 2.8
+    assert!(a.data[..n].iter().all(|v| (v - 2.0).abs() < 1e-6), "{}", a.data[0]);
+    assert!(a.data[n..].iter().all(|v| (v - 2.8).abs() < 1e-6), "{}", a.data[n]);
+    let router = &bank["layers.0.act.mlp.up_proj.experts.router.weight"];
+    assert!(router.data.iter().all(|v| (v - 2.5).abs() < 1e-6), "(10·1 + 30·3) / 40 = 2.5");
+    assert_eq!(strategy.name(), "fedvla");
+}

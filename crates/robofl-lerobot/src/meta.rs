@@ -89,6 +89,10 @@ pub struct EpisodeFrames {
     pub episode: usize,
     pub frame_index: Vec<usize>,
     pub task_index: Vec<usize>,
+    /// Seconds from the episode's start.
+    pub timestamp: Vec<f64>,
+    /// Frame index over the whole dataset.
+    pub index: Vec<usize>,
     /// Numeric features by key, one vector per frame.
     pub vectors: BTreeMap<String, Vec<Vec<f32>>>,
     /// Image features by key, one encoded image (PNG/JPEG bytes) per frame.
@@ -480,7 +484,7 @@ impl LeRobotDataset {
         for &e in episodes {
             by_file.entry(self.episodes[e].data_file.as_str()).or_default().push(e);
         }
-        let mut columns: Vec<&str> = vec!["episode_index", "frame_index", "task_index"];
+        let mut columns: Vec<&str> = vec!["episode_index", "frame_index", "task_index", "timestamp", "index"];
         columns.extend(vectors);
         columns.extend(images);
         let mut out: BTreeMap<usize, EpisodeFrames> = BTreeMap::new();
@@ -496,6 +500,8 @@ impl LeRobotDataset {
                     episode: meta.index,
                     frame_index: Vec::new(),
                     task_index: Vec::new(),
+                    timestamp: Vec::new(),
+                    index: Vec::new(),
                     vectors: vectors.iter().map(|k| (k.to_string(), Vec::new())).collect(),
                     images: images.iter().map(|k| (k.to_string(), Vec::new())).collect(),
                 };
@@ -511,6 +517,12 @@ impl LeRobotDataset {
                     };
                     frames.frame_index.push(int("frame_index")?);
                     frames.task_index.push(int("task_index")?);
+                    frames.index.push(int("index")?);
+                    frames.timestamp.push(
+                        cell(&file, r, "timestamp")?
+                            .as_f64()
+                            .ok_or_else(|| LeRobotError::field(&file, "timestamp", "not a number"))?,
+                    );
                     for key in vectors {
                         let expected: usize = self.info.features[*key].shape.iter().product();
                         let v = cell(&file, r, key)?

@@ -63,6 +63,10 @@ fn both_versions_read_back_what_lerobot_wrote() {
         let ds = LeRobotDataset::open(&fixtures().join(dir)).unwrap();
         assert_eq!(ds.version, version);
         assert_eq!(ds.info.fps, 10.0);
+        assert_eq!(ds.info.robot_type.as_deref(), Some("fixture"));
+        assert_eq!(ds.info.chunks_size, 1000);
+        assert_eq!(ds.info.features["action"].dtype, "float32");
+        assert_eq!(ds.info.features["action"].names, Some(serde_json::json!(["dx", "dy", "grip"])));
         assert_eq!((ds.info.total_episodes, ds.info.total_frames), (4, 18));
         assert_eq!(ds.info.features["observation.images.top"].image_hwc(), Some((24, 24, 3)));
         assert_eq!(ds.info.features["observation.state"].shape, vec![4]);
@@ -80,6 +84,11 @@ fn both_versions_read_back_what_lerobot_wrote() {
             assert_eq!(ds.episodes[e].length, n);
             assert_eq!(ds.episodes[e].tasks, vec![meta["task"].as_str().unwrap().to_string()]);
             assert_eq!(got.frame_index, (0..n).collect::<Vec<_>>());
+            let first: usize = episodes[..e].iter().map(|m| m["frames"].as_u64().unwrap() as usize).sum();
+            assert_eq!(got.index, (first..first + n).collect::<Vec<_>>(), "{dir} global frame index");
+            for (t, ts) in got.timestamp.iter().enumerate() {
+                assert!((ts - t as f64 / 10.0).abs() < 1e-6, "{dir} episode {e} timestamp {t}: {ts}");
+            }
             let task = tasks.iter().position(|t| t == meta["task"].as_str().unwrap()).unwrap();
             assert!(got.task_index.iter().all(|&t| t == task));
             assert_eq!(got.vectors["observation.state"], floats(&meta["state"]), "{dir} episode {e} state");
