@@ -13,8 +13,8 @@ use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
 use crate::state::StateBlob;
 use crate::strategy::{
-    check_strategy_name, downloads_for, weighted_average, AggregateReport, ArtifactSink, DeployedAdapter,
-    Deployment, FederationError, Strategy,
+    downloads_for, restore_server_state, server_state, weighted_average, AggregateReport, ArtifactSink,
+    DeployedAdapter, Deployment, FederationError, Strategy,
 };
 
 pub struct FedAvg {
@@ -81,19 +81,12 @@ impl Strategy for FedAvg {
     }
 
     fn save_state(&self) -> StateBlob {
-        let mut s = StateBlob::new();
-        s.put_json("strategy", &self.name());
-        self.server.save_state(&mut s, "server");
-        s.put_tensors("global", &self.global);
-        s.put_tensors("head", &self.head);
-        s
+        server_state(self.name(), &self.server, &[("global", &self.global), ("head", &self.head)])
     }
 
     fn restore_state(&mut self, state: &StateBlob) -> Result<(), FederationError> {
-        check_strategy_name(state, self.name())?;
-        let (global, head) = (state.required_tensors("global")?, state.required_tensors("head")?);
-        self.server.restore_state(state, "server")?;
-        (self.global, self.head) = (global, head);
+        [self.global, self.head] =
+            restore_server_state(state, "fedavg", &mut self.server, ["global", "head"])?;
         Ok(())
     }
 }

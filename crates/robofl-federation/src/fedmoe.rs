@@ -28,8 +28,8 @@ use crate::messages::{ClientId, Download, Upload};
 use crate::objective::RoutedObjective;
 use crate::state::StateBlob;
 use crate::strategy::{
-    average_heads, check_strategy_name, downloads_for, AggregateReport, ArtifactSink, DeployedAdapter,
-    Deployment, FederationError, Strategy,
+    average_heads, downloads_for, restore_server_state, server_state, AggregateReport, ArtifactSink,
+    DeployedAdapter, Deployment, FederationError, Strategy,
 };
 
 /// How the server merges the clients' copies of one expert.
@@ -244,19 +244,11 @@ impl Strategy for FedMoe {
     }
 
     fn save_state(&self) -> StateBlob {
-        let mut s = StateBlob::new();
-        s.put_json("strategy", &self.name());
-        self.server.save_state(&mut s, "server");
-        s.put_tensors("bank", &self.bank);
-        s.put_tensors("head", &self.head);
-        s
+        server_state(self.name, &self.server, &[("bank", &self.bank), ("head", &self.head)])
     }
 
     fn restore_state(&mut self, state: &StateBlob) -> Result<(), FederationError> {
-        check_strategy_name(state, self.name())?;
-        let (bank, head) = (state.required_tensors("bank")?, state.required_tensors("head")?);
-        self.server.restore_state(state, "server")?;
-        (self.bank, self.head) = (bank, head);
+        [self.bank, self.head] = restore_server_state(state, self.name, &mut self.server, ["bank", "head"])?;
         Ok(())
     }
 }

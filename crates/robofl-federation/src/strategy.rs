@@ -9,6 +9,7 @@ use robofl_model::trainer::StepLog;
 
 use crate::client::ClientError;
 use crate::conversion::ConversionError;
+use crate::learner::Learner;
 use crate::messages::{ClientId, Download, Upload};
 use crate::moe_checkpoint::MoeCheckpoint;
 use crate::slot::SlotError;
@@ -120,6 +121,34 @@ pub fn check_strategy_name(state: &StateBlob, name: &str) -> Result<(), Federati
         return Err(state.error("strategy", format!("saved by '{saved}', not '{name}'")).into());
     }
     Ok(())
+}
+
+/// The state of a strategy made of a server learner and named tensor maps.
+pub fn server_state(name: &str, server: &Learner, maps: &[(&str, &TensorMap)]) -> StateBlob {
+    let mut s = StateBlob::new();
+    s.put_json("strategy", &name);
+    server.save_state(&mut s, "server");
+    for (prefix, map) in maps {
+        s.put_tensors(prefix, map);
+    }
+    s
+}
+
+/// Restore [`server_state`]'s learner and return its maps named `prefixes` (each must be
+/// present); on error nothing is restored.
+pub fn restore_server_state<const N: usize>(
+    state: &StateBlob,
+    name: &str,
+    server: &mut Learner,
+    prefixes: [&str; N],
+) -> Result<[TensorMap; N], FederationError> {
+    check_strategy_name(state, name)?;
+    let mut maps = Vec::with_capacity(N);
+    for p in prefixes {
+        maps.push(state.required_tensors(p)?);
+    }
+    server.restore_state(state, "server")?;
+    Ok(maps.try_into().expect("one map per prefix"))
 }
 
 /// One download per client of the round: the same adapter kind and head for all, each
