@@ -190,7 +190,8 @@ enum Command {
     Eval {
         #[arg(long)]
         base: PathBuf,
-        /// Adapter checkpoint directory to attach (from `robofl train`).
+        /// Adapter checkpoint to attach: a directory holding adapter.safetensors (from
+        /// `robofl train`) or an adapter file (a simulation's deployment).
         #[arg(long)]
         adapter: Option<PathBuf>,
         #[arg(long, default_value = "all")]
@@ -535,7 +536,8 @@ fn run(cli: Cli) -> Result<()> {
             let mut model = checkpoint::load_base(&base.join(BASE_FILE), &device)?;
             let mut title = format!("closed-loop success, base {}", base.display());
             if let Some(dir) = &adapter {
-                model = checkpoint::load_adapter(&dir.join(ADAPTER_FILE), model)?.0;
+                let file = if dir.is_dir() { dir.join(ADAPTER_FILE) } else { dir.clone() };
+                model = checkpoint::load_adapter(&file, model)?.0;
                 title.push_str(&format!(" + adapter {}", dir.display()));
             }
             let model = burn::module::Module::valid(&model);
@@ -615,25 +617,45 @@ fn simulate(
             );
         }
     })?;
+    let table = results_table(&config, &report);
+    print!("{table}");
+    let file = out.join("results.txt");
+    robofl_adapters::tensor_store::write_atomically(&file, table.as_bytes())
+        .with_context(|| format!("writing {}", file.display()))?;
+    println!("report: {} (table: {})", out.join("report.json").display(), file.display());
+    Ok(())
+}
+
+/// The results table `robofl simulate` prints and keeps as `results.txt`.
+fn results_table(
+    config: &robofl_federation::simulate::SimulateConfig,
+    report: &robofl_federation::simulate::SimulationReport,
+) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
     let families: Vec<String> = report.base.per_family.keys().cloned().collect();
     let error_metric = report.base.metric != "success";
     match &config.dataset {
-        Some(d) if error_metric => println!(
+        Some(d) if error_metric => writeln!(
+            out,
             "\nheld-out action error (MSE, normalized units; lower is better) on {} ({} held-out episodes per task, manifest '{}', columns are owners)",
             d.path, config.eval_holdout_episodes, config.manifest
         ),
-        _ => println!(
+        _ => writeln!(
+            out,
             "\nclosed-loop success on the built-in suite ({} episodes per task, manifest '{}')",
             config.eval_episodes, config.manifest
         ),
     }
+    .expect("writing to a String");
     let cell = |v: f64| if error_metric { format!("{v:.4}") } else { format!("{:.1}%", 100.0 * v) };
     let mut header = format!("{:<18} {:>8}", "method", "overall");
     for f in &families {
         header.push_str(&format!(" {:>10}", f));
     }
     header.push_str(&format!(" {:>12} {:>12} {:>9}", "MiB/round", "client params", "wall s"));
-    println!("{header}");
+    out.push_str(&header);
+    out.push('\n');
     for r in std::iter::once(&report.base).chain(&report.methods) {
         let mut line = format!("{:<18} {:>8}", r.method, cell(r.overall));
         for f in &families {
@@ -643,13 +665,13 @@ fn simulate(
             " {:>12.3} {:>12} {:>9.1}",
             r.mib_per_round, r.trainable_client_params, r.train_seconds
         ));
-        println!("{line}");
+        out.push_str(&line);
+        out.push('\n');
     }
     if let Some(rss) = report.peak_rss_mib {
-        println!("peak resident memory of the whole simulation: {rss:.0} MiB");
+        out.push_str(&format!("peak resident memory of the whole simulation: {rss:.0} MiB\n"));
     }
-    println!("report: {}", out.join("report.json").display());
-    Ok(())
+    out
 }
 
 fn comm(model: &str, method: &str, experts: usize, client_experts: usize, rank: usize) -> Result<()> {

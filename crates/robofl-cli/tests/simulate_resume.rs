@@ -111,6 +111,8 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
             .unwrap()
     };
     assert_eq!(result(&whole)["per_task"], result(&killed)["per_task"]);
+    let table = std::fs::read_to_string(killed.join("results.txt")).unwrap();
+    assert!(table.contains("mosaic-fard-pcea") && table.contains("MiB/round"), "{table}");
 
     // A different config is refused, naming the run's saved config.
     let changed = dir.path().join("changed.toml");

@@ -89,6 +89,8 @@ fn handle(
     config: &ServerConfig,
 ) -> Result<Option<usize>, String> {
     stream.set_nodelay(true).ok();
+    // A peer that connects and never speaks must not hold a connection slot forever.
+    stream.set_read_timeout(Some(std::time::Duration::from_secs(10))).ok();
     if is_health_check(&stream).map_err(|e| e.to_string())? {
         let mut sink = [0u8; 1024];
         let _ = stream.read(&mut sink);
@@ -96,6 +98,8 @@ fn handle(
         return Ok(None);
     }
     let mut ws = tungstenite::accept(stream).map_err(|e| format!("websocket handshake: {e}"))?;
+    // Robots may pause between requests for as long as they like.
+    ws.get_ref().set_read_timeout(None).ok();
     let metadata = policy.lock().expect("policy lock").metadata();
     ws.send(Message::binary(pack(&metadata))).map_err(|e| e.to_string())?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
