@@ -69,7 +69,7 @@ impl Learner {
         batch_size: usize,
         seed: u64,
     ) -> Result<Self, robofl_model::config::ConfigError> {
-        let spec = base.config.frame_spec()?;
+        let spec = base.config.frame_spec_for(&demos)?;
         let action_width = robofl_data::frames::action_width(&demos);
         let loader = FrameLoader::new(demos, spec, seed);
         let mut l = Learner {

@@ -257,6 +257,17 @@ impl ModelConfig {
         }
     }
 
+    /// The layout for `demos`: recorded episodes fill slots by dataset feature
+    /// ([`Self::frame_spec_for_dataset`]), the built-in suite renders named cameras.
+    pub fn frame_spec_for(&self, demos: &[robofl_data::Demonstration]) -> Result<FrameSpec, ConfigError> {
+        let recorded = demos.iter().any(|d| matches!(d.frames, robofl_data::EpisodeFrames::Recorded(_)));
+        if recorded {
+            Ok(self.frame_spec_for_dataset())
+        } else {
+            self.frame_spec()
+        }
+    }
+
     pub fn frame_spec(&self) -> Result<FrameSpec, ConfigError> {
         let views = self
             .views

@@ -209,8 +209,8 @@ pub fn train(
 }
 
 /// Train `model` on `demos` under plain flow matching with a fresh optimizer: the whole
-/// of pretraining and of centralized LoRA. Fails only if the model's views are not ones
-/// the built-in suite renders.
+/// of pretraining and of centralized LoRA. Fails only if built-in-suite demonstrations
+/// meet a model whose views the suite does not render.
 pub fn fit(
     model: WorldActionModel,
     demos: impl Into<Arc<[Demonstration]>>,
@@ -218,8 +218,8 @@ pub fn fit(
     config: &TrainConfig,
     on_step: impl FnMut(&StepLog),
 ) -> Result<(WorldActionModel, AdamW, Vec<StepLog>), ConfigError> {
-    let spec = model.config.frame_spec()?;
     let demos: Arc<[Demonstration]> = demos.into();
+    let spec = model.config.frame_spec_for(&demos)?;
     let batcher = Batcher::new(&model.config, robofl_data::frames::action_width(&demos));
     let mut loader = FrameLoader::new(demos, spec, config.seed);
     let mut optimizer = AdamW::new(optim);
