@@ -63,10 +63,9 @@ def make_env(mt, task, camera, size):
 
 
 def policy_for(task):
-    import metaworld.policies as policies
+    from metaworld.policies import ENV_POLICY_MAP
 
-    name = "Sawyer" + "".join(p.capitalize() for p in re.sub(r"-v3$", "", task).split("-")) + "V3Policy"
-    return getattr(policies, name)()
+    return ENV_POLICY_MAP[task]()
 
 
 def render(env, camera):
