@@ -145,8 +145,14 @@ pub fn run_rounds<T: Transport>(
                         });
                         continue;
                     };
+                    // The first accepted upload stands; a replay or a second attempt is
+                    // refused without touching it.
                     if uploads.iter().any(|x| x.client == u.client) {
-                        return Err(FederationError::DuplicateUpload { round, client: u.client });
+                        rejected.push(PeerFailure {
+                            client: u.client,
+                            reason: format!("a second upload for round {round}; the first one stands"),
+                        });
+                        continue;
                     }
                     match validate_upload(d, &u) {
                         Ok(()) => uploads.push(u),

@@ -37,8 +37,6 @@ pub enum FederationError {
     TooFewParticipants { round: usize, received: usize, needed: usize },
     #[error("round {round}: upload from client {client} is for round {claimed}")]
     WrongRound { round: usize, client: ClientId, claimed: usize },
-    #[error("round {round}: client {client} uploaded twice")]
-    DuplicateUpload { round: usize, client: ClientId },
     #[error("round {round}: client {client} has no slot (the federation has {clients} clients)")]
     UnknownClient { round: usize, client: ClientId, clients: usize },
 }

@@ -505,3 +505,37 @@ fn fedvla_weights_each_expert_by_its_clients_routing_mass() {
     assert!(router.data.iter().all(|v| (v - 2.5).abs() < 1e-6), "(10·1 + 30·3) / 40 = 2.5");
     assert_eq!(strategy.name(), "fedvla");
 }
+
+/// A second upload from the same client in one round (a replay, or a retry with other
+/// weights) is rejected with its reason; the first one stands and the round goes on.
+#[test]
+fn a_replayed_upload_is_rejected_and_the_first_one_stands() {
+    use robofl_federation::engine::{PeerFailure, Transport};
+    use robofl_federation::messages::Upload;
+    struct Replaying(InMemoryTransport);
+    impl Transport for Replaying {
+        fn exchange(&mut self, downloads: &[Download]) -> Vec<Result<Upload, PeerFailure>> {
+            let mut results = self.0.exchange(downloads);
+            let mut replay = results[0].as_ref().unwrap().clone();
+            for t in replay.adapter.values_mut() {
+                t.data.iter_mut().for_each(|v| *v = 7.0);
+            }
+            results.push(Ok(replay));
+            results
+        }
+    }
+    let (base, client_demos, server_demos) = tiny_world();
+    let mut strategy = FedAvg::new(lora(), setup(&base, &server_demos, 0, 0)).unwrap();
+    let mut transport = Replaying(InMemoryTransport::new(clients(&base, &client_demos[..2])));
+    let engine = EngineConfig { rounds: 1, clients: 2, min_participants: 2, completed_rounds: 0 };
+    let records =
+        run_rounds(&mut strategy, &mut transport, &engine, &mut NoArtifacts, |_, _, _| Ok(())).unwrap();
+    assert_eq!(records[0].participants, vec![0, 1]);
+    assert_eq!(records[0].rejected.len(), 1);
+    assert!(records[0].rejected[0].reason.contains("second upload"), "{:?}", records[0].rejected);
+    let global = strategy.deployment().server.adapter;
+    assert!(
+        global.values().all(|t| t.data.iter().all(|&v| v != 7.0)),
+        "the replay never reached the average"
+    );
+}
