@@ -170,6 +170,45 @@ def report(out, cfg, rows, owners, seconds):
     for name, ts in owners:
         for t in ts:
             lines.append(f"| {t} | {name} | " + " | ".join(f"{100 * rate[r].get(t, 0):.0f}" for r in rows) + " |")
+    # Per task owner (silo), and the MoSAIC ablation next to FedAvg and FedMoE.
+    def owner_rate(row, name):
+        ts = dict(owners)[name]
+        return 100 * sum(rate[row].get(t, 0) for t in ts) / len(ts)
+
+    names = [n for n, _ in owners]
+    lines += ["", "Per silo (success %):", "", "| method | " + " | ".join(names) + " |",
+              "|---|" + "---|" * len(names)]
+    for row in rows:
+        lines.append(f"| {row} | " + " | ".join(f"{owner_rate(row, n):.0f}" for n in names) + " |")
+    ablation = [r for r in ["fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"] if r in rows]
+    lines += ["", "MoSAIC ablation (overall success %, FARD, PCEA):", "", "| method | FARD | PCEA | overall |",
+              "|---|---|---|---|"]
+    for row in ablation:
+        rs = [rate[row].get(t, 0.0) for t in tasks]
+        fard = "yes" if row.startswith("mosaic-fard") else ("—" if not row.startswith("mosaic") else "no")
+        pcea = "yes" if row == "mosaic-fard-pcea" else ("—" if not row.startswith("mosaic") else "no")
+        lines.append(f"| {row} | {fard} | {pcea} | {100 * sum(rs) / len(rs):.1f} |")
+    # Per-round training curves from each method's rounds.jsonl.
+    curves = {}
+    for row in rows:
+        log_file = out / "run" / row / "rounds.jsonl"
+        if log_file.exists():
+            recs = [json.loads(l) for l in log_file.read_text().splitlines() if l.strip()]
+            curves[row] = [(r["round"], sum(m["mean_action_loss"] for _, m in r["client_metrics"]) /
+                            max(1, len(r["client_metrics"])), r["server_mean_loss"]) for r in recs]
+    if curves:
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3))
+        for row, pts in curves.items():
+            a1.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=row)
+            a2.plot([p[0] for p in pts], [p[2] for p in pts], marker="o", label=row)
+        a1.set_title("mean client action loss")
+        a2.set_title("server loss")
+        for a in (a1, a2):
+            a.set_xlabel("round")
+        a2.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "curves.png", dpi=120)
+        lines += ["", "Per-round curves: `curves.png` (mean client action loss, server loss)."]
     peak = sim.get("peak_rss_mib")
     lines += ["", f"Peak resident memory of the simulation: {peak:.0f} MiB." if peak else ""]
     (out / "results.md").write_text("\n".join(lines) + "\n")
