@@ -567,6 +567,146 @@ fn save_deployment(
     Ok(())
 }
 
+/// Everything a method's federation is built from, shared by `simulate` and by the
+/// networked `robofl server` / `robofl client` (so both build bit-identical strategies
+/// and clients from one config).
+pub struct FederationParts {
+    pub config: SimulateConfig,
+    corpus: Corpus,
+    silos: Silos,
+    pub base: WorldActionModel,
+    client_demos: Vec<Arc<[Demonstration]>>,
+    server_demos: Arc<[Demonstration]>,
+    experts: usize,
+    client_experts: usize,
+}
+
+impl FederationParts {
+    /// Load the data and silos and load (or pretrain into `run_dir/base`) the base.
+    pub fn open(
+        config: &SimulateConfig,
+        run_dir: &Path,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<Self, SimulateError> {
+        let model_config = ModelConfig::load(&config.model)?;
+        let corpus = Corpus::load(config, &model_config)?;
+        let manifest = Manifest::load(&config.manifest)?;
+        let silos = silos(&manifest, &corpus.task_names())?;
+        if silos.server.is_empty() && config.server_steps > 0 {
+            return Err(SimulateError::Config {
+                file: config.manifest.clone(),
+                message: format!(
+                    "the server group has no tasks, but server_steps = {}: the server refines on its own data \
+                     (give it tasks or set server_steps = 0)",
+                    config.server_steps
+                ),
+            });
+        }
+        let k = silos.clients.len();
+        let device = robofl_model::default_device();
+        let base = base_model(config, &corpus, run_dir, &device.autodiff(), progress)?;
+        let data_seed = derive_seed(config.seed, "demonstrations");
+        let demos_of = |tasks: &[TaskId]| -> Arc<[Demonstration]> {
+            corpus.training(tasks, config.episodes_per_task, data_seed, 0.0).into()
+        };
+        let client_demos: Vec<Arc<[Demonstration]>> =
+            silos.clients.iter().map(|(_, t)| demos_of(t)).collect();
+        let server_demos = demos_of(&silos.server);
+        let experts = if config.fedmoe.experts == 0 { k } else { config.fedmoe.experts };
+        let client_experts = if config.fedmoe.client_experts == 0 {
+            (experts / 2).max(1)
+        } else {
+            config.fedmoe.client_experts
+        };
+        Ok(FederationParts {
+            config: config.clone(),
+            corpus,
+            silos,
+            base,
+            client_demos,
+            server_demos,
+            experts,
+            client_experts,
+        })
+    }
+
+    pub fn clients(&self) -> usize {
+        self.silos.clients.len()
+    }
+
+    /// The server strategy of a federated `method` (not `centralized`).
+    pub fn strategy(&self, method: &str) -> Result<Box<dyn Strategy>, SimulateError> {
+        let config = &self.config;
+        let k = self.clients();
+        let setup = ServerSetup {
+            base: &self.base,
+            demos: self.server_demos.clone(),
+            optim: config.optim(config.rounds * config.server_steps),
+            steps: config.server_steps,
+            batch_size: config.server_batch_size,
+            seed: derive_seed(config.seed, method),
+        };
+        Ok(match method {
+            "fedavg" => Box::new(FedAvg::new(config.lora.clone(), setup)?),
+            "fedmoe" => Box::new(FedMoe::new(
+                config.lora.clone(),
+                k,
+                self.experts,
+                self.client_experts,
+                config.mosaic.top_k,
+                setup,
+            )?),
+            "fedvla" => {
+                Box::new(FedMoe::fedvla(config.lora.clone(), k, self.experts, config.mosaic.top_k, setup)?)
+            }
+            mosaic => {
+                let mosaic_config = MosaicConfig {
+                    fard: mosaic != "mosaic",
+                    pcea: mosaic == "mosaic-fard-pcea",
+                    ..config.mosaic.clone()
+                };
+                Box::new(Mosaic::new(mosaic, mosaic_config, config.lora.clone(), k, setup)?)
+            }
+        })
+    }
+
+    /// Client `id` of a federated `method`: its silo's data and its seeds.
+    pub fn client(&self, method: &str, id: usize) -> Result<Client, SimulateError> {
+        let config = &self.config;
+        let (name, _) = self.silos.clients.get(id).ok_or_else(|| SimulateError::Config {
+            file: config.manifest.clone(),
+            message: format!("there is no client {id} (the manifest has {})", self.clients()),
+        })?;
+        let client_seed = derive_seed(derive_seed(config.seed, method), &format!("client{id}"));
+        let learner = Learner::new(
+            &self.base,
+            &robofl_adapters::AdapterKind::None,
+            self.client_demos[id].clone(),
+            config.optim(config.rounds * config.local_steps),
+            config.client_batch_size,
+            client_seed,
+        )?;
+        Ok(Client::new(id, name.clone(), learner, config.local_steps, config.mosaic.lambda_aux, client_seed))
+    }
+
+    /// The engine settings of this federation.
+    pub fn engine(&self, completed_rounds: usize) -> EngineConfig {
+        let k = self.clients();
+        EngineConfig {
+            rounds: self.config.rounds,
+            clients: k,
+            min_participants: self.config.min_participants.min(k),
+            completed_rounds,
+        }
+    }
+
+    /// Write a deployment (and the data contract) under `method_dir/deployment/`.
+    pub fn save_deployment(&self, method_dir: &Path, deployment: &Deployment) -> Result<(), SimulateError> {
+        save_deployment(method_dir, deployment, &self.base.config)?;
+        write_policy_io(&method_dir.join("deployment"), &self.corpus)
+    }
+}
+
 /// Run every configured method; artifacts go under `run_dir`. A run directory that
 /// already holds part of a run with the same config is resumed: the base checkpoint and
 /// its evaluation are reused, finished methods are read back from their `result.json`,
@@ -576,49 +716,25 @@ pub fn simulate(
     run_dir: &Path,
     mut progress: impl FnMut(Progress),
 ) -> Result<SimulationReport, SimulateError> {
-    let model_config = ModelConfig::load(&config.model)?;
-    let corpus = Corpus::load(config, &model_config)?;
-    let manifest = Manifest::load(&config.manifest)?;
-    let silos = silos(&manifest, &corpus.task_names())?;
-    if silos.server.is_empty() && config.server_steps > 0 {
-        return Err(SimulateError::Config {
-            file: config.manifest.clone(),
-            message: format!(
-                "the server group has no tasks, but server_steps = {}: the server refines on its own data \
-                 (give it tasks or set server_steps = 0)",
-                config.server_steps
-            ),
-        });
-    }
-    let k = silos.clients.len();
     std::fs::create_dir_all(run_dir).map_err(|source| SimulateError::Io { file: run_dir.into(), source })?;
     check_run_config(config, run_dir)?;
     write_json(&run_dir.join("config.json"), config)?;
-    let device = robofl_model::default_device();
-    let base = base_model(config, &corpus, run_dir, &device.clone().autodiff(), &mut progress)?;
+    let parts = FederationParts::open(config, run_dir, &mut progress)?;
+    let FederationParts { corpus, silos, base, client_demos, server_demos, experts, client_experts, .. } =
+        &parts;
+    let k = silos.clients.len();
     let eval_base = base.clone().valid();
     let base_result_file = run_dir.join("base").join("result.json");
     let base_result = match read_json::<MethodResult>(&base_result_file)? {
         Some(r) => r,
         None => {
             progress(Progress::Stage("base: evaluating".into()));
-            let r = summarize("base", evaluate_deployment(&eval_base, None, &silos, &corpus, config)?);
+            let r = summarize("base", evaluate_deployment(&eval_base, None, silos, corpus, config)?);
             write_json(&base_result_file, &r)?;
             r
         }
     };
-
-    let data_seed = derive_seed(config.seed, "demonstrations");
-    let demos_of = |tasks: &[TaskId]| -> Arc<[Demonstration]> {
-        corpus.training(tasks, config.episodes_per_task, data_seed, 0.0).into()
-    };
-    let client_demos: Vec<Arc<[Demonstration]>> = silos.clients.iter().map(|(_, t)| demos_of(t)).collect();
-    let server_demos = demos_of(&silos.server);
-    let client_total = config.rounds * config.local_steps;
-    let server_total = config.rounds * config.server_steps;
-    let experts = if config.fedmoe.experts == 0 { k } else { config.fedmoe.experts };
-    let client_experts =
-        if config.fedmoe.client_experts == 0 { (experts / 2).max(1) } else { config.fedmoe.client_experts };
+    let (experts, client_experts) = (*experts, *client_experts);
 
     let mut results = Vec::new();
     for method in &config.methods {
@@ -643,7 +759,7 @@ pub fn simulate(
             pooled.extend(server_demos.iter().cloned());
             let steps = config.rounds * (k * config.local_steps + config.server_steps);
             let (d, _) = crate::centralized::train_centralized(
-                &base,
+                base,
                 config.lora.clone(),
                 pooled.into(),
                 config.optim(steps),
@@ -653,56 +769,8 @@ pub fn simulate(
             )?;
             (d, Vec::new(), 0.0)
         } else {
-            let setup = ServerSetup {
-                base: &base,
-                demos: server_demos.clone(),
-                optim: config.optim(server_total),
-                steps: config.server_steps,
-                batch_size: config.server_batch_size,
-                seed,
-            };
-            let mut strategy: Box<dyn Strategy> = match method.as_str() {
-                "fedavg" => Box::new(FedAvg::new(config.lora.clone(), setup)?),
-                "fedmoe" => Box::new(FedMoe::new(
-                    config.lora.clone(),
-                    k,
-                    experts,
-                    client_experts,
-                    config.mosaic.top_k,
-                    setup,
-                )?),
-                "fedvla" => {
-                    Box::new(FedMoe::fedvla(config.lora.clone(), k, experts, config.mosaic.top_k, setup)?)
-                }
-                mosaic => {
-                    let mosaic_config = MosaicConfig {
-                        fard: mosaic != "mosaic",
-                        pcea: mosaic == "mosaic-fard-pcea",
-                        ..config.mosaic.clone()
-                    };
-                    Box::new(Mosaic::new(mosaic, mosaic_config, config.lora.clone(), k, setup)?)
-                }
-            };
-            let mut clients = Vec::new();
-            for (id, ((name, _), demos)) in silos.clients.iter().zip(&client_demos).enumerate() {
-                let client_seed = derive_seed(seed, &format!("client{id}"));
-                let learner = Learner::new(
-                    &base,
-                    &robofl_adapters::AdapterKind::None,
-                    demos.clone(),
-                    config.optim(client_total),
-                    config.client_batch_size,
-                    client_seed,
-                )?;
-                clients.push(Client::new(
-                    id,
-                    name.clone(),
-                    learner,
-                    config.local_steps,
-                    config.mosaic.lambda_aux,
-                    client_seed,
-                ));
-            }
+            let mut strategy = parts.strategy(method)?;
+            let mut clients = (0..k).map(|id| parts.client(method, id)).collect::<Result<Vec<_>, _>>()?;
             let mut latest = match restore_round_state(&method_dir, strategy.as_mut(), &mut clients)? {
                 Some(l) => {
                     progress(Progress::Stage(format!("{method}: resuming after round {}", l.round)));
@@ -712,12 +780,7 @@ pub fn simulate(
             };
             let earlier_seconds = latest.train_seconds;
             let mut transport = InMemoryTransport::new(clients);
-            let engine = EngineConfig {
-                rounds: config.rounds,
-                clients: k,
-                min_participants: config.min_participants.min(k),
-                completed_rounds: latest.round.min(config.rounds),
-            };
+            let engine = parts.engine(latest.round.min(config.rounds));
             let mut artifacts = RunArtifacts { dir: method_dir.clone() };
             let log_file = method_dir.join("rounds.jsonl");
             let mut log: String = latest
@@ -749,11 +812,10 @@ pub fn simulate(
             (strategy.deployment(), latest.records, earlier_seconds)
         };
         let train_seconds = earlier_seconds + started.elapsed().as_secs_f64();
-        save_deployment(&method_dir, &deployment, &base.config)?;
-        write_policy_io(&method_dir.join("deployment"), &corpus)?;
+        parts.save_deployment(&method_dir, &deployment)?;
         progress(Progress::Stage(format!("{method}: evaluating")));
         let mut result =
-            summarize(method, evaluate_deployment(&eval_base, Some(&deployment), &silos, &corpus, config)?);
+            summarize(method, evaluate_deployment(&eval_base, Some(&deployment), silos, corpus, config)?);
         let res = resources(&base.config, comm_method(method), &config.lora, experts, client_experts);
         result.mib_per_round =
             rounds.first().map(|r| r.mib_down_per_client + r.mib_up_per_client).unwrap_or(0.0);
