@@ -206,6 +206,14 @@ pub fn save(
     metadata: &BTreeMap<String, String>,
 ) -> Result<(), TensorStoreError> {
     let io = |source| TensorStoreError::Io { file: file.to_path_buf(), source };
+    let serialized = to_bytes(tensors, metadata)
+        .map_err(|reason| TensorStoreError::Format { file: file.to_path_buf(), reason })?;
+    write_atomically(file, &serialized).map_err(io)
+}
+
+/// `tensors` and `metadata` as safetensors bytes (what [`save`] writes, what crosses the
+/// network).
+pub fn to_bytes(tensors: &TensorMap, metadata: &BTreeMap<String, String>) -> Result<Vec<u8>, String> {
     let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
         .map(|(k, t)| (k.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect(), t.shape.clone()))
@@ -217,9 +225,7 @@ pub fn save(
         })
         .collect();
     let meta: std::collections::HashMap<String, String> = metadata.clone().into_iter().collect();
-    let serialized = safetensors::serialize(views, Some(meta))
-        .map_err(|e| TensorStoreError::Format { file: file.to_path_buf(), reason: e.to_string() })?;
-    write_atomically(file, &serialized).map_err(io)
+    safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())
 }
 
 /// Write `bytes` to `file` through a synced temporary sibling and a rename.
@@ -247,11 +253,20 @@ pub fn write_atomically(file: &Path, bytes: &[u8]) -> std::io::Result<()> {
 pub fn load(file: &Path) -> Result<(TensorMap, BTreeMap<String, String>), TensorStoreError> {
     let bytes =
         std::fs::read(file).map_err(|source| TensorStoreError::Io { file: file.to_path_buf(), source })?;
+    from_bytes(&bytes, file)
+}
+
+/// Parse safetensors bytes; `origin` names where they came from in errors (a file, a peer).
+pub fn from_bytes(
+    bytes: &[u8],
+    origin: &Path,
+) -> Result<(TensorMap, BTreeMap<String, String>), TensorStoreError> {
+    let file = origin;
     let format = |reason: String| TensorStoreError::Format { file: file.to_path_buf(), reason };
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| format(e.to_string()))?;
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| format(e.to_string()))?;
     let metadata: BTreeMap<String, String> =
         header.metadata().clone().unwrap_or_default().into_iter().collect();
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| format(e.to_string()))?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| format(e.to_string()))?;
     let mut out = TensorMap::new();
     for (key, view) in st.tensors() {
         if view.dtype() != Dtype::F32 {

@@ -199,8 +199,8 @@ pub enum Progress<'a> {
 }
 
 /// Writes each round's server MoE checkpoint to `<run>/<method>/round_XXX/`.
-struct RunArtifacts {
-    dir: PathBuf,
+pub struct RunArtifacts {
+    pub dir: PathBuf,
 }
 
 impl ArtifactSink for RunArtifacts {

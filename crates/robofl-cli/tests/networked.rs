@@ -1,0 +1,152 @@
+//! `robofl server` + 4 × `robofl client` as real processes on 127.0.0.1 (plain text,
+//! `--insecure`) end with the same deployed adapters as `robofl simulate` with the same
+//! config and seed; a client with no slot in the manifest is refused by name.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use robofl_adapters::tensor_store;
+
+fn robofl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_robofl"))
+}
+
+fn config(base: &Path) -> String {
+    format!(
+        r#"
+model = "tiny"
+manifest = "builtin"
+seed = 5
+methods = ["mosaic-fard-pcea"]
+rounds = 2
+local_steps = 2
+server_steps = 2
+client_batch_size = 4
+server_batch_size = 4
+lr = 1e-3
+final_lr = 1e-4
+warmup_fraction = 0.0
+episodes_per_task = 1
+min_participants = 4
+eval_episodes = 1
+eval_execute = 4
+
+[base]
+checkpoint = "{}"
+pretrain_steps = 2
+pretrain_batch_size = 4
+pretrain_lr = 1e-3
+pretrain_noise = 0.6
+pretrain_episodes = 1
+
+[lora]
+rank = 4
+alpha = 8.0
+dropout = 0.05
+
+[mosaic]
+top_k = 2
+
+[fedmoe]
+experts = 0
+client_experts = 0
+"#,
+        base.display()
+    )
+}
+
+struct Killed(Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn wait(child: &mut Child, limit: Duration) -> bool {
+    let started = Instant::now();
+    while started.elapsed() < limit {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status.success();
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    false
+}
+
+#[test]
+fn a_networked_federation_ends_where_simulate_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("base");
+    let o = robofl()
+        .args(["pretrain", "--steps", "2", "--batch-size", "4", "--episodes", "1", "--warmup", "1", "--out"])
+        .arg(&base)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cfg = dir.path().join("federation.toml");
+    std::fs::write(&cfg, config(&base)).unwrap();
+    let sim = dir.path().join("sim");
+    let o = robofl().arg("simulate").arg("--config").arg(&cfg).arg("--out").arg(&sim).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let net = dir.path().join("net");
+    let mut server = robofl()
+        .args([
+            "server",
+            "--method",
+            "mosaic-fard-pcea",
+            "--listen",
+            "127.0.0.1:0",
+            "--deadline",
+            "120",
+            "--insecure",
+        ])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&net)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(server.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    std::thread::spawn(move || lines.for_each(drop));
+    let mut server = Killed(server);
+    let addr =
+        first.strip_prefix("listening on ").expect("the server announces its address").trim().to_string();
+    let url = format!("http://{addr}");
+
+    let client = |id: &str| {
+        let mut c = robofl();
+        c.args(["client", "--method", "mosaic-fard-pcea", "--insecure", "--server", &url, "--id", id])
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--base")
+            .arg(&base);
+        c
+    };
+    let stranger = client("9").output().unwrap();
+    let err = String::from_utf8_lossy(&stranger.stderr);
+    assert!(!stranger.status.success() && err.contains("there is no client 9"), "{err}");
+
+    let mut clients: Vec<Killed> = (0..4)
+        .map(|k| Killed(client(&k.to_string()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()))
+        .collect();
+    for c in clients.iter_mut() {
+        assert!(wait(&mut c.0, Duration::from_secs(300)), "a client failed or timed out");
+    }
+    assert!(wait(&mut server.0, Duration::from_secs(60)), "the server did not finish");
+
+    for file in ["server.safetensors", "client_0.safetensors", "client_3.safetensors"] {
+        let a = tensor_store::load(&sim.join("mosaic-fard-pcea/deployment").join(file)).unwrap().0;
+        let b = tensor_store::load(&net.join("mosaic-fard-pcea/deployment").join(file)).unwrap().0;
+        assert_eq!(a, b, "{file}: the networked federation deploys different weights");
+    }
+    let rounds = std::fs::read_to_string(net.join("mosaic-fard-pcea/rounds.jsonl")).unwrap();
+    assert_eq!(rounds.lines().count(), 2);
+}

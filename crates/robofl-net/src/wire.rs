@@ -1,0 +1,191 @@
+//! Downloads and uploads as bytes: one safetensors object each (tensors under
+//! `adapter.` / `head.`, everything else as JSON metadata), cut into chunks with the
+//! object's SHA-256 on the last one.
+
+use std::path::Path;
+
+use robofl_adapters::tensor_store;
+use robofl_federation::messages::{ClientMetrics, Download, Upload};
+use robofl_federation::state::StateBlob;
+use sha2::{Digest, Sha256};
+
+use crate::proto::Chunk;
+
+/// Chunks are at most this large (Flower uses 5 MiB); messages never grow with the model.
+pub const CHUNK_BYTES: usize = 4 << 20;
+
+pub fn digest(bytes: &[u8]) -> Vec<u8> {
+    Sha256::digest(bytes).to_vec()
+}
+
+fn blob_bytes(blob: &StateBlob) -> Vec<u8> {
+    tensor_store::to_bytes(&blob.tensors, &blob.meta).expect("tensors serialize")
+}
+
+fn blob_of(bytes: &[u8], origin: &str) -> Result<StateBlob, String> {
+    let (tensors, meta) = tensor_store::from_bytes(bytes, Path::new(origin)).map_err(|e| e.to_string())?;
+    Ok(StateBlob { tensors, meta, source: origin.into() })
+}
+
+pub fn encode_download(d: &Download) -> Vec<u8> {
+    let mut b = StateBlob::new();
+    b.put_tensors("adapter", &d.adapter);
+    b.put_tensors("head", &d.head);
+    b.put_json("round", &d.round);
+    b.put_json("client", &d.client);
+    b.put_json("adapter_kind", &d.adapter_kind);
+    b.put_json("expert_ids", &d.expert_ids);
+    blob_bytes(&b)
+}
+
+pub fn decode_download(bytes: &[u8], origin: &str) -> Result<Download, String> {
+    let b = blob_of(bytes, origin)?;
+    let e = |x: robofl_federation::state::StateError| x.to_string();
+    Ok(Download {
+        round: b.json("round").map_err(e)?,
+        client: b.json("client").map_err(e)?,
+        adapter_kind: b.json("adapter_kind").map_err(e)?,
+        adapter: b.tensors_under("adapter"),
+        head: b.tensors_under("head"),
+        expert_ids: b.json("expert_ids").map_err(e)?,
+    })
+}
+
+pub fn encode_upload(u: &Upload) -> Vec<u8> {
+    let mut b = StateBlob::new();
+    b.put_tensors("adapter", &u.adapter);
+    b.put_tensors("head", &u.head);
+    b.put_json("round", &u.round);
+    b.put_json("client", &u.client);
+    b.put_json("frames", &u.frames);
+    b.put_json("expert_usage", &u.expert_usage);
+    b.put_json("metrics", &u.metrics);
+    blob_bytes(&b)
+}
+
+pub fn decode_upload(bytes: &[u8], origin: &str) -> Result<Upload, String> {
+    let b = blob_of(bytes, origin)?;
+    let e = |x: robofl_federation::state::StateError| x.to_string();
+    let metrics: ClientMetrics = b.json("metrics").map_err(e)?;
+    Ok(Upload {
+        round: b.json("round").map_err(e)?,
+        client: b.json("client").map_err(e)?,
+        adapter: b.tensors_under("adapter"),
+        head: b.tensors_under("head"),
+        frames: b.json("frames").map_err(e)?,
+        expert_usage: b.json("expert_usage").map_err(e)?,
+        metrics,
+    })
+}
+
+/// `bytes` from `offset` as chunks; the last carries the digest of the whole object.
+pub fn chunks(round: usize, bytes: &[u8], offset: usize) -> Vec<Chunk> {
+    let total = bytes.len();
+    let mut out = Vec::new();
+    let mut at = offset.min(total);
+    loop {
+        let end = (at + CHUNK_BYTES).min(total);
+        let last = end == total;
+        out.push(Chunk {
+            round: round as u32,
+            offset: at as u64,
+            total: total as u64,
+            data: bytes[at..end].to_vec(),
+            sha256: if last { digest(bytes) } else { Vec::new() },
+        });
+        if last {
+            return out;
+        }
+        at = end;
+    }
+}
+
+/// Reassembles one object from chunks, refusing gaps, overlaps, size changes, objects
+/// over `limit` bytes and a wrong digest.
+pub struct Assembler {
+    bytes: Vec<u8>,
+    total: Option<u64>,
+    limit: usize,
+    round: Option<u32>,
+    digest: Option<Vec<u8>>,
+}
+
+impl Assembler {
+    pub fn new(limit: usize) -> Self {
+        Assembler { bytes: Vec::new(), total: None, limit, round: None, digest: None }
+    }
+
+    pub fn push(&mut self, c: Chunk) -> Result<(), String> {
+        if *self.total.get_or_insert(c.total) != c.total {
+            return Err("chunks disagree on the object's size".into());
+        }
+        if *self.round.get_or_insert(c.round) != c.round {
+            return Err("chunks disagree on the round".into());
+        }
+        if c.total as usize > self.limit {
+            return Err(format!("object of {} bytes exceeds the limit of {} bytes", c.total, self.limit));
+        }
+        if c.offset as usize != self.bytes.len() {
+            return Err(format!("chunk at offset {} after {} bytes", c.offset, self.bytes.len()));
+        }
+        if self.bytes.len() + c.data.len() > c.total as usize {
+            return Err("chunks run past the object's size".into());
+        }
+        self.bytes.extend_from_slice(&c.data);
+        if !c.sha256.is_empty() {
+            self.digest = Some(c.sha256);
+        }
+        Ok(())
+    }
+
+    pub fn round(&self) -> Option<u32> {
+        self.round
+    }
+
+    /// The object, if complete and its digest matches.
+    pub fn finish(self) -> Result<Vec<u8>, String> {
+        let total = self.total.ok_or("no chunks")?;
+        if self.bytes.len() as u64 != total {
+            return Err(format!("stream ended after {} of {total} bytes", self.bytes.len()));
+        }
+        match self.digest {
+            Some(d) if d == digest(&self.bytes) => Ok(self.bytes),
+            Some(_) => Err("SHA-256 of the object does not match its digest".into()),
+            None => Err("the last chunk carried no digest".into()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reassemble(cs: Vec<Chunk>, limit: usize) -> Result<Vec<u8>, String> {
+        let mut a = Assembler::new(limit);
+        for c in cs {
+            a.push(c)?;
+        }
+        a.finish()
+    }
+
+    #[test]
+    fn objects_round_trip_through_chunks_and_bad_streams_are_refused() {
+        let object: Vec<u8> = (0..(CHUNK_BYTES * 2 + 10)).map(|i| (i % 251) as u8).collect();
+        let cs = chunks(3, &object, 0);
+        assert_eq!(cs.len(), 3);
+        assert!(cs[..2].iter().all(|c| c.sha256.is_empty() && c.data.len() == CHUNK_BYTES));
+        assert_eq!(reassemble(cs.clone(), usize::MAX).unwrap(), object);
+        // Resuming a download from an offset sends only the rest.
+        assert_eq!(chunks(3, &object, CHUNK_BYTES * 2)[0].data.len(), 10);
+
+        let truncated = reassemble(cs[..2].to_vec(), usize::MAX).unwrap_err();
+        assert!(truncated.contains("stream ended after"), "{truncated}");
+        let mut corrupted = cs.clone();
+        corrupted[1].data[0] ^= 1;
+        assert!(reassemble(corrupted, usize::MAX).unwrap_err().contains("SHA-256"));
+        let mut gap = cs.clone();
+        gap.remove(1);
+        assert!(reassemble(gap, usize::MAX).unwrap_err().contains("offset"));
+        assert!(reassemble(cs, 100).unwrap_err().contains("exceeds the limit"));
+    }
+}
