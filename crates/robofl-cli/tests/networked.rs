@@ -3,68 +3,13 @@
 //! config and seed; a client with no slot in the manifest is refused by name.
 
 use std::io::{BufRead, BufReader};
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use robofl_adapters::tensor_store;
 
-fn robofl() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_robofl"))
-}
-
-fn config(base: &Path) -> String {
-    format!(
-        r#"
-model = "tiny"
-manifest = "builtin"
-seed = 5
-methods = ["mosaic-fard-pcea"]
-rounds = 2
-local_steps = 2
-server_steps = 2
-client_batch_size = 4
-server_batch_size = 4
-lr = 1e-3
-final_lr = 1e-4
-warmup_fraction = 0.0
-episodes_per_task = 1
-min_participants = 4
-eval_episodes = 1
-eval_execute = 4
-
-[base]
-checkpoint = "{}"
-pretrain_steps = 2
-pretrain_batch_size = 4
-pretrain_lr = 1e-3
-pretrain_noise = 0.6
-pretrain_episodes = 1
-
-[lora]
-rank = 4
-alpha = 8.0
-dropout = 0.05
-
-[mosaic]
-top_k = 2
-
-[fedmoe]
-experts = 0
-client_experts = 0
-"#,
-        base.display()
-    )
-}
-
-struct Killed(Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+mod common;
+use common::{robofl, tiny_federation, Killed};
 
 fn wait(child: &mut Child, limit: Duration) -> bool {
     let started = Instant::now();
@@ -88,7 +33,7 @@ fn a_networked_federation_ends_where_simulate_ends() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let cfg = dir.path().join("federation.toml");
-    std::fs::write(&cfg, config(&base)).unwrap();
+    std::fs::write(&cfg, tiny_federation(5, &["mosaic-fard-pcea"], 2, &base.display().to_string())).unwrap();
     let sim = dir.path().join("sim");
     let o = robofl().arg("simulate").arg("--config").arg(&cfg).arg("--out").arg(&sim).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

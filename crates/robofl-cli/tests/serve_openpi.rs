@@ -5,11 +5,10 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 
-fn robofl() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_robofl"))
-}
+mod common;
+use common::{robofl, Killed};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -20,15 +19,6 @@ fn run(cmd: &mut Command) -> String {
     let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
     assert!(o.status.success(), "{cmd:?} failed: {text}");
     text
-}
-
-struct Server(Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 #[test]
@@ -69,7 +59,7 @@ fn openpi_client_drives_a_policy_trained_on_a_lerobot_dataset() {
     let first = lines.next().unwrap().unwrap();
     // Keep reading: a closed pipe would kill the server at its next line.
     std::thread::spawn(move || lines.for_each(drop));
-    let _server = Server(child);
+    let _server = Killed(child);
     let port = first.rsplit(':').next().unwrap().trim().to_string();
     assert!(first.starts_with("listening on ws://127.0.0.1:"), "{first}");
 

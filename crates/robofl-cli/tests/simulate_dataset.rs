@@ -3,7 +3,8 @@
 //! deployments that `robofl serve` can load (they carry the dataset's I/O contract).
 
 use std::path::Path;
-use std::process::Command;
+mod common;
+use common::robofl;
 
 const MANIFEST: &str = r#"
 name = "fixture"
@@ -44,7 +45,7 @@ fn simulate_trains_every_method_on_a_lerobot_dataset() {
     std::fs::write(&config, text).unwrap();
     let dataset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/lerobot/v21");
     let out = dir.path().join("run");
-    let o = Command::new(env!("CARGO_BIN_EXE_robofl"))
+    let o = robofl()
         .arg("simulate")
         .arg("--config")
         .arg(&config)
@@ -64,7 +65,7 @@ fn simulate_trains_every_method_on_a_lerobot_dataset() {
     let methods = report["methods"].as_array().unwrap();
     assert_eq!(methods.len(), 3);
     // PCEA's evidence comes from server refinement, which this manifest has none of.
-    let refused = Command::new(env!("CARGO_BIN_EXE_robofl"))
+    let refused = robofl()
         .arg("simulate")
         .arg("--config")
         .arg(&config)

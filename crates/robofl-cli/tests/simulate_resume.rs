@@ -4,53 +4,13 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use robofl_adapters::tensor_store;
 
-const CONFIG: &str = r#"
-model = "tiny"
-manifest = "builtin"
-seed = 3
-methods = ["fedavg", "mosaic-fard-pcea"]
-rounds = 3
-local_steps = 2
-server_steps = 2
-client_batch_size = 4
-server_batch_size = 4
-lr = 1e-3
-final_lr = 1e-4
-warmup_fraction = 0.0
-episodes_per_task = 1
-min_participants = 4
-eval_episodes = 1
-eval_execute = 4
-
-[base]
-checkpoint = ""
-pretrain_steps = 2
-pretrain_batch_size = 4
-pretrain_lr = 1e-3
-pretrain_noise = 0.6
-pretrain_episodes = 1
-
-[lora]
-rank = 4
-alpha = 8.0
-dropout = 0.05
-
-[mosaic]
-top_k = 2
-
-[fedmoe]
-experts = 0
-client_experts = 0
-"#;
-
-fn robofl() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_robofl"))
-}
+mod common;
+use common::{robofl, tiny_federation};
 
 fn simulate(config: &Path, out: &Path) -> String {
     let o = robofl().arg("simulate").arg("--config").arg(config).arg("--out").arg(out).output().unwrap();
@@ -63,7 +23,8 @@ fn simulate(config: &Path, out: &Path) -> String {
 fn killed_simulation_resumes_after_its_last_finished_round() {
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("sim.toml");
-    std::fs::write(&config, CONFIG).unwrap();
+    let text = tiny_federation(3, &["fedavg", "mosaic-fard-pcea"], 3, "");
+    std::fs::write(&config, &text).unwrap();
     let whole = dir.path().join("whole");
     simulate(&config, &whole);
 
@@ -116,7 +77,7 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
 
     // A different config is refused, naming the run's saved config.
     let changed = dir.path().join("changed.toml");
-    std::fs::write(&changed, CONFIG.replace("rounds = 3", "rounds = 4")).unwrap();
+    std::fs::write(&changed, text.replace("rounds = 3", "rounds = 4")).unwrap();
     let o =
         robofl().arg("simulate").arg("--config").arg(&changed).arg("--out").arg(&killed).output().unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr);
