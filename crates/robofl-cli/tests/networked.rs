@@ -1,6 +1,7 @@
 //! `robofl server` + 4 × `robofl client` as real processes on 127.0.0.1 (plain text,
 //! `--insecure`) end with the same deployed adapters as `robofl simulate` with the same
-//! config and seed; a client with no slot in the manifest is refused by name.
+//! config and seed, although the clients start before the server listens (they retry
+//! with backoff); a client with no slot in the manifest is refused by name.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Stdio};
@@ -38,6 +39,26 @@ fn a_networked_federation_ends_where_simulate_ends() {
     let o = robofl().arg("simulate").arg("--config").arg(&cfg).arg("--out").arg(&sim).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
+    // Clients start before the server listens: they retry with backoff until it does.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let (listen, url) = (format!("127.0.0.1:{port}"), format!("http://127.0.0.1:{port}"));
+    let client = |id: &str| {
+        let mut c = robofl();
+        c.args(["client", "--method", "mosaic-fard-pcea", "--insecure", "--server", &url, "--id", id])
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--base")
+            .arg(&base);
+        c
+    };
+    let stranger = client("9").output().unwrap();
+    let err = String::from_utf8_lossy(&stranger.stderr);
+    assert!(!stranger.status.success() && err.contains("there is no client 9"), "{err}");
+    let mut clients: Vec<Killed> = (0..4)
+        .map(|k| Killed(client(&k.to_string()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()))
+        .collect();
+    std::thread::sleep(Duration::from_millis(1500));
+
     let net = dir.path().join("net");
     let mut server = robofl()
         .args([
@@ -45,7 +66,7 @@ fn a_networked_federation_ends_where_simulate_ends() {
             "--method",
             "mosaic-fard-pcea",
             "--listen",
-            "127.0.0.1:0",
+            &listen,
             "--deadline",
             "120",
             "--insecure",
@@ -62,26 +83,7 @@ fn a_networked_federation_ends_where_simulate_ends() {
     let first = lines.next().unwrap().unwrap();
     std::thread::spawn(move || lines.for_each(drop));
     let mut server = Killed(server);
-    let addr =
-        first.strip_prefix("listening on ").expect("the server announces its address").trim().to_string();
-    let url = format!("http://{addr}");
-
-    let client = |id: &str| {
-        let mut c = robofl();
-        c.args(["client", "--method", "mosaic-fard-pcea", "--insecure", "--server", &url, "--id", id])
-            .arg("--config")
-            .arg(&cfg)
-            .arg("--base")
-            .arg(&base);
-        c
-    };
-    let stranger = client("9").output().unwrap();
-    let err = String::from_utf8_lossy(&stranger.stderr);
-    assert!(!stranger.status.success() && err.contains("there is no client 9"), "{err}");
-
-    let mut clients: Vec<Killed> = (0..4)
-        .map(|k| Killed(client(&k.to_string()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()))
-        .collect();
+    assert_eq!(first.strip_prefix("listening on ").map(str::trim), Some(listen.as_str()));
     for c in clients.iter_mut() {
         assert!(wait(&mut c.0, Duration::from_secs(300)), "a client failed or timed out");
     }

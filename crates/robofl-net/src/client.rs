@@ -25,6 +25,30 @@ fn tagged<T>(message: T, id: usize) -> Request<T> {
     r
 }
 
+/// Attempts at reaching the server before a client gives up, and the first pause (doubled
+/// after every failure, at most 5 s): about 40 s in all.
+pub const CONNECT_ATTEMPTS: u32 = 12;
+const FIRST_BACKOFF: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// Connect, retrying with exponential backoff while the server is not (yet) reachable.
+async fn connect(url: &str, log: &impl Fn(&str)) -> Result<Channel, String> {
+    let endpoint = Channel::from_shared(url.to_string()).map_err(|e| e.to_string())?;
+    let mut pause = FIRST_BACKOFF;
+    let mut attempt = 1;
+    loop {
+        match endpoint.connect().await {
+            Ok(channel) => return Ok(channel),
+            Err(e) if attempt < CONNECT_ATTEMPTS => {
+                log(&format!("server {url} not reachable ({e}); retrying in {} ms", pause.as_millis()));
+                tokio::time::sleep(pause).await;
+                pause = (pause * 2).min(std::time::Duration::from_secs(5));
+                attempt += 1;
+            }
+            Err(e) => return Err(format!("not reachable after {CONNECT_ATTEMPTS} attempts: {e}")),
+        }
+    }
+}
+
 /// Run `client` against the server at `url` until the federation ends; `log` sees one
 /// line per event. Returns the rounds this client trained.
 pub async fn run_client(url: &str, mut client: Client, log: impl Fn(&str)) -> Result<usize, NetClientError> {
@@ -32,8 +56,7 @@ pub async fn run_client(url: &str, mut client: Client, log: impl Fn(&str)) -> Re
         server: url.to_string(),
         message: e.to_string(),
     };
-    let channel =
-        Channel::from_shared(url.to_string()).map_err(|e| err(&e))?.connect().await.map_err(|e| err(&e))?;
+    let channel = connect(url, &log).await.map_err(|e| err(&e))?;
     let mut rpc = FederationClient::new(channel).max_decoding_message_size(64 << 20);
     let id = client.id;
     let reg = rpc.register(tagged(RegisterRequest {}, id)).await.map_err(|e| err(&e))?.into_inner();

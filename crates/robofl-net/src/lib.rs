@@ -5,11 +5,11 @@
 //! Done: register / await round / chunked download and upload with a SHA-256 per object,
 //! resumable download offsets, per-upload validation before anything touches server state
 //! (identity → slot, round, replay, tensor names, shapes, finiteness, size limit), a
-//! per-round deadline with minimum participation.
+//! per-round deadline with minimum participation, connection retry with backoff.
 //!
 //! Not done yet: TLS and per-client certificates (the transport is plain text and runs
 //! only behind `--insecure`; the client identity is the `x-robofl-client` header), crash
-//! recovery of the server mid-round, client retry with backoff, metrics endpoint.
+//! recovery of the server mid-round, retry of a broken stream mid-round, metrics endpoint.
 
 pub mod client;
 pub mod server;
