@@ -436,17 +436,9 @@ fn federation_server(
     std::fs::create_dir_all(&method_dir)?;
     let mut transport = robofl_net::server::NetTransport(shared.clone());
     let mut artifacts = RunArtifacts { dir: method_dir.clone() };
-    let mut log = String::new();
-    let log_file = method_dir.join("rounds.jsonl");
+    let mut log = robofl_federation::simulate::RoundLog::new(&method_dir, &[]);
     run_rounds(strategy.as_mut(), &mut transport, &parts.engine(0), &mut artifacts, |r, _, _| {
-        log.push_str(&serde_json::to_string(r).expect("serializable"));
-        log.push('\n');
-        robofl_adapters::tensor_store::write_atomically(&log_file, log.as_bytes()).map_err(|e| {
-            robofl_federation::strategy::FederationError::Artifact {
-                file: log_file.clone(),
-                message: e.to_string(),
-            }
-        })?;
+        log.append(r)?;
         eprintln!(
             "server: round {} done: {} participants, {} failed",
             r.round,
@@ -556,14 +548,6 @@ fn training_data(
         );
     }
     Ok((loaded.demonstrations, Some(loaded.io)))
-}
-
-/// `policy_io.json` next to a checkpoint trained on a dataset.
-fn write_policy_io(dir: &Path, io: Option<&robofl_data::io::PolicyIo>) -> Result<()> {
-    let Some(io) = io else { return Ok(()) };
-    let file = dir.join(robofl_serve::POLICY_IO_FILE);
-    robofl_adapters::tensor_store::write_atomically(&file, serde_json::to_string_pretty(io)?.as_bytes())
-        .with_context(|| format!("writing {}", file.display()))
 }
 
 fn run_training(
@@ -679,7 +663,7 @@ fn run(cli: Cli) -> Result<()> {
                     .with_scope(TrainScope::Full);
             let (model, opt, logs) = run_training(model, &demos, (&schedule).into(), "pretrain")?;
             checkpoint::save_base(&out.join(BASE_FILE), &model)?;
-            write_policy_io(&out, io.as_ref())?;
+            robofl_federation::simulate::write_policy_io(&out, io.as_ref())?;
             opt.save(&out.join(OPTIMIZER_FILE))?;
             write_log(&out.join("train_log.jsonl"), &logs)?;
             println!("saved {} in {:.1}s", out.join(BASE_FILE).display(), started.elapsed().as_secs_f64());
@@ -693,7 +677,7 @@ fn run(cli: Cli) -> Result<()> {
             let started = Instant::now();
             let (model, opt, logs) = run_training(model, &demos, (&schedule).into(), "lora")?;
             checkpoint::save_adapter(&out.join(ADAPTER_FILE), &model, &kind)?;
-            write_policy_io(&out, io.as_ref())?;
+            robofl_federation::simulate::write_policy_io(&out, io.as_ref())?;
             opt.save(&out.join(OPTIMIZER_FILE))?;
             write_log(&out.join("train_log.jsonl"), &logs)?;
             println!("saved {} in {:.1}s", out.join(ADAPTER_FILE).display(), started.elapsed().as_secs_f64());

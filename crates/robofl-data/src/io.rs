@@ -7,6 +7,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::suite::{ACTION_DIM, STATE_DIM};
 
+/// The contract file beside a checkpoint trained on a dataset.
+pub const POLICY_IO_FILE: &str = "policy_io.json";
+
 /// Per-dimension normalization (LeRobot's conventions).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

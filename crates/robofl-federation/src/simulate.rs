@@ -294,11 +294,35 @@ impl Corpus {
     }
 }
 
-/// `policy_io.json` beside a checkpoint trained on a dataset (what `robofl serve` reads).
-fn write_policy_io(dir: &Path, corpus: &Corpus) -> Result<(), SimulateError> {
-    match corpus.io() {
-        Some(io) => write_json(&dir.join("policy_io.json"), io),
+/// `policy_io.json` beside a checkpoint trained on a dataset (what `robofl serve` reads);
+/// nothing for the built-in suite.
+pub fn write_policy_io(dir: &Path, io: Option<&PolicyIo>) -> Result<(), SimulateError> {
+    match io {
+        Some(io) => write_json(&dir.join(robofl_data::io::POLICY_IO_FILE), io),
         None => Ok(()),
+    }
+}
+
+/// A method's `rounds.jsonl`: one JSON record per finished round, rewritten whole after
+/// each round (temporary file, then rename), so a crash leaves the last finished round's
+/// log intact.
+pub struct RoundLog {
+    file: PathBuf,
+    text: String,
+}
+
+impl RoundLog {
+    /// The log of `method_dir`, starting from the records of rounds already finished.
+    pub fn new(method_dir: &Path, earlier: &[RoundRecord]) -> Self {
+        let text = earlier.iter().map(|r| serde_json::to_string(r).expect("serializable") + "\n").collect();
+        RoundLog { file: method_dir.join("rounds.jsonl"), text }
+    }
+
+    pub fn append(&mut self, record: &RoundRecord) -> Result<(), FederationError> {
+        self.text.push_str(&serde_json::to_string(record).expect("serializable"));
+        self.text.push('\n');
+        tensor_store::write_atomically(&self.file, self.text.as_bytes())
+            .map_err(|e| FederationError::Artifact { file: self.file.clone(), message: e.to_string() })
     }
 }
 
@@ -353,7 +377,7 @@ fn base_model(
     let (model, _, _) = robofl_model::trainer::fit(model, demos, optim, &train, |_| {})?;
     std::fs::create_dir_all(&dir).map_err(|source| SimulateError::Io { file: dir.clone(), source })?;
     save_base(&file, &model)?;
-    write_policy_io(&dir, corpus)?;
+    write_policy_io(&dir, corpus.io())?;
     Ok(load_base(&file, device)?)
 }
 
@@ -703,7 +727,7 @@ impl FederationParts {
     /// Write a deployment (and the data contract) under `method_dir/deployment/`.
     pub fn save_deployment(&self, method_dir: &Path, deployment: &Deployment) -> Result<(), SimulateError> {
         save_deployment(method_dir, deployment, &self.base.config)?;
-        write_policy_io(&method_dir.join("deployment"), &self.corpus)
+        write_policy_io(&method_dir.join("deployment"), self.corpus.io())
     }
 }
 
@@ -782,12 +806,7 @@ pub fn simulate(
             let mut transport = InMemoryTransport::new(clients);
             let engine = parts.engine(latest.round.min(config.rounds));
             let mut artifacts = RunArtifacts { dir: method_dir.clone() };
-            let log_file = method_dir.join("rounds.jsonl");
-            let mut log: String = latest
-                .records
-                .iter()
-                .map(|r| serde_json::to_string(r).expect("serializable") + "\n")
-                .collect();
+            let mut log = RoundLog::new(&method_dir, &latest.records);
             run_rounds(
                 strategy.as_mut(),
                 &mut transport,
@@ -798,13 +817,7 @@ pub fn simulate(
                     latest.train_seconds = earlier_seconds + started.elapsed().as_secs_f64();
                     latest.records.push(r.clone());
                     save_round_state(&method_dir, &latest, strategy, &transport.clients)?;
-                    log.push_str(&serde_json::to_string(r).expect("serializable"));
-                    log.push('\n');
-                    // Rewritten whole each round (temporary file, then rename): a crash
-                    // leaves the last finished round's log intact.
-                    tensor_store::write_atomically(&log_file, log.as_bytes()).map_err(|e| {
-                        FederationError::Artifact { file: log_file.clone(), message: e.to_string() }
-                    })?;
+                    log.append(r)?;
                     progress(Progress::Round { method, record: r });
                     Ok(())
                 },

@@ -2,7 +2,7 @@
 //! on a blocking thread and publishes each round's downloads on a shared board; the
 //! service hands them out, validates uploads and wakes the engine when the round is in.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::pin::Pin;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
@@ -262,10 +262,4 @@ impl Federation for Service {
             }
         }
     }
-}
-
-/// Ids of the clients a board is waiting on (for logs and tests).
-pub fn pending(shared: &Shared) -> BTreeSet<ClientId> {
-    let board = shared.board.lock().expect("board");
-    board.downloads.keys().filter(|k| !board.uploads.contains_key(k)).copied().collect()
 }

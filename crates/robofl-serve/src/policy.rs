@@ -17,8 +17,7 @@ use robofl_model::WorldActionModel;
 
 use crate::msgpack_numpy::{map, NdArray};
 
-/// The contract file written next to checkpoints trained on a dataset.
-pub const POLICY_IO_FILE: &str = "policy_io.json";
+pub use robofl_data::io::POLICY_IO_FILE;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
