@@ -17,6 +17,8 @@ use robofl_model::policy::{self, EvalConfig, TaskResult};
 use robofl_model::trainer::{self, StepLog, TrainConfig};
 use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
 
+mod network;
+
 #[derive(Parser)]
 #[command(name = "robofl", version, about = "Federated expert assembly of world-action models")]
 struct Cli {
@@ -207,46 +209,14 @@ enum Command {
     },
     /// List the built-in task suite.
     Tasks,
+    /// Create a federation's TLS credentials: a CA, the server's certificate and one
+    /// certificate per client slot (its Common Name names the slot).
+    Certs(network::CertsArgs),
     /// Run the server of a networked federation: the same round engine and strategy as
-    /// `simulate`, its clients pulling rounds over gRPC (plain text, `--insecure` only:
-    /// TLS is not implemented yet).
-    Server {
-        /// Simulation config (TOML) shared with the clients; default: the embedded one.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// One federated method of the config's list.
-        #[arg(long)]
-        method: String,
-        #[arg(long, default_value = "127.0.0.1:50051")]
-        listen: String,
-        /// Run directory (base, `<method>/rounds.jsonl`, MoE checkpoints, deployment).
-        #[arg(long, default_value = "runs/server")]
-        out: PathBuf,
-        /// Seconds a round waits for uploads before going on with those that arrived.
-        #[arg(long, default_value_t = 600)]
-        deadline: u64,
-        /// Plain-text gRPC without client authentication (local tests only).
-        #[arg(long)]
-        insecure: bool,
-    },
+    /// `simulate`, its clients pulling rounds over gRPC with mutual TLS.
+    Server(network::ServerArgs),
     /// Run one client of a networked federation against `robofl server`.
-    Client {
-        /// Server address, e.g. http://127.0.0.1:50051.
-        #[arg(long)]
-        server: String,
-        /// This client's slot (its index in the manifest).
-        #[arg(long)]
-        id: usize,
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long)]
-        method: String,
-        /// Base checkpoint directory (the server's).
-        #[arg(long)]
-        base: PathBuf,
-        #[arg(long)]
-        insecure: bool,
-    },
+    Client(network::ClientArgs),
     /// Serve a checkpoint as an openpi-compatible policy server (websocket, msgpack with
     /// numpy arrays): `openpi_client.websocket_client_policy.WebsocketClientPolicy`
     /// connects to it unmodified.
@@ -363,118 +333,6 @@ impl From<&TrainSteps> for Schedule {
     fn from(s: &TrainSteps) -> Self {
         Schedule { steps: s.steps, batch_size: s.batch_size, lr: s.lr, warmup: s.warmup, seed: s.seed }
     }
-}
-
-fn network_config(
-    config: Option<PathBuf>,
-    method: &str,
-    insecure: bool,
-) -> Result<robofl_federation::simulate::SimulateConfig> {
-    use robofl_federation::simulate::SimulateConfig;
-    if !insecure {
-        bail!(
-            "TLS is not implemented yet; pass --insecure to run a plain-text federation on a trusted network"
-        );
-    }
-    let config = match &config {
-        Some(file) => SimulateConfig::load(file)?,
-        None => SimulateConfig::embedded_default(),
-    };
-    if method == "centralized" || !robofl_federation::simulate::METHODS.contains(&method) {
-        bail!(
-            "--method: '{method}' is not a federated method ({})",
-            robofl_federation::simulate::METHODS[1..].join(", ")
-        );
-    }
-    Ok(config)
-}
-
-fn federation_server(
-    config: Option<PathBuf>,
-    method: &str,
-    listen: &str,
-    out: &Path,
-    deadline: u64,
-    insecure: bool,
-) -> Result<()> {
-    use robofl_federation::engine::run_rounds;
-    use robofl_federation::simulate::{FederationParts, Progress, RunArtifacts};
-    let config = network_config(config, method, insecure)?;
-    let parts = FederationParts::open(&config, out, &mut |p| {
-        if let Progress::Stage(s) = p {
-            eprintln!("{s}")
-        }
-    })?;
-    let mut strategy = parts.strategy(method)?;
-    let k = parts.clients();
-    let shared = robofl_net::server::Shared::new(
-        k,
-        config.rounds,
-        method,
-        std::time::Duration::from_secs(deadline),
-        |line| eprintln!("server: {line}"),
-    );
-    let runtime = tokio::runtime::Runtime::new()?;
-    let listener = runtime
-        .block_on(tokio::net::TcpListener::bind(listen))
-        .with_context(|| format!("binding {listen}"))?;
-    println!("listening on {}", listener.local_addr()?);
-    std::io::stdout().flush()?;
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let service = robofl_net::proto::federation_server::FederationServer::new(robofl_net::server::Service(
-        shared.clone(),
-    ))
-    .max_decoding_message_size(64 << 20);
-    let server =
-        runtime.spawn(tonic::transport::Server::builder().add_service(service).serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            async {
-                stopped.await.ok();
-            },
-        ));
-    let method_dir = out.join(method);
-    std::fs::create_dir_all(&method_dir)?;
-    let mut transport = robofl_net::server::NetTransport(shared.clone());
-    let mut artifacts = RunArtifacts { dir: method_dir.clone() };
-    let mut log = robofl_federation::simulate::RoundLog::new(&method_dir, &[]);
-    run_rounds(strategy.as_mut(), &mut transport, &parts.engine(0), &mut artifacts, |r, _, _| {
-        log.append(r)?;
-        eprintln!(
-            "server: round {} done: {} participants, {} failed",
-            r.round,
-            r.participants.len(),
-            r.failures.len()
-        );
-        Ok(())
-    })?;
-    parts.save_deployment(&method_dir, &strategy.deployment())?;
-    shared.finish();
-    // Give waiting clients a moment to hear that the run is over.
-    std::thread::sleep(std::time::Duration::from_millis(1500));
-    stop.send(()).ok();
-    runtime.block_on(server)??;
-    println!("deployment: {}", method_dir.join("deployment").display());
-    Ok(())
-}
-
-fn federation_client(
-    server: &str,
-    id: usize,
-    config: Option<PathBuf>,
-    method: &str,
-    base: &Path,
-    insecure: bool,
-) -> Result<()> {
-    use robofl_federation::simulate::FederationParts;
-    let mut config = network_config(config, method, insecure)?;
-    config.base.checkpoint = base.display().to_string();
-    let parts = FederationParts::open(&config, base, &mut |_| {})?;
-    let client = parts.client(method, id)?;
-    let runtime = tokio::runtime::Runtime::new()?;
-    let rounds =
-        runtime.block_on(robofl_net::client::run_client(server, client, |line| eprintln!("{line}")))?;
-    println!("client {id}: trained {rounds} rounds");
-    Ok(())
 }
 
 /// Demonstrations from the built-in suite or a LeRobot dataset, and (for a dataset) the
@@ -614,12 +472,9 @@ fn run(cli: Cli) -> Result<()> {
             comm(&model, &method, experts, client_experts, rank)?
         }
         Command::Convert { moe, out, rank, weights } => convert(&moe, &out, rank, weights)?,
-        Command::Server { config, method, listen, out, deadline, insecure } => {
-            federation_server(config, &method, &listen, &out, deadline, insecure)?
-        }
-        Command::Client { server, id, config, method, base, insecure } => {
-            federation_client(&server, id, config, &method, &base, insecure)?
-        }
+        Command::Certs(args) => network::certs(args)?,
+        Command::Server(args) => network::server(args)?,
+        Command::Client(args) => network::client(args)?,
         Command::Serve { base, adapter, host, port, seed } => {
             let policy = robofl_serve::ServedPolicy::load(&base, adapter.as_deref(), &device)?;
             let listener = std::net::TcpListener::bind((host.as_str(), port))

@@ -1,99 +1,144 @@
-//! `robofl server` + 4 × `robofl client` as real processes on 127.0.0.1 (plain text,
-//! `--insecure`) end with the same deployed adapters as `robofl simulate` with the same
-//! config and seed, although the clients start before the server listens (they retry
-//! with backoff); a client with no slot in the manifest is refused by name.
+//! `robofl server` + 4 × `robofl client` as real processes on 127.0.0.1 with mutual TLS
+//! end with the same deployed adapters as `robofl simulate` with the same config and seed,
+//! through every crash the federation must survive:
+//!
+//! - the clients start before the server listens (they retry with backoff);
+//! - client 3 is killed mid-upload in round 1 (after one chunk) and restarted: the upload
+//!   resumes where the server's copy stopped;
+//! - client 2 is killed after its round-1 upload and restarted from its state directory
+//!   once the server has restarted;
+//! - the server is killed in round 2 after accepting three uploads and restarted on the
+//!   same run directory: it restores them from disk (the round cannot close without them:
+//!   nobody uploads twice) and resumes the round.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Stdio};
-use std::time::{Duration, Instant};
+use std::path::Path;
+use std::time::Duration;
 
 use robofl_adapters::tensor_store;
 
 mod common;
-use common::{robofl, tiny_federation, Killed};
+use common::{free_port, robofl, tiny_setup, Watched};
 
-fn wait(child: &mut Child, limit: Duration) -> bool {
-    let started = Instant::now();
-    while started.elapsed() < limit {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status.success();
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    false
+const METHOD: &str = "mosaic-fard-pcea";
+const LIMIT: Duration = Duration::from_secs(240);
+
+fn client(cfg: &Path, base: &Path, certs: &Path, state: &Path, url: &str, id: usize) -> std::process::Command {
+    let mut c = robofl();
+    c.args(["client", "--method", METHOD, "--server", url, "--id", &id.to_string(), "--chunk-kib", "1"])
+        .arg("--config")
+        .arg(cfg)
+        .arg("--base")
+        .arg(base)
+        .arg("--certs")
+        .arg(certs)
+        .arg("--state-dir")
+        .arg(state.join(format!("client_{id}")));
+    c
+}
+
+fn server(cfg: &Path, certs: &Path, out: &Path, listen: &str) -> Watched {
+    let mut s = robofl();
+    s.args(["server", "--method", METHOD, "--listen", listen, "--deadline", "200"])
+        .arg("--config")
+        .arg(cfg)
+        .arg("--certs")
+        .arg(certs)
+        .arg("--out")
+        .arg(out);
+    Watched::spawn(s)
 }
 
 #[test]
-fn a_networked_federation_ends_where_simulate_ends() {
+fn a_networked_federation_survives_crashes_and_ends_where_simulate_ends() {
     let dir = tempfile::tempdir().unwrap();
-    let base = dir.path().join("base");
-    let o = robofl()
-        .args(["pretrain", "--steps", "2", "--batch-size", "4", "--episodes", "1", "--warmup", "1", "--out"])
-        .arg(&base)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let cfg = dir.path().join("federation.toml");
-    std::fs::write(&cfg, tiny_federation(5, &["mosaic-fard-pcea"], 2, &base.display().to_string())).unwrap();
+    let (cfg, base) = tiny_setup(dir.path(), METHOD, 2);
     let sim = dir.path().join("sim");
     let o = robofl().arg("simulate").arg("--config").arg(&cfg).arg("--out").arg(&sim).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let certs = dir.path().join("certs");
+    let o = robofl().args(["certs", "--clients", "4", "--out"]).arg(&certs).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
-    // Clients start before the server listens: they retry with backoff until it does.
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let (listen, url) = (format!("127.0.0.1:{port}"), format!("http://127.0.0.1:{port}"));
-    let client = |id: &str| {
-        let mut c = robofl();
-        c.args(["client", "--method", "mosaic-fard-pcea", "--insecure", "--server", &url, "--id", id])
-            .arg("--config")
-            .arg(&cfg)
-            .arg("--base")
-            .arg(&base);
-        c
+    let port = free_port();
+    let (listen, url) = (format!("127.0.0.1:{port}"), format!("https://127.0.0.1:{port}"));
+    let state = dir.path().join("clients");
+    let spawn = |id: usize, fault: Option<&str>| {
+        let mut c = client(&cfg, &base, &certs, &state, &url, id);
+        if let Some(chunks) = fault {
+            c.env("ROBOFL_FAULT_EXIT_AFTER_UPLOAD_CHUNKS", chunks);
+        }
+        Watched::spawn(c)
     };
-    let stranger = client("9").output().unwrap();
-    let err = String::from_utf8_lossy(&stranger.stderr);
-    assert!(!stranger.status.success() && err.contains("there is no client 9"), "{err}");
-    let mut clients: Vec<Killed> = (0..4)
-        .map(|k| Killed(client(&k.to_string()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()))
-        .collect();
-    std::thread::sleep(Duration::from_millis(1500));
-
+    // The clients start before the server listens.
+    let mut clients: Vec<Watched> = (0..4).map(|id| spawn(id, (id == 3).then_some("1"))).collect();
+    std::thread::sleep(Duration::from_millis(1000));
     let net = dir.path().join("net");
-    let mut server = robofl()
-        .args([
-            "server",
-            "--method",
-            "mosaic-fard-pcea",
-            "--listen",
-            &listen,
-            "--deadline",
-            "120",
-            "--insecure",
-        ])
+    let mut srv = server(&cfg, &certs, &net, &listen);
+
+    // Client 3 dies after one chunk of its round-1 upload, and client 2 right after its own
+    // round-1 upload (before round 2 can open: it waits for client 3).
+    assert_eq!(clients[3].finish(LIMIT), Some(75), "{}", clients[3].log());
+    srv.wait_for(&["client 3: upload stream broken"], LIMIT);
+    clients[2].wait_for(&["round 1 uploaded"], LIMIT);
+    drop(std::mem::replace(&mut clients[2], Watched::spawn(robofl_noop())));
+    // Restarted, client 3 resumes its upload; the server then holds three round-2 uploads
+    // (client 2 is away) when it is killed.
+    clients[3] = spawn(3, None);
+    srv.wait_for(&["round 1: client 3: upload resumed at byte"], LIMIT);
+    srv.wait_for(&["round 1 done"], LIMIT);
+    for id in [0, 1, 3] {
+        srv.wait_for(&[&format!("round 2: client {id}: upload accepted")], LIMIT);
+    }
+    drop(srv);
+    let mut srv = server(&cfg, &certs, &net, &listen);
+    srv.wait_for(&["resuming after round 1"], LIMIT);
+    let restored = srv.wait_for(&["round 2: open for 4 clients"], LIMIT);
+    assert!(restored.contains("(3 uploads restored)"), "{restored}");
+    clients[2] = spawn(2, None);
+    clients[2].wait_for(&["client 2: resuming after round 1"], LIMIT);
+
+    for c in clients.iter_mut() {
+        let code = c.finish(LIMIT);
+        assert_eq!(code, Some(0), "a client failed:\n{}", c.log());
+    }
+    assert_eq!(srv.finish(LIMIT), Some(0), "{}", srv.log());
+    assert!(srv.log().contains("round 2 done: 4 participants, 0 failed"), "{}", srv.log());
+
+    for file in ["server.safetensors", "client_0.safetensors", "client_2.safetensors", "client_3.safetensors"] {
+        let a = tensor_store::load(&sim.join(METHOD).join("deployment").join(file)).unwrap().0;
+        let b = tensor_store::load(&net.join(METHOD).join("deployment").join(file)).unwrap().0;
+        assert_eq!(a, b, "{file}: the networked federation deploys different weights");
+    }
+    let rounds = std::fs::read_to_string(net.join(METHOD).join("rounds.jsonl")).unwrap();
+    assert_eq!(rounds.lines().count(), 2);
+}
+
+/// A process that ends at once (stands in for a killed client until it is restarted).
+fn robofl_noop() -> std::process::Command {
+    let mut c = robofl();
+    c.arg("--version");
+    c
+}
+
+#[test]
+fn a_client_needs_a_slot_and_the_server_needs_credentials() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, base) = tiny_setup(dir.path(), METHOD, 1);
+    let certs = dir.path().join("certs");
+    let o = robofl().args(["certs", "--clients", "4", "--out"]).arg(&certs).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stranger = client(&cfg, &base, &certs, dir.path(), "https://127.0.0.1:1", 9).output().unwrap();
+    let err = String::from_utf8_lossy(&stranger.stderr);
+    assert!(!stranger.status.success() && err.contains("client_9.crt"), "{err}");
+    let o = robofl()
+        .args(["server", "--method", METHOD, "--listen", "127.0.0.1:0", "--certs"])
+        .arg(dir.path().join("nowhere"))
         .arg("--config")
         .arg(&cfg)
         .arg("--out")
-        .arg(&net)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
+        .arg(dir.path().join("srv"))
+        .output()
         .unwrap();
-    let mut lines = BufReader::new(server.stdout.take().unwrap()).lines();
-    let first = lines.next().unwrap().unwrap();
-    std::thread::spawn(move || lines.for_each(drop));
-    let mut server = Killed(server);
-    assert_eq!(first.strip_prefix("listening on ").map(str::trim), Some(listen.as_str()));
-    for c in clients.iter_mut() {
-        assert!(wait(&mut c.0, Duration::from_secs(300)), "a client failed or timed out");
-    }
-    assert!(wait(&mut server.0, Duration::from_secs(60)), "the server did not finish");
-
-    for file in ["server.safetensors", "client_0.safetensors", "client_3.safetensors"] {
-        let a = tensor_store::load(&sim.join("mosaic-fard-pcea/deployment").join(file)).unwrap().0;
-        let b = tensor_store::load(&net.join("mosaic-fard-pcea/deployment").join(file)).unwrap().0;
-        assert_eq!(a, b, "{file}: the networked federation deploys different weights");
-    }
-    let rounds = std::fs::read_to_string(net.join("mosaic-fard-pcea/rounds.jsonl")).unwrap();
-    assert_eq!(rounds.lines().count(), 2);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("robofl certs") && err.contains("nowhere/server.crt"), "{err}");
 }

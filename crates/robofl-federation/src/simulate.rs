@@ -481,6 +481,14 @@ fn comm_method(method: &str) -> CommMethod {
 
 /// The run directory's saved config must match `config` (the method list may differ:
 /// each method's outcome depends only on its own name and the rest of the config).
+/// Create `run_dir` for `config`, or check that an existing run there was started with the
+/// same config (the method list aside), and record it in `config.json`.
+pub fn claim_run_dir(config: &SimulateConfig, run_dir: &Path) -> Result<(), SimulateError> {
+    std::fs::create_dir_all(run_dir).map_err(|source| SimulateError::Io { file: run_dir.into(), source })?;
+    check_run_config(config, run_dir)?;
+    write_json(&run_dir.join("config.json"), config)
+}
+
 fn check_run_config(config: &SimulateConfig, run_dir: &Path) -> Result<(), SimulateError> {
     let file = run_dir.join("config.json");
     let Ok(text) = std::fs::read_to_string(&file) else { return Ok(()) };
@@ -512,20 +520,21 @@ fn read_json<T: serde::de::DeserializeOwned>(file: &Path) -> Result<Option<T>, S
 }
 
 /// `<method>/state/latest.json`: the last round whose state is complete on disk.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-struct LatestRound {
-    round: usize,
-    train_seconds: f64,
-    records: Vec<RoundRecord>,
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct LatestRound {
+    pub round: usize,
+    pub train_seconds: f64,
+    pub records: Vec<RoundRecord>,
 }
 
-fn round_state_dir(method_dir: &Path, round: usize) -> PathBuf {
+pub fn round_state_dir(method_dir: &Path, round: usize) -> PathBuf {
     method_dir.join("state").join(format!("round_{round:03}"))
 }
 
 /// Persist the state after `latest.round`: every participant's file first, then
-/// `latest.json` (the commit point), then older rounds' state is removed.
-fn save_round_state(
+/// `latest.json` (the commit point), then older rounds' state (and every other folder
+/// under `state/`, such as the uploads a networked server kept for that round) is removed.
+pub fn save_round_state(
     method_dir: &Path,
     latest: &LatestRound,
     strategy: &dyn Strategy,
@@ -554,7 +563,7 @@ fn save_round_state(
 }
 
 /// Restore the strategy and clients from the last complete round, if any.
-fn restore_round_state(
+pub fn restore_round_state(
     method_dir: &Path,
     strategy: &mut dyn Strategy,
     clients: &mut [Client],
@@ -740,9 +749,7 @@ pub fn simulate(
     run_dir: &Path,
     mut progress: impl FnMut(Progress),
 ) -> Result<SimulationReport, SimulateError> {
-    std::fs::create_dir_all(run_dir).map_err(|source| SimulateError::Io { file: run_dir.into(), source })?;
-    check_run_config(config, run_dir)?;
-    write_json(&run_dir.join("config.json"), config)?;
+    claim_run_dir(config, run_dir)?;
     let parts = FederationParts::open(config, run_dir, &mut progress)?;
     let FederationParts { corpus, silos, base, client_demos, server_demos, experts, client_experts, .. } =
         &parts;

@@ -1,14 +1,25 @@
 //! The client side: pull rounds from the server, train them with the same
 //! [`robofl_federation::client::Client`] as `simulate`, upload.
+//!
+//! A client survives its own crash and the server's: after training a round it commits
+//! its learner state and the upload object to its state directory before sending, so a
+//! restarted client re-sends the very same object (resuming where the server's copy
+//! stopped) instead of training again; every call that fails because the server is
+//! unreachable is retried with backoff.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
 use robofl_federation::client::Client;
+use robofl_federation::state::StateBlob;
+use serde::{Deserialize, Serialize};
 use tonic::metadata::MetadataValue;
-use tonic::transport::Channel;
-use tonic::Request;
+use tonic::transport::{Channel, ClientTlsConfig};
+use tonic::{Code, Request, Status};
 
 use crate::proto::federation_client::FederationClient;
-use crate::proto::{AwaitRequest, DownloadRequest, RegisterRequest};
-use crate::wire::{chunks, decode_download, encode_upload, Assembler};
+use crate::proto::{AwaitRequest, Chunk, DownloadRequest, RegisterRequest, UploadStatusRequest};
+use crate::wire::{chunks_of, decode_download, digest, encode_upload, Assembler, CHUNK_BYTES};
 use crate::CLIENT_HEADER;
 
 #[derive(Debug, thiserror::Error)]
@@ -17,90 +28,409 @@ pub enum NetClientError {
     Server { server: String, message: String },
     #[error("client {client}: {source}")]
     Train { client: usize, source: robofl_federation::client::ClientError },
+    #[error("{file}: {message}")]
+    State { file: PathBuf, message: String },
 }
 
-fn tagged<T>(message: T, id: usize) -> Request<T> {
-    let mut r = Request::new(message);
-    r.metadata_mut().insert(CLIENT_HEADER, MetadataValue::from(id as u64));
-    r
+/// How a client talks to its server.
+#[derive(Clone, Debug)]
+pub struct ClientOptions {
+    /// TLS with this client's certificate; `None` is plain text (`--insecure`), where the
+    /// client names itself in the `x-robofl-client` header.
+    pub tls: Option<ClientTlsConfig>,
+    /// Upload chunk size.
+    pub chunk_bytes: usize,
+    /// Where the client commits its progress (learner state, pending upload); `None`
+    /// keeps it in memory only.
+    pub state_dir: Option<PathBuf>,
+    /// How long the server may stay unreachable before the client gives up.
+    pub patience: Duration,
+    /// Fault injection for tests: exit the process after sending this many chunks of the
+    /// first upload attempt (a client killed mid-upload).
+    pub exit_after_upload_chunks: Option<usize>,
 }
 
-/// Attempts at reaching the server before a client gives up, and the first pause (doubled
-/// after every failure, at most 5 s): about 40 s in all.
-pub const CONNECT_ATTEMPTS: u32 = 12;
-const FIRST_BACKOFF: std::time::Duration = std::time::Duration::from_millis(100);
-
-/// Connect, retrying with exponential backoff while the server is not (yet) reachable.
-async fn connect(url: &str, log: &impl Fn(&str)) -> Result<Channel, String> {
-    let endpoint = Channel::from_shared(url.to_string()).map_err(|e| e.to_string())?;
-    let mut pause = FIRST_BACKOFF;
-    let mut attempt = 1;
-    loop {
-        match endpoint.connect().await {
-            Ok(channel) => return Ok(channel),
-            Err(e) if attempt < CONNECT_ATTEMPTS => {
-                log(&format!("server {url} not reachable ({e}); retrying in {} ms", pause.as_millis()));
-                tokio::time::sleep(pause).await;
-                pause = (pause * 2).min(std::time::Duration::from_secs(5));
-                attempt += 1;
-            }
-            Err(e) => return Err(format!("not reachable after {CONNECT_ATTEMPTS} attempts: {e}")),
+impl Default for ClientOptions {
+    fn default() -> Self {
+        ClientOptions {
+            tls: None,
+            chunk_bytes: CHUNK_BYTES,
+            state_dir: None,
+            patience: Duration::from_secs(120),
+            exit_after_upload_chunks: None,
         }
     }
 }
 
-/// Run `client` against the server at `url` until the federation ends; `log` sees one
-/// line per event. Returns the rounds this client trained.
-pub async fn run_client(url: &str, mut client: Client, log: impl Fn(&str)) -> Result<usize, NetClientError> {
-    let err = |e: &dyn std::fmt::Display| NetClientError::Server {
-        server: url.to_string(),
-        message: e.to_string(),
-    };
-    let channel = connect(url, &log).await.map_err(|e| err(&e))?;
-    let mut rpc = FederationClient::new(channel).max_decoding_message_size(64 << 20);
-    let id = client.id;
-    let reg = rpc.register(tagged(RegisterRequest {}, id)).await.map_err(|e| err(&e))?.into_inner();
-    log(&format!("client {id}: registered for '{}', {} rounds", reg.method, reg.rounds));
-    let (mut last, mut trained) = (0u32, 0usize);
+const FIRST_BACKOFF: Duration = Duration::from_millis(100);
+const MAX_BACKOFF: Duration = Duration::from_secs(5);
+
+/// `progress.json` in the state directory: the commit point of the client's progress.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+struct Progress {
+    client: usize,
+    method: String,
+    /// The last round trained (its state and upload are on disk).
+    round: u32,
+    /// Whether the server acknowledged that round's upload (or refused it for good).
+    settled: bool,
+}
+
+struct StateDir {
+    dir: PathBuf,
+}
+
+impl StateDir {
+    fn error(file: &Path, e: impl std::fmt::Display) -> NetClientError {
+        NetClientError::State { file: file.to_path_buf(), message: e.to_string() }
+    }
+
+    fn progress_file(&self) -> PathBuf {
+        self.dir.join("progress.json")
+    }
+
+    fn learner_file(&self, round: u32) -> PathBuf {
+        self.dir.join(format!("learner_round_{round:03}.safetensors"))
+    }
+
+    fn upload_file(&self, round: u32) -> PathBuf {
+        self.dir.join(format!("upload_round_{round:03}.safetensors"))
+    }
+
+    fn read(&self) -> Result<Option<Progress>, NetClientError> {
+        let file = self.progress_file();
+        match std::fs::read_to_string(&file) {
+            Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| Self::error(&file, e)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(Self::error(&file, e)),
+        }
+    }
+
+    fn commit(&self, progress: &Progress) -> Result<(), NetClientError> {
+        let file = self.progress_file();
+        let text = serde_json::to_string_pretty(progress).expect("serializable");
+        robofl_adapters::tensor_store::write_atomically(&file, text.as_bytes()).map_err(|e| Self::error(&file, e))
+    }
+
+    /// The learner after training `round` and that round's upload, then the commit point,
+    /// then older rounds' files go.
+    fn save_round(&self, progress: &Progress, client: &Client, object: &[u8]) -> Result<(), NetClientError> {
+        std::fs::create_dir_all(&self.dir).map_err(|e| Self::error(&self.dir, e))?;
+        client.save_state().save(&self.learner_file(progress.round)).map_err(|e| Self::error(&self.dir, e))?;
+        let upload = self.upload_file(progress.round);
+        robofl_adapters::tensor_store::write_atomically(&upload, object).map_err(|e| Self::error(&upload, e))?;
+        self.commit(progress)?;
+        let keep = [self.learner_file(progress.round), upload, self.progress_file()];
+        for path in std::fs::read_dir(&self.dir).map_err(|e| Self::error(&self.dir, e))?.flatten().map(|e| e.path()) {
+            if !keep.contains(&path) && path.extension().is_some_and(|x| x == "safetensors") {
+                std::fs::remove_file(&path).map_err(|e| Self::error(&path, e))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+struct Pending {
+    round: u32,
+    object: Vec<u8>,
+}
+
+/// One client's session with the server: every call retried while the server is away.
+struct Session<'a> {
+    url: String,
+    id: usize,
+    rpc: FederationClient<Channel>,
+    options: &'a ClientOptions,
+    log: &'a dyn Fn(&str),
+    uploads_started: usize,
+}
+
+/// Failures worth retrying: the server is away or restarting, or the stream broke.
+fn transient(status: &Status) -> bool {
+    matches!(
+        status.code(),
+        Code::Unavailable | Code::Unknown | Code::Cancelled | Code::DeadlineExceeded | Code::Aborted | Code::Internal
+    )
+}
+
+impl Session<'_> {
+    fn tagged<T>(&self, message: T) -> Request<T> {
+        let mut r = Request::new(message);
+        if self.options.tls.is_none() {
+            r.metadata_mut().insert(CLIENT_HEADER, MetadataValue::from(self.id as u64));
+        }
+        r
+    }
+
+    fn fail(&self, message: impl std::fmt::Display) -> NetClientError {
+        NetClientError::Server { server: self.url.clone(), message: message.to_string() }
+    }
+
+    /// Run `call` until it succeeds, fails for good, or the server has been away longer
+    /// than the client's patience.
+    async fn retry<T, F, Fut>(&mut self, what: &str, mut call: F) -> Result<T, NetClientError>
+    where
+        F: FnMut(FederationClient<Channel>, &Self) -> Fut,
+        Fut: std::future::Future<Output = Result<T, Status>>,
+    {
+        let since = Instant::now();
+        let mut pause = FIRST_BACKOFF;
+        loop {
+            match call(self.rpc.clone(), self).await {
+                Ok(v) => return Ok(v),
+                Err(s) if transient(&s) && since.elapsed() < self.options.patience => {
+                    (self.log)(&format!(
+                        "client {}: {what}: {} ({}); retrying in {} ms",
+                        self.id,
+                        s.message(),
+                        s.code(),
+                        pause.as_millis()
+                    ));
+                    tokio::time::sleep(pause).await;
+                    pause = (pause * 2).min(MAX_BACKOFF);
+                }
+                Err(s) => return Err(self.fail(format!("{what}: {}", s.message()))),
+            }
+        }
+    }
+
+    /// The round's download, resumed from the bytes already held when a stream breaks.
+    async fn download(&mut self, round: u32) -> Result<Vec<u8>, NetClientError> {
+        let mut assembler = Assembler::new(usize::MAX);
+        let since = Instant::now();
+        let mut pause = FIRST_BACKOFF;
+        loop {
+            let offset = assembler.received() as u64;
+            let request = self.tagged(DownloadRequest { round, offset });
+            let outcome: Result<(), Status> = async {
+                let mut stream = self.rpc.download(request).await?.into_inner();
+                while let Some(chunk) = stream.message().await? {
+                    assembler.push(chunk).map_err(Status::data_loss)?;
+                }
+                Ok(())
+            }
+            .await;
+            match outcome {
+                Ok(()) if assembler.is_complete() => break,
+                Ok(()) => {}
+                Err(s) if s.code() == Code::DataLoss => {
+                    (self.log)(&format!("client {}: download refused: {}; starting over", self.id, s.message()));
+                    assembler = Assembler::new(usize::MAX);
+                }
+                Err(s) if !transient(&s) || since.elapsed() > self.options.patience => {
+                    return Err(self.fail(format!("download of round {round}: {}", s.message())))
+                }
+                Err(s) => (self.log)(&format!("client {}: download broke: {}; resuming", self.id, s.message())),
+            }
+            tokio::time::sleep(pause).await;
+            pause = (pause * 2).min(MAX_BACKOFF);
+        }
+        match assembler.finish() {
+            Ok(bytes) => Ok(bytes),
+            Err(reason) => Err(self.fail(format!("download of round {round}: {reason}"))),
+        }
+    }
+
+    /// Send `pending` until the server accepts it, refuses it for good, or its round is over.
+    /// Returns whether it was accepted.
+    async fn upload(&mut self, pending: &Pending) -> Result<bool, NetClientError> {
+        let (round, object) = (pending.round, &pending.object);
+        let sha256 = digest(object);
+        loop {
+            let status_request = UploadStatusRequest { round, total: object.len() as u64, sha256: sha256.clone() };
+            let status = match self
+                .retry("upload status", |mut rpc, s| {
+                    let r = s.tagged(status_request.clone());
+                    async move { rpc.upload_status(r).await }
+                })
+                .await
+            {
+                Ok(s) => s.into_inner(),
+                // The round closed without this upload.
+                Err(e) => {
+                    (self.log)(&format!("client {}: round {round} upload abandoned: {e}", self.id));
+                    return Ok(false);
+                }
+            };
+            if status.accepted {
+                (self.log)(&format!("client {}: round {round} upload was accepted earlier", self.id));
+                return Ok(true);
+            }
+            if status.offset > 0 {
+                (self.log)(&format!("client {}: round {round} upload resumes at byte {}", self.id, status.offset));
+            }
+            let mut parts: Vec<Chunk> = chunks_of(round as usize, object, status.offset as usize, self.options.chunk_bytes);
+            self.uploads_started += 1;
+            let (tx, rx) = tokio::sync::mpsc::channel::<Chunk>(2);
+            let exit_after = self.options.exit_after_upload_chunks.filter(|_| self.uploads_started == 1);
+            let id = self.id;
+            tokio::spawn(async move {
+                for (sent, chunk) in parts.drain(..).enumerate() {
+                    if exit_after == Some(sent) {
+                        // Let the chunks already sent reach the server, then die mid-upload.
+                        tokio::time::sleep(Duration::from_millis(500)).await;
+                        eprintln!("client {id}: fault injection: exiting after {sent} upload chunks");
+                        std::process::exit(75);
+                    }
+                    if tx.send(chunk).await.is_err() {
+                        return;
+                    }
+                }
+            });
+            let request = self.tagged(tokio_stream::wrappers::ReceiverStream::new(rx));
+            match self.rpc.upload(request).await {
+                Ok(reply) => {
+                    let reply = reply.into_inner();
+                    if reply.accepted {
+                        (self.log)(&format!("client {}: round {round} uploaded ({} bytes)", self.id, object.len()));
+                        return Ok(true);
+                    }
+                    if reply.received > 0 {
+                        (self.log)(&format!("client {}: round {round} upload incomplete: {}", self.id, reply.reason));
+                        continue;
+                    }
+                    (self.log)(&format!("client {}: round {round} upload refused: {}", self.id, reply.reason));
+                    return Ok(false);
+                }
+                Err(s) if transient(&s) => {
+                    (self.log)(&format!("client {}: upload broke: {}; resuming", self.id, s.message()));
+                    tokio::time::sleep(FIRST_BACKOFF).await;
+                }
+                Err(s) => return Err(self.fail(format!("upload of round {round}: {}", s.message()))),
+            }
+        }
+    }
+}
+
+/// Connect, retrying with exponential backoff while the server is not (yet) reachable.
+async fn connect(url: &str, options: &ClientOptions, log: &dyn Fn(&str)) -> Result<Channel, String> {
+    let mut endpoint = Channel::from_shared(url.to_string()).map_err(|e| e.to_string())?;
+    if let Some(tls) = &options.tls {
+        endpoint = endpoint.tls_config(tls.clone()).map_err(|e| format!("TLS settings: {e}"))?;
+    }
+    let since = Instant::now();
+    let mut pause = FIRST_BACKOFF;
     loop {
-        let ticket = rpc
-            .await_round(tagged(AwaitRequest { after_round: last }, id))
-            .await
-            .map_err(|e| err(&e))?
+        match endpoint.connect().await {
+            Ok(channel) => return Ok(channel),
+            Err(e) if since.elapsed() < options.patience => {
+                log(&format!("server {url} not reachable ({e}); retrying in {} ms", pause.as_millis()));
+                tokio::time::sleep(pause).await;
+                pause = (pause * 2).min(MAX_BACKOFF);
+            }
+            Err(e) => return Err(format!("not reachable for {} s: {e}", options.patience.as_secs())),
+        }
+    }
+}
+
+/// Run `client` of `method` against the server at `url` until the federation ends; `log`
+/// sees one line per event. Returns the rounds whose uploads the server accepted.
+pub async fn run_client(
+    url: &str,
+    method: &str,
+    mut client: Client,
+    options: &ClientOptions,
+    log: impl Fn(&str),
+) -> Result<usize, NetClientError> {
+    let id = client.id;
+    let store = options.state_dir.clone().map(|dir| StateDir { dir });
+    let mut pending: Option<Pending> = None;
+    let mut last = 0u32;
+    if let Some(store) = &store {
+        if let Some(p) = store.read()? {
+            if p.client != id || p.method != method {
+                return Err(NetClientError::State {
+                    file: store.progress_file(),
+                    message: format!(
+                        "this state directory belongs to client {} of '{}', not client {id} of '{method}'",
+                        p.client, p.method
+                    ),
+                });
+            }
+            let state = StateBlob::load(&store.learner_file(p.round))
+                .map_err(|e| NetClientError::State { file: store.learner_file(p.round), message: e.to_string() })?;
+            client
+                .restore_state(&state)
+                .map_err(|e| NetClientError::State { file: store.learner_file(p.round), message: e.to_string() })?;
+            if p.settled {
+                last = p.round;
+            } else {
+                let file = store.upload_file(p.round);
+                let object = std::fs::read(&file).map_err(|e| StateDir::error(&file, e))?;
+                pending = Some(Pending { round: p.round, object });
+                last = p.round - 1;
+            }
+            log(&format!("client {id}: resuming after round {} from {}", p.round, store.dir.display()));
+        }
+    }
+    let channel = connect(url, options, &log).await.map_err(|message| NetClientError::Server {
+        server: url.to_string(),
+        message,
+    })?;
+    let rpc = FederationClient::new(channel).max_decoding_message_size(64 << 20);
+    let mut session = Session { url: url.to_string(), id, rpc, options, log: &log, uploads_started: 0 };
+    let reg = session
+        .retry("register", |mut rpc, s| {
+            let r = s.tagged(RegisterRequest {});
+            async move { rpc.register(r).await }
+        })
+        .await?
+        .into_inner();
+    if reg.slot as usize != id {
+        return Err(session.fail(format!("this certificate holds slot {}, not client {id}", reg.slot)));
+    }
+    log(&format!("client {id}: registered for '{}', {} rounds", reg.method, reg.rounds));
+    let mut accepted = 0usize;
+    let settle = |round: u32| -> Result<(), NetClientError> {
+        match &store {
+            Some(s) => s.commit(&Progress { client: id, method: method.to_string(), round, settled: true }),
+            None => Ok(()),
+        }
+    };
+    loop {
+        let ticket = session
+            .retry("await round", |mut rpc, s| {
+                let r = s.tagged(AwaitRequest { after_round: last });
+                async move { rpc.await_round(r).await }
+            })
+            .await?
             .into_inner();
         if ticket.finished {
             log(&format!("client {id}: the federation is over"));
-            return Ok(trained);
+            return Ok(accepted);
         }
         if ticket.waiting {
             continue;
         }
         let round = ticket.round;
-        let mut stream = rpc
-            .download(tagged(DownloadRequest { round, offset: 0 }, id))
-            .await
-            .map_err(|e| err(&e))?
-            .into_inner();
-        let mut assembler = Assembler::new(usize::MAX);
-        while let Some(chunk) = stream.message().await.map_err(|e| err(&e))? {
-            assembler.push(chunk).map_err(|e| err(&e))?;
+        if let Some(p) = pending.take() {
+            if p.round == round {
+                if ticket.uploaded || session.upload(&p).await? {
+                    accepted += 1;
+                }
+                settle(round)?;
+                last = round;
+                continue;
+            }
+            log(&format!("client {id}: round {} closed before its upload arrived; it is dropped", p.round));
+            settle(p.round)?;
         }
-        let bytes = assembler.finish().map_err(|e| err(&e))?;
-        let download = decode_download(&bytes, &format!("round {round} download")).map_err(|e| err(&e))?;
-        let upload =
-            client.run_round(&download).map_err(|source| NetClientError::Train { client: id, source })?;
-        let object = encode_upload(&upload);
-        let reply = rpc
-            .upload(tagged(tokio_stream::iter(chunks(round as usize, &object, 0)), id))
-            .await
-            .map_err(|e| err(&e))?
-            .into_inner();
-        if reply.accepted {
-            log(&format!("client {id}: round {round} uploaded ({} bytes)", object.len()));
-            trained += 1;
-        } else {
-            log(&format!("client {id}: round {round} upload refused: {}", reply.reason));
+        if ticket.uploaded {
+            // Accepted before this client lost its record of it.
+            last = round;
+            continue;
         }
+        let bytes = session.download(round).await?;
+        let download = decode_download(&bytes, &format!("round {round} download")).map_err(|e| session.fail(e))?;
+        let upload = client.run_round(&download).map_err(|source| NetClientError::Train { client: id, source })?;
+        let p = Pending { round, object: encode_upload(&upload) };
+        if let Some(store) = &store {
+            store.save_round(&Progress { client: id, method: method.to_string(), round, settled: false }, &client, &p.object)?;
+        }
+        if session.upload(&p).await? {
+            accepted += 1;
+        }
+        settle(round)?;
         last = round;
     }
 }

@@ -2,17 +2,20 @@
 //! (the strategies do not know it is not the in-memory one), and each `robofl client`
 //! pulls its rounds over gRPC ([`client::run_client`]). Protocol: `proto/robofl_federation.proto`.
 //!
-//! Done: register / await round / chunked download and upload with a SHA-256 per object,
-//! resumable download offsets, per-upload validation before anything touches server state
-//! (identity → slot, round, replay, tensor names, shapes, finiteness, size limit), a
-//! per-round deadline with minimum participation, connection retry with backoff.
-//!
-//! Not done yet: TLS and per-client certificates (the transport is plain text and runs
-//! only behind `--insecure`; the client identity is the `x-robofl-client` header), crash
-//! recovery of the server mid-round, retry of a broken stream mid-round, metrics endpoint.
+//! - Transport: mutual TLS (rustls); a client's slot is the Common Name of its certificate
+//!   ([`tls`], `robofl certs`). Plain text only behind `--insecure`.
+//! - Objects: one safetensors object per download/upload in chunks of a few MiB with a
+//!   SHA-256 per object ([`wire`]); broken streams resume from the bytes held.
+//! - Every upload is validated before it touches server state (identity → slot, round,
+//!   replay, tensor names, shapes, finiteness, size limit); accepted uploads are
+//!   persisted before they are acknowledged ([`server`]).
+//! - Clients commit their progress and retry with backoff ([`client`]).
+//! - Prometheus metrics ([`metrics`]).
 
 pub mod client;
+pub mod metrics;
 pub mod server;
+pub mod tls;
 pub mod wire;
 
 pub mod proto {

@@ -78,13 +78,20 @@ pub fn decode_upload(bytes: &[u8], origin: &str) -> Result<Upload, String> {
     })
 }
 
-/// `bytes` from `offset` as chunks; the last carries the digest of the whole object.
+/// `bytes` from `offset` as chunks of [`CHUNK_BYTES`]; the last carries the digest of the
+/// whole object.
 pub fn chunks(round: usize, bytes: &[u8], offset: usize) -> Vec<Chunk> {
+    chunks_of(round, bytes, offset, CHUNK_BYTES)
+}
+
+/// `bytes` from `offset` as chunks of at most `chunk_bytes`.
+pub fn chunks_of(round: usize, bytes: &[u8], offset: usize, chunk_bytes: usize) -> Vec<Chunk> {
+    let chunk_bytes = chunk_bytes.max(1);
     let total = bytes.len();
     let mut out = Vec::new();
     let mut at = offset.min(total);
     loop {
-        let end = (at + CHUNK_BYTES).min(total);
+        let end = (at + chunk_bytes).min(total);
         let last = end == total;
         out.push(Chunk {
             round: round as u32,
@@ -101,7 +108,9 @@ pub fn chunks(round: usize, bytes: &[u8], offset: usize) -> Vec<Chunk> {
 }
 
 /// Reassembles one object from chunks, refusing gaps, overlaps, size changes, objects
-/// over `limit` bytes and a wrong digest.
+/// over `limit` bytes and a wrong digest. It outlives a broken stream: the next stream
+/// continues from [`Assembler::received`].
+#[derive(Debug)]
 pub struct Assembler {
     bytes: Vec<u8>,
     total: Option<u64>,
@@ -131,15 +140,41 @@ impl Assembler {
         if self.bytes.len() + c.data.len() > c.total as usize {
             return Err("chunks run past the object's size".into());
         }
-        self.bytes.extend_from_slice(&c.data);
         if !c.sha256.is_empty() {
+            if self.digest.as_ref().is_some_and(|d| *d != c.sha256) {
+                return Err("the last chunk's SHA-256 differs from the one announced".into());
+            }
             self.digest = Some(c.sha256);
         }
+        self.bytes.extend_from_slice(&c.data);
         Ok(())
     }
 
     pub fn round(&self) -> Option<u32> {
         self.round
+    }
+
+    pub fn is_complete(&self) -> bool {
+        self.total == Some(self.bytes.len() as u64)
+    }
+
+    pub fn total(&self) -> Option<u64> {
+        self.total
+    }
+
+    /// Bytes held so far: where a resumed stream starts.
+    pub fn received(&self) -> usize {
+        self.bytes.len()
+    }
+
+    /// The object is announced in advance (round, size, digest); chunks must agree.
+    pub fn announced(limit: usize, round: u32, total: u64, sha256: Vec<u8>) -> Self {
+        Assembler { bytes: Vec::new(), total: Some(total), limit, round: Some(round), digest: Some(sha256) }
+    }
+
+    /// Whether this assembler is collecting the object `(round, total, sha256)`.
+    pub fn is_collecting(&self, round: u32, total: u64, sha256: &[u8]) -> bool {
+        self.round == Some(round) && self.total == Some(total) && self.digest.as_deref() == Some(sha256)
     }
 
     /// The object, if complete and its digest matches.

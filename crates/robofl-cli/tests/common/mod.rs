@@ -65,3 +65,96 @@ impl Drop for Killed {
         let _ = self.0.wait();
     }
 }
+
+/// A spawned process whose stderr lines are collected as they come, so a test can wait
+/// for an event in its log.
+pub struct Watched {
+    pub child: Killed,
+    lines: std::sync::mpsc::Receiver<String>,
+    pub seen: Vec<String>,
+}
+
+impl Watched {
+    pub fn spawn(mut command: Command) -> Watched {
+        use std::io::BufRead;
+        let mut child = command
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("spawning robofl");
+        let stderr = child.stderr.take().expect("piped stderr");
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Watched { child: Killed(child), lines, seen: Vec::new() }
+    }
+
+    /// Wait (at most `limit`) for a log line containing every one of `parts`.
+    pub fn wait_for(&mut self, parts: &[&str], limit: std::time::Duration) -> String {
+        let until = std::time::Instant::now() + limit;
+        if let Some(l) = self.seen.iter().find(|l| parts.iter().all(|p| l.contains(p))) {
+            return l.clone();
+        }
+        loop {
+            let left = until.saturating_duration_since(std::time::Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(line) => {
+                    self.seen.push(line.clone());
+                    if parts.iter().all(|p| line.contains(p)) {
+                        return line;
+                    }
+                }
+                Err(_) => panic!("no log line with {parts:?} within {limit:?}; seen:\n{}", self.seen.join("\n")),
+            }
+        }
+    }
+
+    /// Wait (at most `limit`) for the process to end; its exit code, and the rest of its log.
+    pub fn finish(&mut self, limit: std::time::Duration) -> Option<i32> {
+        let until = std::time::Instant::now() + limit;
+        loop {
+            if let Some(status) = self.child.0.try_wait().unwrap() {
+                while let Ok(line) = self.lines.recv_timeout(std::time::Duration::from_millis(200)) {
+                    self.seen.push(line);
+                }
+                return status.code();
+            }
+            if std::time::Instant::now() > until {
+                panic!("still running after {limit:?}; seen:\n{}", self.seen.join("\n"));
+            }
+            while let Ok(line) = self.lines.try_recv() {
+                self.seen.push(line);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+
+    pub fn log(&self) -> String {
+        self.seen.join("\n")
+    }
+}
+
+/// A free port on 127.0.0.1.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// Pretrain a smoke-scale base into `dir/base` and write a `rounds`-round config for
+/// `method` beside it; returns (config file, base dir).
+pub fn tiny_setup(dir: &std::path::Path, method: &str, rounds: usize) -> (std::path::PathBuf, std::path::PathBuf) {
+    let base = dir.join("base");
+    let o = robofl()
+        .args(["pretrain", "--steps", "2", "--batch-size", "4", "--episodes", "1", "--warmup", "1", "--out"])
+        .arg(&base)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cfg = dir.join("federation.toml");
+    std::fs::write(&cfg, tiny_federation(5, &[method], rounds, &base.display().to_string())).unwrap();
+    (cfg, base)
+}
