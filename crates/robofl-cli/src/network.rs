@@ -174,8 +174,11 @@ pub fn server(args: ServerArgs) -> Result<()> {
     let tls_config = if args.tls.insecure {
         None
     } else {
-        let (ca, cert, key) = args.tls.files(args.tls.certs.join(tls::SERVER_CERT), args.tls.certs.join(tls::SERVER_KEY));
-        Some(tls::server_tls(&ca, &cert, &key).context("TLS credentials (make them with `robofl certs`, or pass --insecure for a local plain-text test)")?)
+        let (ca, cert, key) =
+            args.tls.files(args.tls.certs.join(tls::SERVER_CERT), args.tls.certs.join(tls::SERVER_KEY));
+        Some(tls::server_tls(&ca, &cert, &key).context(
+            "TLS credentials (make them with `robofl certs`, or pass --insecure for a local plain-text test)",
+        )?)
     };
     claim_run_dir(&config, &args.out)?;
     let parts = FederationParts::open(&config, &args.out, &mut |p| {
@@ -200,7 +203,8 @@ pub fn server(args: ServerArgs) -> Result<()> {
         auth: if tls_config.is_some() { Auth::Certificate } else { Auth::InsecureHeader },
         state_dir: Some(method_dir.join("state")),
     };
-    let engine = robofl_federation::engine::EngineConfig { min_participants: settings.min_participants, ..engine };
+    let engine =
+        robofl_federation::engine::EngineConfig { min_participants: settings.min_participants, ..engine };
     let shared = Shared::new(settings, |line| eprintln!("server: {line}"));
     let runtime = tokio::runtime::Runtime::new()?;
     if let Some(addr) = &args.metrics {
@@ -274,7 +278,9 @@ fn observe_round(
         }
     }
     for (client, metrics) in &r.client_metrics {
-        m.client_train_seconds.get_or_create(&robofl_net::metrics::Metrics::client(*client)).set(metrics.seconds);
+        m.client_train_seconds
+            .get_or_create(&robofl_net::metrics::Metrics::client(*client))
+            .set(metrics.seconds);
     }
 }
 
@@ -290,15 +296,18 @@ pub fn client(args: ClientArgs) -> Result<()> {
             Some(n) => n.clone(),
             None => server_host(&args.server)?,
         };
-        let (ca, cert, key) = args
-            .tls
-            .files(tls::client_cert_file(&args.tls.certs, args.id), tls::client_key_file(&args.tls.certs, args.id));
+        let (ca, cert, key) = args.tls.files(
+            tls::client_cert_file(&args.tls.certs, args.id),
+            tls::client_key_file(&args.tls.certs, args.id),
+        );
         Some(tls::client_tls(&ca, &cert, &key, &name)?)
     };
     let parts = FederationParts::open(&config, &args.base, &mut |_| {})?;
     let client = parts.client(&args.method, args.id)?;
     let exit_after_upload_chunks = match std::env::var(FAULT_EXIT_AFTER_UPLOAD_CHUNKS) {
-        Ok(v) => Some(v.parse().with_context(|| format!("{FAULT_EXIT_AFTER_UPLOAD_CHUNKS}='{v}' is not a count"))?),
+        Ok(v) => Some(
+            v.parse().with_context(|| format!("{FAULT_EXIT_AFTER_UPLOAD_CHUNKS}='{v}' is not a count"))?,
+        ),
         Err(_) => None,
     };
     let options = robofl_net::client::ClientOptions {
@@ -309,9 +318,13 @@ pub fn client(args: ClientArgs) -> Result<()> {
         exit_after_upload_chunks,
     };
     let runtime = tokio::runtime::Runtime::new()?;
-    let accepted = runtime.block_on(robofl_net::client::run_client(&args.server, &args.method, client, &options, |line| {
-        eprintln!("{line}")
-    }))?;
+    let accepted = runtime.block_on(robofl_net::client::run_client(
+        &args.server,
+        &args.method,
+        client,
+        &options,
+        |line| eprintln!("{line}"),
+    ))?;
     println!("client {}: {accepted} uploads accepted", args.id);
     Ok(())
 }

@@ -22,7 +22,14 @@ use common::{free_port, robofl, tiny_setup, Watched};
 const METHOD: &str = "mosaic-fard-pcea";
 const LIMIT: Duration = Duration::from_secs(240);
 
-fn client(cfg: &Path, base: &Path, certs: &Path, state: &Path, url: &str, id: usize) -> std::process::Command {
+fn client(
+    cfg: &Path,
+    base: &Path,
+    certs: &Path,
+    state: &Path,
+    url: &str,
+    id: usize,
+) -> std::process::Command {
     let mut c = robofl();
     c.args(["client", "--method", METHOD, "--server", url, "--id", &id.to_string(), "--chunk-kib", "1"])
         .arg("--config")
@@ -104,7 +111,8 @@ fn a_networked_federation_survives_crashes_and_ends_where_simulate_ends() {
     assert_eq!(srv.finish(LIMIT), Some(0), "{}", srv.log());
     assert!(srv.log().contains("round 2 done: 4 participants, 0 failed"), "{}", srv.log());
 
-    for file in ["server.safetensors", "client_0.safetensors", "client_2.safetensors", "client_3.safetensors"] {
+    for file in ["server.safetensors", "client_0.safetensors", "client_2.safetensors", "client_3.safetensors"]
+    {
         let a = tensor_store::load(&sim.join(METHOD).join("deployment").join(file)).unwrap().0;
         let b = tensor_store::load(&net.join(METHOD).join("deployment").join(file)).unwrap().0;
         assert_eq!(a, b, "{file}: the networked federation deploys different weights");
@@ -140,5 +148,8 @@ fn a_client_needs_a_slot_and_the_server_needs_credentials() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("robofl certs") && err.contains("nowhere/server.crt"), "{err}");
+    assert!(
+        !o.status.success() && err.contains("robofl certs") && err.contains("nowhere/server.crt"),
+        "{err}"
+    );
 }

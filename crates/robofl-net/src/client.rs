@@ -109,19 +109,26 @@ impl StateDir {
     fn commit(&self, progress: &Progress) -> Result<(), NetClientError> {
         let file = self.progress_file();
         let text = serde_json::to_string_pretty(progress).expect("serializable");
-        robofl_adapters::tensor_store::write_atomically(&file, text.as_bytes()).map_err(|e| Self::error(&file, e))
+        robofl_adapters::tensor_store::write_atomically(&file, text.as_bytes())
+            .map_err(|e| Self::error(&file, e))
     }
 
     /// The learner after training `round` and that round's upload, then the commit point,
     /// then older rounds' files go.
     fn save_round(&self, progress: &Progress, client: &Client, object: &[u8]) -> Result<(), NetClientError> {
         std::fs::create_dir_all(&self.dir).map_err(|e| Self::error(&self.dir, e))?;
-        client.save_state().save(&self.learner_file(progress.round)).map_err(|e| Self::error(&self.dir, e))?;
+        client
+            .save_state()
+            .save(&self.learner_file(progress.round))
+            .map_err(|e| Self::error(&self.dir, e))?;
         let upload = self.upload_file(progress.round);
-        robofl_adapters::tensor_store::write_atomically(&upload, object).map_err(|e| Self::error(&upload, e))?;
+        robofl_adapters::tensor_store::write_atomically(&upload, object)
+            .map_err(|e| Self::error(&upload, e))?;
         self.commit(progress)?;
         let keep = [self.learner_file(progress.round), upload, self.progress_file()];
-        for path in std::fs::read_dir(&self.dir).map_err(|e| Self::error(&self.dir, e))?.flatten().map(|e| e.path()) {
+        for path in
+            std::fs::read_dir(&self.dir).map_err(|e| Self::error(&self.dir, e))?.flatten().map(|e| e.path())
+        {
             if !keep.contains(&path) && path.extension().is_some_and(|x| x == "safetensors") {
                 std::fs::remove_file(&path).map_err(|e| Self::error(&path, e))?;
             }
@@ -149,7 +156,12 @@ struct Session<'a> {
 fn transient(status: &Status) -> bool {
     matches!(
         status.code(),
-        Code::Unavailable | Code::Unknown | Code::Cancelled | Code::DeadlineExceeded | Code::Aborted | Code::Internal
+        Code::Unavailable
+            | Code::Unknown
+            | Code::Cancelled
+            | Code::DeadlineExceeded
+            | Code::Aborted
+            | Code::Internal
     )
 }
 
@@ -214,13 +226,19 @@ impl Session<'_> {
                 Ok(()) if assembler.is_complete() => break,
                 Ok(()) => {}
                 Err(s) if s.code() == Code::DataLoss => {
-                    (self.log)(&format!("client {}: download refused: {}; starting over", self.id, s.message()));
+                    (self.log)(&format!(
+                        "client {}: download refused: {}; starting over",
+                        self.id,
+                        s.message()
+                    ));
                     assembler = Assembler::new(usize::MAX);
                 }
                 Err(s) if !transient(&s) || since.elapsed() > self.options.patience => {
                     return Err(self.fail(format!("download of round {round}: {}", s.message())))
                 }
-                Err(s) => (self.log)(&format!("client {}: download broke: {}; resuming", self.id, s.message())),
+                Err(s) => {
+                    (self.log)(&format!("client {}: download broke: {}; resuming", self.id, s.message()))
+                }
             }
             tokio::time::sleep(pause).await;
             pause = (pause * 2).min(MAX_BACKOFF);
@@ -237,7 +255,8 @@ impl Session<'_> {
         let (round, object) = (pending.round, &pending.object);
         let sha256 = digest(object);
         loop {
-            let status_request = UploadStatusRequest { round, total: object.len() as u64, sha256: sha256.clone() };
+            let status_request =
+                UploadStatusRequest { round, total: object.len() as u64, sha256: sha256.clone() };
             let status = match self
                 .retry("upload status", |mut rpc, s| {
                     let r = s.tagged(status_request.clone());
@@ -257,9 +276,13 @@ impl Session<'_> {
                 return Ok(true);
             }
             if status.offset > 0 {
-                (self.log)(&format!("client {}: round {round} upload resumes at byte {}", self.id, status.offset));
+                (self.log)(&format!(
+                    "client {}: round {round} upload resumes at byte {}",
+                    self.id, status.offset
+                ));
             }
-            let mut parts: Vec<Chunk> = chunks_of(round as usize, object, status.offset as usize, self.options.chunk_bytes);
+            let mut parts: Vec<Chunk> =
+                chunks_of(round as usize, object, status.offset as usize, self.options.chunk_bytes);
             self.uploads_started += 1;
             let (tx, rx) = tokio::sync::mpsc::channel::<Chunk>(2);
             let exit_after = self.options.exit_after_upload_chunks.filter(|_| self.uploads_started == 1);
@@ -282,14 +305,24 @@ impl Session<'_> {
                 Ok(reply) => {
                     let reply = reply.into_inner();
                     if reply.accepted {
-                        (self.log)(&format!("client {}: round {round} uploaded ({} bytes)", self.id, object.len()));
+                        (self.log)(&format!(
+                            "client {}: round {round} uploaded ({} bytes)",
+                            self.id,
+                            object.len()
+                        ));
                         return Ok(true);
                     }
                     if reply.received > 0 {
-                        (self.log)(&format!("client {}: round {round} upload incomplete: {}", self.id, reply.reason));
+                        (self.log)(&format!(
+                            "client {}: round {round} upload incomplete: {}",
+                            self.id, reply.reason
+                        ));
                         continue;
                     }
-                    (self.log)(&format!("client {}: round {round} upload refused: {}", self.id, reply.reason));
+                    (self.log)(&format!(
+                        "client {}: round {round} upload refused: {}",
+                        self.id, reply.reason
+                    ));
                     return Ok(false);
                 }
                 Err(s) if transient(&s) => {
@@ -347,11 +380,14 @@ pub async fn run_client(
                     ),
                 });
             }
-            let state = StateBlob::load(&store.learner_file(p.round))
-                .map_err(|e| NetClientError::State { file: store.learner_file(p.round), message: e.to_string() })?;
-            client
-                .restore_state(&state)
-                .map_err(|e| NetClientError::State { file: store.learner_file(p.round), message: e.to_string() })?;
+            let state = StateBlob::load(&store.learner_file(p.round)).map_err(|e| NetClientError::State {
+                file: store.learner_file(p.round),
+                message: e.to_string(),
+            })?;
+            client.restore_state(&state).map_err(|e| NetClientError::State {
+                file: store.learner_file(p.round),
+                message: e.to_string(),
+            })?;
             if p.settled {
                 last = p.round;
             } else {
@@ -363,10 +399,9 @@ pub async fn run_client(
             log(&format!("client {id}: resuming after round {} from {}", p.round, store.dir.display()));
         }
     }
-    let channel = connect(url, options, &log).await.map_err(|message| NetClientError::Server {
-        server: url.to_string(),
-        message,
-    })?;
+    let channel = connect(url, options, &log)
+        .await
+        .map_err(|message| NetClientError::Server { server: url.to_string(), message })?;
     let rpc = FederationClient::new(channel).max_decoding_message_size(64 << 20);
     let mut session = Session { url: url.to_string(), id, rpc, options, log: &log, uploads_started: 0 };
     let reg = session
@@ -421,11 +456,17 @@ pub async fn run_client(
             continue;
         }
         let bytes = session.download(round).await?;
-        let download = decode_download(&bytes, &format!("round {round} download")).map_err(|e| session.fail(e))?;
-        let upload = client.run_round(&download).map_err(|source| NetClientError::Train { client: id, source })?;
+        let download =
+            decode_download(&bytes, &format!("round {round} download")).map_err(|e| session.fail(e))?;
+        let upload =
+            client.run_round(&download).map_err(|source| NetClientError::Train { client: id, source })?;
         let p = Pending { round, object: encode_upload(&upload) };
         if let Some(store) = &store {
-            store.save_round(&Progress { client: id, method: method.to_string(), round, settled: false }, &client, &p.object)?;
+            store.save_round(
+                &Progress { client: id, method: method.to_string(), round, settled: false },
+                &client,
+                &p.object,
+            )?;
         }
         if session.upload(&p).await? {
             accepted += 1;

@@ -128,7 +128,9 @@ impl Shared {
                     ));
                     board.uploads.insert(u.client, u);
                 }
-                Err(reason) => (self.log)(&format!("round {}: ignoring {}: {reason}", board.round, path.display())),
+                Err(reason) => {
+                    (self.log)(&format!("round {}: ignoring {}: {reason}", board.round, path.display()))
+                }
             }
         }
     }
@@ -231,7 +233,9 @@ impl Service {
                     .peer_certs()
                     .ok_or_else(|| Status::unauthenticated("no client certificate was presented"))?;
                 certs.first().and_then(|c| crate::tls::slot_of_certificate(c)).ok_or_else(|| {
-                    Status::unauthenticated("the client certificate names no slot (Common Name robofl-client-<K>)")
+                    Status::unauthenticated(
+                        "the client certificate names no slot (Common Name robofl-client-<K>)",
+                    )
                 })?
             }
             Auth::InsecureHeader => request
@@ -241,7 +245,9 @@ impl Service {
                 .to_str()
                 .ok()
                 .and_then(|s| s.parse().ok())
-                .ok_or_else(|| Status::unauthenticated(format!("'{CLIENT_HEADER}' is not a client number")))?,
+                .ok_or_else(|| {
+                    Status::unauthenticated(format!("'{CLIENT_HEADER}' is not a client number"))
+                })?,
         };
         if id >= clients {
             self.0.metrics.reject("identity");
@@ -315,20 +321,19 @@ impl Federation for Service {
     async fn download(&self, request: Request<DownloadRequest>) -> Result<Response<ChunkStream>, Status> {
         let id = self.identity(&request)?;
         let DownloadRequest { round, offset } = *request.get_ref();
-        let bytes = {
-            let board = self.0.board();
-            if board.round != round as usize {
-                return Err(Status::failed_precondition(format!(
-                    "round {round} is not open (round {} is)",
-                    board.round
-                )));
-            }
-            board
-                .downloads
-                .get(&id)
-                .map(|(_, b)| b.clone())
-                .ok_or_else(|| Status::not_found(format!("no download for client {id} in round {round}")))?
-        };
+        let bytes =
+            {
+                let board = self.0.board();
+                if board.round != round as usize {
+                    return Err(Status::failed_precondition(format!(
+                        "round {round} is not open (round {} is)",
+                        board.round
+                    )));
+                }
+                board.downloads.get(&id).map(|(_, b)| b.clone()).ok_or_else(|| {
+                    Status::not_found(format!("no download for client {id} in round {round}"))
+                })?
+            };
         let sent = bytes.len().saturating_sub(offset as usize) as u64;
         self.0.metrics.bytes_sent.get_or_create(&Metrics::client(id)).inc_by(sent);
         if offset > 0 {
@@ -414,7 +419,10 @@ impl Federation for Service {
                             return self.refuse(
                                 id,
                                 "resume",
-                                format!("a stream resuming at byte {}, but the server holds {held}", chunk.offset),
+                                format!(
+                                    "a stream resuming at byte {}, but the server holds {held}",
+                                    chunk.offset
+                                ),
                             );
                         }
                     };
@@ -432,12 +440,16 @@ impl Federation for Service {
         if !assembler.is_complete() {
             let received = assembler.received() as u64;
             let total = assembler.total().unwrap_or(0);
-            (self.0.log)(&format!("client {id}: upload incomplete: {received} of {total} bytes; kept for resuming"));
+            (self.0.log)(&format!(
+                "client {id}: upload incomplete: {received} of {total} bytes; kept for resuming"
+            ));
             self.0.metrics.reject("incomplete");
             self.0.board().partials.insert(id, assembler);
             return Ok(Response::new(UploadReply {
                 accepted: false,
-                reason: format!("the stream ended after {received} of {total} bytes; resume from byte {received}"),
+                reason: format!(
+                    "the stream ended after {received} of {total} bytes; resume from byte {received}"
+                ),
                 received,
             }));
         }
@@ -453,7 +465,10 @@ impl Federation for Service {
         let verdict = if upload.client != id {
             Err(("slot", format!("client {id} cannot upload for slot {}", upload.client)))
         } else if upload.round != board.round || !board.downloads.contains_key(&id) {
-            Err(("round", format!("round {} is not open for client {id} (round {} is)", upload.round, board.round)))
+            Err((
+                "round",
+                format!("round {} is not open for client {id} (round {} is)", upload.round, board.round),
+            ))
         } else if board.uploads.contains_key(&id) {
             Err(("replay", format!("a second upload for round {}; the first one stands", board.round)))
         } else {
@@ -496,7 +511,10 @@ impl CountedStream {
     }
 
     fn count(&self, direction: &str, n: usize) {
-        self.metrics.wire_bytes.get_or_create(&DirectionLabel { direction: direction.into() }).inc_by(n as u64);
+        self.metrics
+            .wire_bytes
+            .get_or_create(&DirectionLabel { direction: direction.into() })
+            .inc_by(n as u64);
     }
 }
 
@@ -508,7 +526,11 @@ impl Connected for CountedStream {
 }
 
 impl AsyncRead for CountedStream {
-    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<std::io::Result<()>> {
+    fn poll_read(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut ReadBuf<'_>,
+    ) -> Poll<std::io::Result<()>> {
         let before = buf.filled().len();
         let poll = Pin::new(&mut self.inner).poll_read(cx, buf);
         let n = buf.filled().len() - before;
@@ -520,7 +542,11 @@ impl AsyncRead for CountedStream {
 }
 
 impl AsyncWrite for CountedStream {
-    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, data: &[u8]) -> Poll<std::io::Result<usize>> {
+    fn poll_write(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        data: &[u8],
+    ) -> Poll<std::io::Result<usize>> {
         let poll = Pin::new(&mut self.inner).poll_write(cx, data);
         if let Poll::Ready(Ok(n)) = &poll {
             self.count("out", *n);
@@ -543,5 +569,6 @@ pub fn counted_incoming(
     metrics: Arc<Metrics>,
 ) -> impl Stream<Item = std::io::Result<CountedStream>> {
     use tokio_stream::StreamExt;
-    tokio_stream::wrappers::TcpListenerStream::new(listener).map(move |s| s.map(|s| CountedStream::new(s, metrics.clone())))
+    tokio_stream::wrappers::TcpListenerStream::new(listener)
+        .map(move |s| s.map(|s| CountedStream::new(s, metrics.clone())))
 }

@@ -54,7 +54,11 @@ pub struct Issued {
     pub files: Vec<PathBuf>,
 }
 
-fn leaf_params(common_name: &str, names: &[String], purpose: ExtendedKeyUsagePurpose) -> Result<CertificateParams, CertError> {
+fn leaf_params(
+    common_name: &str,
+    names: &[String],
+    purpose: ExtendedKeyUsagePurpose,
+) -> Result<CertificateParams, CertError> {
     let mut params = CertificateParams::new(names.to_vec())?;
     let mut dn = DistinguishedName::new();
     dn.push(DnType::CommonName, common_name);
@@ -136,7 +140,12 @@ pub fn server_tls(ca: &Path, cert: &Path, key: &Path) -> Result<ServerTlsConfig,
 
 /// A client's TLS: the CA it trusts, the name the server's certificate must carry, and the
 /// client's own certificate.
-pub fn client_tls(ca: &Path, cert: &Path, key: &Path, server_name: &str) -> Result<ClientTlsConfig, CertError> {
+pub fn client_tls(
+    ca: &Path,
+    cert: &Path,
+    key: &Path,
+    server_name: &str,
+) -> Result<ClientTlsConfig, CertError> {
     Ok(ClientTlsConfig::new()
         .ca_certificate(Certificate::from_pem(read(ca)?))
         .identity(Identity::from_pem(read(cert)?, read(key)?))

@@ -109,7 +109,9 @@ impl Watched {
                         return line;
                     }
                 }
-                Err(_) => panic!("no log line with {parts:?} within {limit:?}; seen:\n{}", self.seen.join("\n")),
+                Err(_) => {
+                    panic!("no log line with {parts:?} within {limit:?}; seen:\n{}", self.seen.join("\n"))
+                }
             }
         }
     }
@@ -146,7 +148,11 @@ pub fn free_port() -> u16 {
 
 /// Pretrain a smoke-scale base into `dir/base` and write a `rounds`-round config for
 /// `method` beside it; returns (config file, base dir).
-pub fn tiny_setup(dir: &std::path::Path, method: &str, rounds: usize) -> (std::path::PathBuf, std::path::PathBuf) {
+pub fn tiny_setup(
+    dir: &std::path::Path,
+    method: &str,
+    rounds: usize,
+) -> (std::path::PathBuf, std::path::PathBuf) {
     let base = dir.join("base");
     let o = robofl()
         .args(["pretrain", "--steps", "2", "--batch-size", "4", "--episodes", "1", "--warmup", "1", "--out"])
