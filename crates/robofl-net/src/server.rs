@@ -47,6 +47,9 @@ struct Board {
     finished: bool,
     downloads: BTreeMap<ClientId, (Download, Arc<Vec<u8>>)>,
     uploads: BTreeMap<ClientId, Upload>,
+    /// Clients whose upload for `round` was accepted (kept after the round closes, so a
+    /// late replay is still recognised as one).
+    accepted: std::collections::BTreeSet<ClientId>,
     rejections: Vec<PeerFailure>,
     /// Upload objects in transit, kept across broken streams.
     partials: BTreeMap<ClientId, Assembler>,
@@ -126,6 +129,7 @@ impl Shared {
                         u.client,
                         path.display()
                     ));
+                    board.accepted.insert(u.client);
                     board.uploads.insert(u.client, u);
                 }
                 Err(reason) => {
@@ -155,6 +159,7 @@ impl Transport for NetTransport {
         let mut board = shared.board();
         board.round = downloads.first().map_or(0, |d| d.round);
         board.uploads.clear();
+        board.accepted.clear();
         board.rejections.clear();
         board.partials.clear();
         board.downloads =
@@ -265,6 +270,19 @@ impl Service {
         Ok(Response::new(UploadReply { accepted: false, reason, received: 0 }))
     }
 
+    /// Whether `round` is open and waits for client `id`'s upload; why not otherwise.
+    fn open_for(board: &Board, id: ClientId, round: usize) -> Result<(), String> {
+        if round != board.round {
+            Err(format!("round {round} is not open (round {} is)", board.round))
+        } else if board.downloads.is_empty() {
+            Err(format!("round {round} is closed"))
+        } else if !board.downloads.contains_key(&id) {
+            Err(format!("round {round} does not include client {id}"))
+        } else {
+            Ok(())
+        }
+    }
+
     /// The upload's size limit: it holds the tensors it was sent (plus its metadata).
     fn upload_limit(board: &Board, id: ClientId) -> usize {
         board.downloads.get(&id).map_or(1 << 20, |(_, b)| 2 * b.len() + (1 << 20))
@@ -305,7 +323,7 @@ impl Federation for Service {
                 if board.round > after && board.downloads.contains_key(&id) {
                     return Ok(Response::new(RoundTicket {
                         round: board.round as u32,
-                        uploaded: board.uploads.contains_key(&id),
+                        uploaded: board.accepted.contains(&id),
                         ..Default::default()
                     }));
                 }
@@ -351,14 +369,11 @@ impl Federation for Service {
         let id = self.identity(&request)?;
         let UploadStatusRequest { round, total, sha256 } = request.into_inner();
         let mut board = self.0.board();
-        if board.round != round as usize || !board.downloads.contains_key(&id) {
-            return Err(Status::failed_precondition(format!(
-                "round {round} is not open for client {id} (round {} is)",
-                board.round
-            )));
-        }
-        if board.uploads.contains_key(&id) {
+        if board.round == round as usize && board.accepted.contains(&id) {
             return Ok(Response::new(UploadStatusReply { offset: 0, accepted: true }));
+        }
+        if let Err(reason) = Self::open_for(&board, id, round as usize) {
+            return Err(Status::failed_precondition(reason));
         }
         let limit = Self::upload_limit(&board, id);
         let offset = match board.partials.get(&id) {
@@ -464,13 +479,10 @@ impl Federation for Service {
         let mut board = self.0.board();
         let verdict = if upload.client != id {
             Err(("slot", format!("client {id} cannot upload for slot {}", upload.client)))
-        } else if upload.round != board.round || !board.downloads.contains_key(&id) {
-            Err((
-                "round",
-                format!("round {} is not open for client {id} (round {} is)", upload.round, board.round),
-            ))
-        } else if board.uploads.contains_key(&id) {
+        } else if upload.round == board.round && board.accepted.contains(&id) {
             Err(("replay", format!("a second upload for round {}; the first one stands", board.round)))
+        } else if let Err(reason) = Self::open_for(&board, id, upload.round) {
+            Err(("round", reason))
         } else {
             validate_upload(&board.downloads[&id].0, &upload).map_err(|r| ("validation", r))
         };
@@ -492,6 +504,7 @@ impl Federation for Service {
         }
         (self.0.log)(&format!("round {}: client {id}: upload accepted ({} bytes)", board.round, bytes.len()));
         self.0.metrics.uploads_accepted.get_or_create(&Metrics::client(id)).inc();
+        board.accepted.insert(id);
         board.uploads.insert(id, upload);
         self.0.upload_arrived.notify_all();
         Ok(Response::new(UploadReply { accepted: true, reason: String::new(), received: bytes.len() as u64 }))
