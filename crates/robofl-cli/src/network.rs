@@ -61,6 +61,10 @@ impl TlsArgs {
 
 #[derive(clap::Args)]
 pub struct ServerArgs {
+    /// Log one JSON object per event (fields: timestamp, level, message, round, client, …)
+    /// instead of text lines; `RUST_LOG` filters either (default `info`).
+    #[arg(long)]
+    log_json: bool,
     /// Simulation config (TOML) shared with the clients; default: the embedded one.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -88,6 +92,10 @@ pub struct ServerArgs {
 
 #[derive(clap::Args)]
 pub struct ClientArgs {
+    /// Log one JSON object per event (fields: timestamp, level, message, round, client, …)
+    /// instead of text lines; `RUST_LOG` filters either (default `info`).
+    #[arg(long)]
+    log_json: bool,
     /// Server address: https://HOST:PORT (http:// with --insecure).
     #[arg(long)]
     server: String,
@@ -162,7 +170,20 @@ pub fn certs(args: CertsArgs) -> Result<()> {
     Ok(())
 }
 
+/// Events of the server and clients go to stderr, as text or JSON lines.
+fn init_logging(json: bool) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    if json {
+        builder.json().init();
+    } else {
+        builder.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).init();
+    }
+}
+
 pub fn server(args: ServerArgs) -> Result<()> {
+    init_logging(args.log_json);
     use robofl_federation::engine::run_rounds;
     use robofl_federation::simulate::{
         claim_run_dir, restore_round_state, save_round_state, FederationParts, Progress, RoundLog,
@@ -183,7 +204,7 @@ pub fn server(args: ServerArgs) -> Result<()> {
     claim_run_dir(&config, &args.out)?;
     let parts = FederationParts::open(&config, &args.out, &mut |p| {
         if let Progress::Stage(s) = p {
-            eprintln!("{s}")
+            tracing::info!("{s}")
         }
     })?;
     let mut strategy = parts.strategy(method)?;
@@ -191,7 +212,7 @@ pub fn server(args: ServerArgs) -> Result<()> {
     std::fs::create_dir_all(&method_dir)?;
     let mut latest = restore_round_state(&method_dir, strategy.as_mut(), &mut [])?.unwrap_or_default();
     if latest.round > 0 {
-        eprintln!("server: resuming after round {} from {}", latest.round, method_dir.display());
+        tracing::info!(round = latest.round, dir = %method_dir.display(), "resuming after a finished round");
     }
     let engine = parts.engine(latest.round.min(config.rounds));
     let settings = ServerSettings {
@@ -205,13 +226,13 @@ pub fn server(args: ServerArgs) -> Result<()> {
     };
     let engine =
         robofl_federation::engine::EngineConfig { min_participants: settings.min_participants, ..engine };
-    let shared = Shared::new(settings, |line| eprintln!("server: {line}"));
+    let shared = Shared::new(settings);
     let runtime = tokio::runtime::Runtime::new()?;
     if let Some(addr) = &args.metrics {
         let listener = runtime
             .block_on(tokio::net::TcpListener::bind(addr))
             .with_context(|| format!("--metrics: binding {addr}"))?;
-        eprintln!("server: metrics on http://{}/metrics", listener.local_addr()?);
+        tracing::info!(url = %format!("http://{}/metrics", listener.local_addr()?), "metrics endpoint");
         runtime.spawn(robofl_net::metrics::serve_metrics(listener, shared.metrics.clone()));
     }
     let listener = runtime
@@ -237,6 +258,8 @@ pub fn server(args: ServerArgs) -> Result<()> {
     let mut log = RoundLog::new(&method_dir, &latest.records);
     let started = std::time::Instant::now();
     let earlier_seconds = latest.train_seconds;
+    // `wire.jsonl`: wire bytes against logical payload per round (of this server process).
+    let mut wire_log = std::fs::read_to_string(method_dir.join("wire.jsonl")).unwrap_or_default();
     run_rounds(strategy.as_mut(), &mut transport, &engine, &mut artifacts, |r, strategy, transport| {
         latest.round = r.round;
         latest.train_seconds = earlier_seconds + started.elapsed().as_secs_f64();
@@ -244,12 +267,24 @@ pub fn server(args: ServerArgs) -> Result<()> {
         save_round_state(&method_dir, &latest, strategy, &[])?;
         log.append(r)?;
         observe_round(&shared, transport, r);
-        eprintln!(
-            "server: round {} done: {} participants, {} failed, {} rejected",
-            r.round,
-            r.participants.len(),
-            r.failures.len(),
-            r.rejected.len()
+        if let Some(w) = &transport.last_wire {
+            wire_log.push_str(&serde_json::to_string(w).expect("serializable"));
+            wire_log.push('\n');
+            let file = method_dir.join("wire.jsonl");
+            robofl_adapters::tensor_store::write_atomically(&file, wire_log.as_bytes()).map_err(|e| {
+                robofl_federation::strategy::FederationError::Artifact {
+                    file: file.clone(),
+                    message: e.to_string(),
+                }
+            })?;
+        }
+        tracing::info!(
+            round = r.round,
+            participants = r.participants.len(),
+            failed = r.failures.len(),
+            rejected = r.rejected.len(),
+            seconds = r.seconds,
+            "round done"
         );
         Ok(())
     })?;
@@ -285,6 +320,7 @@ fn observe_round(
 }
 
 pub fn client(args: ClientArgs) -> Result<()> {
+    init_logging(args.log_json);
     use robofl_federation::simulate::FederationParts;
     let mut config = load_config(&args.config)?;
     federated_method(&args.method)?;
@@ -318,13 +354,8 @@ pub fn client(args: ClientArgs) -> Result<()> {
         exit_after_upload_chunks,
     };
     let runtime = tokio::runtime::Runtime::new()?;
-    let accepted = runtime.block_on(robofl_net::client::run_client(
-        &args.server,
-        &args.method,
-        client,
-        &options,
-        |line| eprintln!("{line}"),
-    ))?;
+    let accepted =
+        runtime.block_on(robofl_net::client::run_client(&args.server, &args.method, client, &options))?;
     println!("client {}: {accepted} uploads accepted", args.id);
     Ok(())
 }

@@ -102,7 +102,7 @@ fn hostile_uploads_are_refused_and_leave_the_slot_as_it_was() {
         .arg("--out")
         .arg(dir.path().join("net"));
     let mut server = Watched::spawn(server);
-    server.wait_for(&["metrics on"], LIMIT);
+    server.wait_for(&["metrics endpoint"], LIMIT);
     let mut honest: Vec<Watched> = (0..3)
         .map(|id| {
             let mut c = robofl();

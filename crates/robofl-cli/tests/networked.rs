@@ -85,31 +85,31 @@ fn a_networked_federation_survives_crashes_and_ends_where_simulate_ends() {
     // Client 3 dies after one chunk of its round-1 upload, and client 2 right after its own
     // round-1 upload (before round 2 can open: it waits for client 3).
     assert_eq!(clients[3].finish(LIMIT), Some(75), "{}", clients[3].log());
-    srv.wait_for(&["client 3: upload stream broken"], LIMIT);
-    clients[2].wait_for(&["round 1 uploaded"], LIMIT);
+    srv.wait_for(&["upload stream broken", "client=3"], LIMIT);
+    clients[2].wait_for(&["uploaded client=2 round=1"], LIMIT);
     drop(std::mem::replace(&mut clients[2], Watched::spawn(robofl_noop())));
     // Restarted, client 3 resumes its upload; the server then holds three round-2 uploads
     // (client 2 is away) when it is killed.
     clients[3] = spawn(3, None);
-    srv.wait_for(&["round 1: client 3: upload resumed at byte"], LIMIT);
-    srv.wait_for(&["round 1 done"], LIMIT);
+    srv.wait_for(&["upload resumed round=1 client=3"], LIMIT);
+    srv.wait_for(&["round done round=1"], LIMIT);
     for id in [0, 1, 3] {
-        srv.wait_for(&[&format!("round 2: client {id}: upload accepted")], LIMIT);
+        srv.wait_for(&[&format!("upload accepted round=2 client={id}")], LIMIT);
     }
     drop(srv);
     let mut srv = server(&cfg, &certs, &net, &listen);
-    srv.wait_for(&["resuming after round 1"], LIMIT);
-    let restored = srv.wait_for(&["round 2: open for 4 clients"], LIMIT);
-    assert!(restored.contains("(3 uploads restored)"), "{restored}");
+    srv.wait_for(&["resuming after a finished round round=1"], LIMIT);
+    let restored = srv.wait_for(&["round open round=2 clients=4"], LIMIT);
+    assert!(restored.contains("restored=3"), "{restored}");
     clients[2] = spawn(2, None);
-    clients[2].wait_for(&["client 2: resuming after round 1"], LIMIT);
+    clients[2].wait_for(&["resuming client=2 round=1"], LIMIT);
 
     for c in clients.iter_mut() {
         let code = c.finish(LIMIT);
         assert_eq!(code, Some(0), "a client failed:\n{}", c.log());
     }
     assert_eq!(srv.finish(LIMIT), Some(0), "{}", srv.log());
-    assert!(srv.log().contains("round 2 done: 4 participants, 0 failed"), "{}", srv.log());
+    assert!(srv.log().contains("round done round=2 participants=4 failed=0"), "{}", srv.log());
 
     for file in ["server.safetensors", "client_0.safetensors", "client_2.safetensors", "client_3.safetensors"]
     {
@@ -152,4 +152,45 @@ fn a_client_needs_a_slot_and_the_server_needs_credentials() {
         !o.status.success() && err.contains("robofl certs") && err.contains("nowhere/server.crt"),
         "{err}"
     );
+}
+
+#[test]
+fn a_round_closes_at_its_deadline_and_a_silent_slot_keeps_its_expert() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, base) = tiny_setup(dir.path(), METHOD, 1);
+    let port = free_port();
+    let mut s = robofl();
+    s.args(["server", "--method", METHOD, "--insecure", "--deadline", "3", "--min-participants", "3"])
+        .args(["--listen", &format!("127.0.0.1:{port}")])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(dir.path().join("net"));
+    let mut srv = Watched::spawn(s);
+    let url = format!("http://127.0.0.1:{port}");
+    let mut clients: Vec<Watched> = (0..3)
+        .map(|id| {
+            let mut c = robofl();
+            c.args(["client", "--insecure", "--method", METHOD, "--server", &url, "--id", &id.to_string()])
+                .arg("--config")
+                .arg(&cfg)
+                .arg("--base")
+                .arg(&base)
+                .arg("--state-dir")
+                .arg(dir.path().join(format!("client_{id}")));
+            Watched::spawn(c)
+        })
+        .collect();
+    for c in clients.iter_mut() {
+        assert_eq!(c.finish(LIMIT), Some(0), "{}", c.log());
+    }
+    assert_eq!(srv.finish(LIMIT), Some(0), "{}", srv.log());
+    let log = srv.log();
+    assert!(
+        log.contains(
+            "no upload this round round=1 client=3 reason=no upload for round 1 before the deadline; its slot keeps its previous expert"
+        ),
+        "{log}"
+    );
+    assert!(log.contains("round done round=1 participants=3 failed=1"), "{log}");
 }

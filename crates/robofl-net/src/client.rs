@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use tonic::metadata::MetadataValue;
 use tonic::transport::{Channel, ClientTlsConfig};
 use tonic::{Code, Request, Status};
+use tracing::{info, warn};
 
 use crate::proto::federation_client::FederationClient;
 use crate::proto::{AwaitRequest, Chunk, DownloadRequest, RegisterRequest, UploadStatusRequest};
@@ -148,7 +149,6 @@ struct Session<'a> {
     id: usize,
     rpc: FederationClient<Channel>,
     options: &'a ClientOptions,
-    log: &'a dyn Fn(&str),
     uploads_started: usize,
 }
 
@@ -191,13 +191,14 @@ impl Session<'_> {
             match call(self.rpc.clone(), self).await {
                 Ok(v) => return Ok(v),
                 Err(s) if transient(&s) && since.elapsed() < self.options.patience => {
-                    (self.log)(&format!(
-                        "client {}: {what}: {} ({}); retrying in {} ms",
-                        self.id,
-                        s.message(),
-                        s.code(),
-                        pause.as_millis()
-                    ));
+                    warn!(
+                        client = self.id,
+                        call = what,
+                        error = s.message(),
+                        code = %s.code(),
+                        retry_ms = pause.as_millis() as u64,
+                        "server call failed; retrying"
+                    );
                     tokio::time::sleep(pause).await;
                     pause = (pause * 2).min(MAX_BACKOFF);
                 }
@@ -226,18 +227,14 @@ impl Session<'_> {
                 Ok(()) if assembler.is_complete() => break,
                 Ok(()) => {}
                 Err(s) if s.code() == Code::DataLoss => {
-                    (self.log)(&format!(
-                        "client {}: download refused: {}; starting over",
-                        self.id,
-                        s.message()
-                    ));
+                    warn!(client = self.id, round, error = s.message(), "download refused; starting over");
                     assembler = Assembler::new(usize::MAX);
                 }
                 Err(s) if !transient(&s) || since.elapsed() > self.options.patience => {
                     return Err(self.fail(format!("download of round {round}: {}", s.message())))
                 }
                 Err(s) => {
-                    (self.log)(&format!("client {}: download broke: {}; resuming", self.id, s.message()))
+                    warn!(client = self.id, round, error = s.message(), "download broke; resuming")
                 }
             }
             tokio::time::sleep(pause).await;
@@ -267,19 +264,16 @@ impl Session<'_> {
                 Ok(s) => s.into_inner(),
                 // The round closed without this upload.
                 Err(e) => {
-                    (self.log)(&format!("client {}: round {round} upload abandoned: {e}", self.id));
+                    warn!(client = self.id, round, error = %e, "upload abandoned");
                     return Ok(false);
                 }
             };
             if status.accepted {
-                (self.log)(&format!("client {}: round {round} upload was accepted earlier", self.id));
+                info!(client = self.id, round, "upload was accepted earlier");
                 return Ok(true);
             }
             if status.offset > 0 {
-                (self.log)(&format!(
-                    "client {}: round {round} upload resumes at byte {}",
-                    self.id, status.offset
-                ));
+                info!(client = self.id, round, offset = status.offset, "upload resumes");
             }
             let mut parts: Vec<Chunk> =
                 chunks_of(round as usize, object, status.offset as usize, self.options.chunk_bytes);
@@ -305,28 +299,18 @@ impl Session<'_> {
                 Ok(reply) => {
                     let reply = reply.into_inner();
                     if reply.accepted {
-                        (self.log)(&format!(
-                            "client {}: round {round} uploaded ({} bytes)",
-                            self.id,
-                            object.len()
-                        ));
+                        info!(client = self.id, round, bytes = object.len(), "uploaded");
                         return Ok(true);
                     }
                     if reply.received > 0 {
-                        (self.log)(&format!(
-                            "client {}: round {round} upload incomplete: {}",
-                            self.id, reply.reason
-                        ));
+                        warn!(client = self.id, round, reason = %reply.reason, "upload incomplete");
                         continue;
                     }
-                    (self.log)(&format!(
-                        "client {}: round {round} upload refused: {}",
-                        self.id, reply.reason
-                    ));
+                    warn!(client = self.id, round, reason = %reply.reason, "upload refused");
                     return Ok(false);
                 }
                 Err(s) if transient(&s) => {
-                    (self.log)(&format!("client {}: upload broke: {}; resuming", self.id, s.message()));
+                    warn!(client = self.id, round, error = s.message(), "upload broke; resuming");
                     tokio::time::sleep(FIRST_BACKOFF).await;
                 }
                 Err(s) => return Err(self.fail(format!("upload of round {round}: {}", s.message()))),
@@ -336,7 +320,7 @@ impl Session<'_> {
 }
 
 /// Connect, retrying with exponential backoff while the server is not (yet) reachable.
-async fn connect(url: &str, options: &ClientOptions, log: &dyn Fn(&str)) -> Result<Channel, String> {
+async fn connect(url: &str, options: &ClientOptions) -> Result<Channel, String> {
     let mut endpoint = Channel::from_shared(url.to_string()).map_err(|e| e.to_string())?;
     if let Some(tls) = &options.tls {
         endpoint = endpoint.tls_config(tls.clone()).map_err(|e| format!("TLS settings: {e}"))?;
@@ -347,7 +331,7 @@ async fn connect(url: &str, options: &ClientOptions, log: &dyn Fn(&str)) -> Resu
         match endpoint.connect().await {
             Ok(channel) => return Ok(channel),
             Err(e) if since.elapsed() < options.patience => {
-                log(&format!("server {url} not reachable ({e}); retrying in {} ms", pause.as_millis()));
+                warn!(server = url, error = %e, retry_ms = pause.as_millis() as u64, "server not reachable; retrying");
                 tokio::time::sleep(pause).await;
                 pause = (pause * 2).min(MAX_BACKOFF);
             }
@@ -356,14 +340,14 @@ async fn connect(url: &str, options: &ClientOptions, log: &dyn Fn(&str)) -> Resu
     }
 }
 
-/// Run `client` of `method` against the server at `url` until the federation ends; `log`
-/// sees one line per event. Returns the rounds whose uploads the server accepted.
+/// Run `client` of `method` against the server at `url` until the federation ends.
+/// Events go to `tracing` (fields `client`, `round`). Returns the rounds whose uploads the
+/// server accepted.
 pub async fn run_client(
     url: &str,
     method: &str,
     mut client: Client,
     options: &ClientOptions,
-    log: impl Fn(&str),
 ) -> Result<usize, NetClientError> {
     let id = client.id;
     let store = options.state_dir.clone().map(|dir| StateDir { dir });
@@ -396,14 +380,14 @@ pub async fn run_client(
                 pending = Some(Pending { round: p.round, object });
                 last = p.round - 1;
             }
-            log(&format!("client {id}: resuming after round {} from {}", p.round, store.dir.display()));
+            info!(client = id, round = p.round, dir = %store.dir.display(), "resuming");
         }
     }
-    let channel = connect(url, options, &log)
+    let channel = connect(url, options)
         .await
         .map_err(|message| NetClientError::Server { server: url.to_string(), message })?;
     let rpc = FederationClient::new(channel).max_decoding_message_size(64 << 20);
-    let mut session = Session { url: url.to_string(), id, rpc, options, log: &log, uploads_started: 0 };
+    let mut session = Session { url: url.to_string(), id, rpc, options, uploads_started: 0 };
     let reg = session
         .retry("register", |mut rpc, s| {
             let r = s.tagged(RegisterRequest {});
@@ -414,7 +398,7 @@ pub async fn run_client(
     if reg.slot as usize != id {
         return Err(session.fail(format!("this certificate holds slot {}, not client {id}", reg.slot)));
     }
-    log(&format!("client {id}: registered for '{}', {} rounds", reg.method, reg.rounds));
+    info!(client = id, method = reg.method, rounds = reg.rounds, "registered");
     let mut accepted = 0usize;
     let settle = |round: u32| -> Result<(), NetClientError> {
         match &store {
@@ -431,7 +415,7 @@ pub async fn run_client(
             .await?
             .into_inner();
         if ticket.finished {
-            log(&format!("client {id}: the federation is over"));
+            info!(client = id, "the federation is over");
             return Ok(accepted);
         }
         if ticket.waiting {
@@ -447,7 +431,7 @@ pub async fn run_client(
                 last = round;
                 continue;
             }
-            log(&format!("client {id}: round {} closed before its upload arrived; it is dropped", p.round));
+            warn!(client = id, round = p.round, "the round closed before this upload arrived; it is dropped");
             settle(p.round)?;
         }
         if ticket.uploaded {

@@ -11,6 +11,7 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
@@ -22,6 +23,7 @@ use tokio::sync::Notify;
 use tokio_stream::Stream;
 use tonic::transport::server::{Connected, TcpConnectInfo};
 use tonic::{Request, Response, Status, Streaming};
+use tracing::{error, info, warn};
 
 use crate::metrics::{DirectionLabel, Metrics};
 use crate::proto::federation_server::Federation;
@@ -77,19 +79,20 @@ pub struct Shared {
     round_opened: Notify,
     pub settings: ServerSettings,
     pub metrics: Arc<Metrics>,
-    /// Log lines (round, peer, event).
-    pub log: Box<dyn Fn(&str) + Send + Sync>,
+    object_bytes_sent: AtomicU64,
+    object_bytes_received: AtomicU64,
 }
 
 impl Shared {
-    pub fn new(settings: ServerSettings, log: impl Fn(&str) + Send + Sync + 'static) -> Arc<Self> {
+    pub fn new(settings: ServerSettings) -> Arc<Self> {
         Arc::new(Shared {
             board: Mutex::new(Board::default()),
             upload_arrived: Condvar::new(),
             round_opened: Notify::new(),
             settings,
             metrics: Metrics::new(),
-            log: Box::new(log),
+            object_bytes_sent: AtomicU64::new(0),
+            object_bytes_received: AtomicU64::new(0),
         })
     }
 
@@ -123,21 +126,44 @@ impl Shared {
                 });
             match restored {
                 Ok(u) => {
-                    (self.log)(&format!(
-                        "round {}: client {}: accepted upload restored from {}",
-                        board.round,
-                        u.client,
-                        path.display()
-                    ));
+                    info!(round = board.round, client = u.client, file = %path.display(), "accepted upload restored");
                     board.accepted.insert(u.client);
                     board.uploads.insert(u.client, u);
                 }
                 Err(reason) => {
-                    (self.log)(&format!("round {}: ignoring {}: {reason}", board.round, path.display()))
+                    warn!(round = board.round, file = %path.display(), %reason, "persisted upload ignored")
                 }
             }
         }
     }
+}
+
+/// What one round's exchange cost on the wire against its logical payload (the fp32
+/// tensor values that had to move), from the round's opening to its close.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WireRound {
+    pub round: usize,
+    pub clients: usize,
+    /// fp32 tensor bytes of every download and of every accepted upload.
+    pub payload_bytes_down: u64,
+    pub payload_bytes_up: u64,
+    /// safetensors objects as sent and received (headers and metadata included; refused
+    /// and repeated uploads too).
+    pub object_bytes_down: u64,
+    pub object_bytes_up: u64,
+    /// Everything on the TCP connections: TLS, HTTP/2, protobuf, long polls, payload.
+    pub wire_bytes_in: u64,
+    pub wire_bytes_out: u64,
+    /// Wire bytes over payload bytes, minus one, in percent.
+    pub overhead_percent: f64,
+}
+
+#[derive(Clone, Copy, Default)]
+struct WireCounters {
+    object_down: u64,
+    object_up: u64,
+    wire_in: u64,
+    wire_out: u64,
 }
 
 /// The engine's transport over the network.
@@ -145,17 +171,33 @@ pub struct NetTransport {
     pub shared: Arc<Shared>,
     /// When the last exchange closed (the rest of a round is the server's own work).
     pub exchange_closed: Option<Instant>,
+    /// The last exchange's wire accounting.
+    pub last_wire: Option<WireRound>,
 }
 
 impl NetTransport {
     pub fn new(shared: Arc<Shared>) -> Self {
-        NetTransport { shared, exchange_closed: None }
+        NetTransport { shared, exchange_closed: None, last_wire: None }
+    }
+}
+
+impl Shared {
+    fn wire_counters(&self) -> WireCounters {
+        let wire =
+            |d: &str| self.metrics.wire_bytes.get_or_create(&DirectionLabel { direction: d.into() }).get();
+        WireCounters {
+            object_down: self.object_bytes_sent.load(Ordering::Relaxed),
+            object_up: self.object_bytes_received.load(Ordering::Relaxed),
+            wire_in: wire("in"),
+            wire_out: wire("out"),
+        }
     }
 }
 
 impl Transport for NetTransport {
     fn exchange(&mut self, downloads: &[Download]) -> Vec<Result<Upload, PeerFailure>> {
         let shared = &self.shared;
+        let before = shared.wire_counters();
         let mut board = shared.board();
         board.round = downloads.first().map_or(0, |d| d.round);
         board.uploads.clear();
@@ -167,12 +209,7 @@ impl Transport for NetTransport {
         shared.restore_uploads(&mut board);
         shared.metrics.round.set(board.round as i64);
         shared.metrics.set_phase("collecting");
-        (shared.log)(&format!(
-            "round {}: open for {} clients ({} uploads restored)",
-            board.round,
-            downloads.len(),
-            board.uploads.len()
-        ));
+        info!(round = board.round, clients = downloads.len(), restored = board.uploads.len(), "round open");
         shared.round_opened.notify_waiters();
         let deadline = shared.settings.deadline;
         let mut until = Instant::now() + deadline;
@@ -183,13 +220,13 @@ impl Transport for NetTransport {
                 if board.uploads.len() >= shared.settings.min_participants || extended {
                     break;
                 }
-                (shared.log)(&format!(
-                    "round {}: {} of the {} uploads needed at the deadline; waiting {} s more",
-                    board.round,
-                    board.uploads.len(),
-                    shared.settings.min_participants,
-                    deadline.as_secs()
-                ));
+                warn!(
+                    round = board.round,
+                    uploads = board.uploads.len(),
+                    needed = shared.settings.min_participants,
+                    wait_s = deadline.as_secs(),
+                    "too few uploads at the deadline; waiting one more deadline"
+                );
                 until = Instant::now() + deadline;
                 extended = true;
                 continue;
@@ -219,10 +256,29 @@ impl Transport for NetTransport {
             })
             .collect();
         for r in out.iter().filter_map(|r| r.as_ref().err()) {
-            (shared.log)(&format!("round {round}: client {}: {}", r.client, r.reason));
+            warn!(round, client = r.client, reason = %r.reason, "no upload this round");
         }
         board.downloads.clear();
         board.partials.clear();
+        drop(board);
+        let after = shared.wire_counters();
+        let payload = |p: usize| 4 * p as u64;
+        let payload_bytes_down: u64 = downloads.iter().map(|d| payload(d.params())).sum();
+        let payload_bytes_up: u64 = out.iter().flatten().map(|u| payload(u.params())).sum();
+        let (wire_bytes_in, wire_bytes_out) =
+            (after.wire_in - before.wire_in, after.wire_out - before.wire_out);
+        let logical = (payload_bytes_down + payload_bytes_up).max(1) as f64;
+        self.last_wire = Some(WireRound {
+            round,
+            clients: downloads.len(),
+            payload_bytes_down,
+            payload_bytes_up,
+            object_bytes_down: after.object_down - before.object_down,
+            object_bytes_up: after.object_up - before.object_up,
+            wire_bytes_in,
+            wire_bytes_out,
+            overhead_percent: 100.0 * ((wire_bytes_in + wire_bytes_out) as f64 / logical - 1.0),
+        });
         out
     }
 }
@@ -265,7 +321,7 @@ impl Service {
 
     /// One refused upload: logged, counted by `kind`, answered with the reason.
     fn refuse(&self, id: ClientId, kind: &str, reason: String) -> Result<Response<UploadReply>, Status> {
-        (self.0.log)(&format!("client {id}: upload refused ({kind}): {reason}"));
+        warn!(client = id, kind, %reason, "upload refused");
         self.0.metrics.reject(kind);
         Ok(Response::new(UploadReply { accepted: false, reason, received: 0 }))
     }
@@ -295,7 +351,7 @@ type ChunkStream = Pin<Box<dyn Stream<Item = Result<Chunk, Status>> + Send>>;
 impl Federation for Service {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
         let id = self.identity(&request)?;
-        (self.0.log)(&format!("client {id}: registered"));
+        info!(client = id, "registered");
         let s = &self.0.settings;
         Ok(Response::new(RegisterReply {
             slot: id as u32,
@@ -354,8 +410,9 @@ impl Federation for Service {
             };
         let sent = bytes.len().saturating_sub(offset as usize) as u64;
         self.0.metrics.bytes_sent.get_or_create(&Metrics::client(id)).inc_by(sent);
+        self.0.object_bytes_sent.fetch_add(sent, Ordering::Relaxed);
         if offset > 0 {
-            (self.0.log)(&format!("round {round}: client {id}: download resumed at byte {offset}"));
+            info!(round, client = id, offset, "download resumed");
         }
         let items: Vec<Result<Chunk, Status>> =
             chunks(round as usize, &bytes, offset as usize).into_iter().map(Ok).collect();
@@ -398,11 +455,12 @@ impl Federation for Service {
                 Err(status) => {
                     // The peer went away mid-stream: keep what arrived for its resume.
                     if let Some(a) = assembler {
-                        (self.0.log)(&format!(
-                            "client {id}: upload stream broken after {} bytes ({}); kept for resuming",
-                            a.received(),
-                            status.message()
-                        ));
+                        warn!(
+                            client = id,
+                            received = a.received(),
+                            error = status.message(),
+                            "upload stream broken; bytes kept for resuming"
+                        );
                         self.0.board().partials.insert(id, a);
                     }
                     return Err(status);
@@ -420,10 +478,12 @@ impl Federation for Service {
                     let start = match held {
                         Some(a) if a.received() as u64 == chunk.offset && a.round() == Some(chunk.round) => {
                             if chunk.offset > 0 {
-                                (self.0.log)(&format!(
-                                    "round {}: client {id}: upload resumed at byte {}",
-                                    chunk.round, chunk.offset
-                                ));
+                                info!(
+                                    round = chunk.round,
+                                    client = id,
+                                    offset = chunk.offset,
+                                    "upload resumed"
+                                );
                             }
                             a
                         }
@@ -449,15 +509,14 @@ impl Federation for Service {
             }
         }
         self.0.metrics.bytes_received.get_or_create(&Metrics::client(id)).inc_by(streamed);
+        self.0.object_bytes_received.fetch_add(streamed, Ordering::Relaxed);
         let Some(assembler) = assembler else {
             return self.refuse(id, "stream", "the upload stream carried no chunks".into());
         };
         if !assembler.is_complete() {
             let received = assembler.received() as u64;
             let total = assembler.total().unwrap_or(0);
-            (self.0.log)(&format!(
-                "client {id}: upload incomplete: {received} of {total} bytes; kept for resuming"
-            ));
+            warn!(client = id, received, total, "upload incomplete; bytes kept for resuming");
             self.0.metrics.reject("incomplete");
             self.0.board().partials.insert(id, assembler);
             return Ok(Response::new(UploadReply {
@@ -498,11 +557,11 @@ impl Federation for Service {
             let written = std::fs::create_dir_all(&dir)
                 .and_then(|()| robofl_adapters::tensor_store::write_atomically(&file, &bytes));
             if let Err(e) = written {
-                (self.0.log)(&format!("client {id}: cannot persist its upload to {}: {e}", file.display()));
+                error!(client = id, file = %file.display(), error = %e, "cannot persist an upload");
                 return Err(Status::unavailable(format!("the server cannot persist uploads: {e}")));
             }
         }
-        (self.0.log)(&format!("round {}: client {id}: upload accepted ({} bytes)", board.round, bytes.len()));
+        info!(round = board.round, client = id, bytes = bytes.len(), "upload accepted");
         self.0.metrics.uploads_accepted.get_or_create(&Metrics::client(id)).inc();
         board.accepted.insert(id);
         board.uploads.insert(id, upload);
