@@ -129,6 +129,9 @@ pub struct ClientArgs {
 
 /// The fault-injection switch of the integration tests: a client exits after sending this
 /// many chunks of its first upload.
+/// Largest upload chunk: well inside the server's 64 MiB message limit.
+const MAX_CHUNK_KIB: usize = 16 * 1024;
+
 const FAULT_EXIT_AFTER_UPLOAD_CHUNKS: &str = "ROBOFL_FAULT_EXIT_AFTER_UPLOAD_CHUNKS";
 
 fn load_config(config: &Option<PathBuf>) -> Result<SimulateConfig> {
@@ -338,6 +341,9 @@ pub fn client(args: ClientArgs) -> Result<()> {
         );
         Some(tls::client_tls(&ca, &cert, &key, &name)?)
     };
+    if args.chunk_kib == 0 || args.chunk_kib > MAX_CHUNK_KIB {
+        bail!("--chunk-kib {}: chunks are 1 to {MAX_CHUNK_KIB} KiB (the server reads messages of at most 64 MiB)", args.chunk_kib);
+    }
     let parts = FederationParts::open(&config, &args.base, &mut |_| {})?;
     let client = parts.client(&args.method, args.id)?;
     let exit_after_upload_chunks = match std::env::var(FAULT_EXIT_AFTER_UPLOAD_CHUNKS) {
@@ -348,7 +354,7 @@ pub fn client(args: ClientArgs) -> Result<()> {
     };
     let options = robofl_net::client::ClientOptions {
         tls,
-        chunk_bytes: args.chunk_kib.max(1) * 1024,
+        chunk_bytes: args.chunk_kib * 1024,
         state_dir: Some(args.state_dir.unwrap_or_else(|| PathBuf::from(format!("runs/client_{}", args.id)))),
         patience: Duration::from_secs(args.patience),
         exit_after_upload_chunks,

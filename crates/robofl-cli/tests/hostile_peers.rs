@@ -1,5 +1,5 @@
-//! A real `robofl server` (mutual TLS) with three honest `robofl client` processes and a
-//! hostile peer holding slot 3's certificate, driven from this test over gRPC. Every
+//! A real `robofl server` (mutual TLS) with three honest `robofl client` processes, an
+//! impostor `robofl client` process, and a hostile peer holding slot 3's certificate, driven from this test over gRPC. Every
 //! attack ends as specified and leaves the slot as it was: the peer's honest upload is
 //! still accepted afterwards, both rounds close with all four participants, and the
 //! metrics endpoint counts each refusal by reason.
@@ -118,6 +118,26 @@ fn hostile_uploads_are_refused_and_leave_the_slot_as_it_was() {
             Watched::spawn(c)
         })
         .collect();
+
+    // A client process holding slot 3's certificate cannot act as client 0.
+    let mut impostor = robofl();
+    impostor
+        .args(["client", "--method", METHOD, "--server", &url, "--id", "0", "--patience", "20"])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--base")
+        .arg(&base)
+        .arg("--certs")
+        .arg(&certs)
+        .arg("--cert")
+        .arg(tls::client_cert_file(&certs, 3))
+        .arg("--key")
+        .arg(tls::client_key_file(&certs, 3))
+        .arg("--state-dir")
+        .arg(dir.path().join("impostor"));
+    let o = impostor.output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("this certificate holds slot 3, not client 0"), "{err}");
 
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
