@@ -9,7 +9,7 @@ use std::time::Duration;
 
 #[path = "../tests/common/mod.rs"]
 mod common;
-use common::{free_port, robofl, tiny_federation, Watched};
+use common::{federation_client, free_port, pretrain_tiny_base, robofl, tiny_federation, Watched};
 
 const METHOD: &str = "mosaic-fard-pcea";
 
@@ -36,16 +36,8 @@ fn run(dir: &Path, base: &Path, rank: usize) -> Vec<serde_json::Value> {
     server.wait_for(&["round open round=1"], Duration::from_secs(120));
     let mut clients: Vec<Watched> = (0..4)
         .map(|id| {
-            let mut c = robofl();
-            c.args(["client", "--method", METHOD, "--server", &url, "--id", &id.to_string()])
-                .arg("--config")
-                .arg(&cfg)
-                .arg("--base")
-                .arg(base)
-                .arg("--certs")
-                .arg(&certs)
-                .arg("--state-dir")
-                .arg(run.join(format!("client_{id}")));
+            let mut c = federation_client(METHOD, &url, id, &cfg, base, &run.join(format!("client_{id}")));
+            c.arg("--certs").arg(&certs);
             Watched::spawn(c)
         })
         .collect();
@@ -60,12 +52,7 @@ fn run(dir: &Path, base: &Path, rank: usize) -> Vec<serde_json::Value> {
 fn main() {
     let dir = tempfile::tempdir().unwrap();
     let base = dir.path().join("base");
-    let o = robofl()
-        .args(["pretrain", "--steps", "2", "--batch-size", "4", "--episodes", "1", "--warmup", "1", "--out"])
-        .arg(&base)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    pretrain_tiny_base(&base);
     let o =
         robofl().args(["certs", "--clients", "4", "--out"]).arg(dir.path().join("certs")).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -18,7 +18,7 @@ use robofl_net::wire::{chunks_of, decode_download, digest, encode_upload, Assemb
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 
 mod common;
-use common::{free_port, robofl, tiny_setup, Watched};
+use common::{federation_client, free_port, robofl, tiny_setup, Watched};
 
 const METHOD: &str = "mosaic";
 const LIMIT: Duration = Duration::from_secs(240);
@@ -105,36 +105,21 @@ fn hostile_uploads_are_refused_and_leave_the_slot_as_it_was() {
     server.wait_for(&["metrics endpoint"], LIMIT);
     let mut honest: Vec<Watched> = (0..3)
         .map(|id| {
-            let mut c = robofl();
-            c.args(["client", "--method", METHOD, "--server", &url, "--id", &id.to_string()])
-                .arg("--config")
-                .arg(&cfg)
-                .arg("--base")
-                .arg(&base)
-                .arg("--certs")
-                .arg(&certs)
-                .arg("--state-dir")
-                .arg(dir.path().join(format!("client_{id}")));
+            let mut c =
+                federation_client(METHOD, &url, id, &cfg, &base, &dir.path().join(format!("client_{id}")));
+            c.arg("--certs").arg(&certs);
             Watched::spawn(c)
         })
         .collect();
 
     // A client process holding slot 3's certificate cannot act as client 0.
-    let mut impostor = robofl();
+    let mut impostor = federation_client(METHOD, &url, 0, &cfg, &base, &dir.path().join("impostor"));
+    impostor.args(["--patience", "20"]).arg("--certs").arg(&certs);
     impostor
-        .args(["client", "--method", METHOD, "--server", &url, "--id", "0", "--patience", "20"])
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--base")
-        .arg(&base)
-        .arg("--certs")
-        .arg(&certs)
         .arg("--cert")
         .arg(tls::client_cert_file(&certs, 3))
         .arg("--key")
-        .arg(tls::client_key_file(&certs, 3))
-        .arg("--state-dir")
-        .arg(dir.path().join("impostor"));
+        .arg(tls::client_key_file(&certs, 3));
     let o = impostor.output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("this certificate holds slot 3, not client 0"), "{err}");

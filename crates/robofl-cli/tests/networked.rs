@@ -17,7 +17,7 @@ use std::time::Duration;
 use robofl_adapters::tensor_store;
 
 mod common;
-use common::{free_port, robofl, tiny_setup, Watched};
+use common::{federation_client, free_port, robofl, tiny_setup, Watched};
 
 const METHOD: &str = "mosaic-fard-pcea";
 const LIMIT: Duration = Duration::from_secs(240);
@@ -30,16 +30,8 @@ fn client(
     url: &str,
     id: usize,
 ) -> std::process::Command {
-    let mut c = robofl();
-    c.args(["client", "--method", METHOD, "--server", url, "--id", &id.to_string(), "--chunk-kib", "1"])
-        .arg("--config")
-        .arg(cfg)
-        .arg("--base")
-        .arg(base)
-        .arg("--certs")
-        .arg(certs)
-        .arg("--state-dir")
-        .arg(state.join(format!("client_{id}")));
+    let mut c = federation_client(METHOD, url, id, cfg, base, &state.join(format!("client_{id}")));
+    c.args(["--chunk-kib", "1"]).arg("--certs").arg(certs);
     c
 }
 
@@ -170,14 +162,9 @@ fn a_round_closes_at_its_deadline_and_a_silent_slot_keeps_its_expert() {
     let url = format!("http://127.0.0.1:{port}");
     let mut clients: Vec<Watched> = (0..3)
         .map(|id| {
-            let mut c = robofl();
-            c.args(["client", "--insecure", "--method", METHOD, "--server", &url, "--id", &id.to_string()])
-                .arg("--config")
-                .arg(&cfg)
-                .arg("--base")
-                .arg(&base)
-                .arg("--state-dir")
-                .arg(dir.path().join(format!("client_{id}")));
+            let mut c =
+                federation_client(METHOD, &url, id, &cfg, &base, &dir.path().join(format!("client_{id}")));
+            c.arg("--insecure");
             Watched::spawn(c)
         })
         .collect();

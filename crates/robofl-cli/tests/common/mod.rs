@@ -146,6 +146,16 @@ pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
+/// Pretrain a smoke-scale base (2 steps) into `base`.
+pub fn pretrain_tiny_base(base: &std::path::Path) {
+    let o = robofl()
+        .args(["pretrain", "--steps", "2", "--batch-size", "4", "--episodes", "1", "--warmup", "1", "--out"])
+        .arg(base)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 /// Pretrain a smoke-scale base into `dir/base` and write a `rounds`-round config for
 /// `method` beside it; returns (config file, base dir).
 pub fn tiny_setup(
@@ -154,13 +164,29 @@ pub fn tiny_setup(
     rounds: usize,
 ) -> (std::path::PathBuf, std::path::PathBuf) {
     let base = dir.join("base");
-    let o = robofl()
-        .args(["pretrain", "--steps", "2", "--batch-size", "4", "--episodes", "1", "--warmup", "1", "--out"])
-        .arg(&base)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    pretrain_tiny_base(&base);
     let cfg = dir.join("federation.toml");
     std::fs::write(&cfg, tiny_federation(5, &[method], rounds, &base.display().to_string())).unwrap();
     (cfg, base)
+}
+
+/// `robofl client` for slot `id` of `method` at `url`, committing to `state_dir`; the
+/// caller adds `--certs DIR` or `--insecure`.
+pub fn federation_client(
+    method: &str,
+    url: &str,
+    id: usize,
+    cfg: &std::path::Path,
+    base: &std::path::Path,
+    state_dir: &std::path::Path,
+) -> Command {
+    let mut c = robofl();
+    c.args(["client", "--method", method, "--server", url, "--id", &id.to_string()])
+        .arg("--config")
+        .arg(cfg)
+        .arg("--base")
+        .arg(base)
+        .arg("--state-dir")
+        .arg(state_dir);
+    c
 }
