@@ -32,7 +32,7 @@ impl CommMethod {
     pub fn parse(s: &str) -> Option<Self> {
         Some(match s {
             "centralized" => CommMethod::Centralized,
-            "fedavg" => CommMethod::FedAvg,
+            "fedavg" | "forgevla" => CommMethod::FedAvg,
             "robofl" | "mosaic" | "mosaic-fard" | "mosaic-fard-pcea" => CommMethod::Robofl,
             "fedmoe" => CommMethod::FedMoe,
             "fedvla" => CommMethod::FedVla,

@@ -94,8 +94,8 @@ fn default_holdout() -> usize {
     1
 }
 
-pub const METHODS: [&str; 7] =
-    ["centralized", "fedavg", "fedmoe", "fedvla", "mosaic", "mosaic-fard", "mosaic-fard-pcea"];
+pub const METHODS: [&str; 8] =
+    ["centralized", "fedavg", "fedmoe", "fedvla", "forgevla", "mosaic", "mosaic-fard", "mosaic-fard-pcea"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimulateError {
@@ -479,8 +479,6 @@ fn comm_method(method: &str) -> CommMethod {
     CommMethod::parse(method).expect("validated method names")
 }
 
-/// The run directory's saved config must match `config` (the method list may differ:
-/// each method's outcome depends only on its own name and the rest of the config).
 /// Create `run_dir` for `config`, or check that an existing run there was started with the
 /// same config (the method list aside), and record it in `config.json`.
 pub fn claim_run_dir(config: &SimulateConfig, run_dir: &Path) -> Result<(), SimulateError> {
@@ -489,6 +487,8 @@ pub fn claim_run_dir(config: &SimulateConfig, run_dir: &Path) -> Result<(), Simu
     write_json(&run_dir.join("config.json"), config)
 }
 
+/// The run directory's saved config must match `config` (the method list may differ:
+/// each method's outcome depends only on its own name and the rest of the config).
 fn check_run_config(config: &SimulateConfig, run_dir: &Path) -> Result<(), SimulateError> {
     let file = run_dir.join("config.json");
     let Ok(text) = std::fs::read_to_string(&file) else { return Ok(()) };
@@ -681,6 +681,7 @@ impl FederationParts {
         };
         Ok(match method {
             "fedavg" => Box::new(FedAvg::new(config.lora.clone(), setup)?),
+            "forgevla" => Box::new(FedAvg::forgevla(config.lora.clone(), setup)?),
             "fedmoe" => Box::new(FedMoe::new(
                 config.lora.clone(),
                 k,

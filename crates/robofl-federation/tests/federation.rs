@@ -412,6 +412,7 @@ fn a_run_resumed_from_saved_state_matches_an_uninterrupted_one() {
     let make = |name: &str| -> Box<dyn Strategy> {
         match name {
             "fedavg" => Box::new(FedAvg::new(lora(), setup(&base, &server_demos, 2, 5)).unwrap()),
+            "forgevla" => Box::new(FedAvg::forgevla(lora(), setup(&base, &server_demos, 2, 5)).unwrap()),
             "fedmoe" => Box::new(FedMoe::new(lora(), 4, 4, 2, 2, setup(&base, &server_demos, 2, 5)).unwrap()),
             _ => Box::new(mosaic(&base, &server_demos, true)),
         }
@@ -419,7 +420,7 @@ fn a_run_resumed_from_saved_state_matches_an_uninterrupted_one() {
     let engine =
         |completed_rounds| EngineConfig { rounds: 2, clients: 4, min_participants: 4, completed_rounds };
     let dir = tempfile::tempdir().unwrap();
-    for name in ["fedavg", "fedmoe", "robofl"] {
+    for name in ["fedavg", "forgevla", "fedmoe", "robofl"] {
         let mut whole = make(name);
         let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
         run_rounds(whole.as_mut(), &mut transport, &engine(0), &mut NoArtifacts, |_, _, _| Ok(())).unwrap();
