@@ -30,7 +30,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
-METHODS = ["centralized", "fedavg", "fedmoe", "fedvla", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]
+METHODS = ["centralized", "fedavg", "fedmoe", "fedvla", "forgevla", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]
 
 FULL = dict(tasks_per_silo=None, episodes=20, noisy_episodes=5, pretrain_steps=2000, rounds=4, local_steps=40,
             server_steps=40, trials=10, max_steps=200)
