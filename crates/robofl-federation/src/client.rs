@@ -85,6 +85,7 @@ impl Client {
                     chunk: self.learner.config().chunk_size,
                     evidence: None,
                     usage: Some((vec![0.0; *experts], 0)),
+                    routing: None,
                 };
                 let logs = self.learner.train(self.local_steps, round_seed, &mut objective);
                 let usage = objective.usage.map(|(s, n)| s.iter().map(|v| v / n.max(1) as f64).collect());

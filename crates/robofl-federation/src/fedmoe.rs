@@ -221,6 +221,7 @@ impl Strategy for FedMoe {
                 chunk: self.server.config().chunk_size,
                 evidence: None,
                 usage: None,
+                routing: None,
             };
             let seed = derive_seed(self.seed, &format!("server/round{round}"));
             report.server_logs = self.server.train(self.server_steps, seed, &mut objective);

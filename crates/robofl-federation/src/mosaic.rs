@@ -7,6 +7,8 @@
 //! save the server MoE checkpoint, convert the experts into one rank-r global adapter
 //! (PCEA or uniform weights), and send client k `Π_r(½ ΔW^srv_k + ½ ΔW^glob)`.
 
+use std::collections::BTreeMap;
+
 use robofl_adapters::fard::{lambda_fard, FARD_WARMUP_ROUNDS, LAMBDA_FARD};
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::load_balance::LAMBDA_AUX;
@@ -18,7 +20,7 @@ use crate::conversion::{convert_experts, ConversionWeights};
 use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
 use crate::moe_checkpoint::MoeCheckpoint;
-use crate::objective::RoutedObjective;
+use crate::objective::{RoutedObjective, RoutingStats};
 use crate::slot::install_slot;
 use crate::state::StateBlob;
 use crate::strategy::{
@@ -149,9 +151,19 @@ impl Strategy for Mosaic {
             chunk: self.server.config().chunk_size,
             evidence: self.config.pcea.then(|| Evidence::new(experts_count)),
             usage: None,
+            routing: Some(RoutingStats::default()),
         };
         let seed = derive_seed(self.seed, &format!("server/round{round}"));
         report.server_logs = self.server.train(self.server_steps, seed, &mut objective);
+        if let Some(stats) = objective.routing.take() {
+            let summary = stats.summary();
+            let entropy: BTreeMap<&String, f64> = summary.iter().map(|(k, (_, h))| (k, *h)).collect();
+            let usage: BTreeMap<&String, &Vec<f64>> = summary.iter().map(|(k, (u, _))| (k, u)).collect();
+            report
+                .notes
+                .push(("routing_entropy".into(), serde_json::to_string(&entropy).expect("serializable")));
+            report.notes.push(("expert_usage".into(), serde_json::to_string(&usage).expect("serializable")));
+        }
         let (moe, head) = self.server.exchanged();
         // 4. the server MoE checkpoint, before conversion
         artifacts.save_moe(&MoeCheckpoint {

@@ -28,6 +28,63 @@ pub struct RoutedObjective {
     /// Sum over steps of each expert's mean dense probability, and the step count
     /// (FedMoE's expert-usage report).
     pub usage: Option<(Vec<f64>, usize)>,
+    /// Collected when present: routing entropy and expert usage per expert bank.
+    pub routing: Option<RoutingStats>,
+}
+
+/// How the routers spread tokens over the experts while the server trained: per layer and
+/// path (`layers.3.act`, the mean over that path's expert banks in the layer), the mean
+/// dense probability of each expert over the routed tokens (usage) and the mean entropy of
+/// each token's dense distribution, divided by ln E (1: uniform, 0: one expert). Evidence
+/// for reading results: collapsed routing (entropy near 0, one expert's usage near 1) or
+/// indifferent routing (entropy near 1, flat usage) both say the experts are not being
+/// chosen by input.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RoutingStats {
+    groups: BTreeMap<String, (Vec<f64>, f64, usize)>,
+}
+
+/// `layers.3.act.mlp.up_proj` → `layers.3.act`; other modules keep their name.
+fn routing_group(module: &str) -> String {
+    let parts: Vec<&str> = module.splitn(4, '.').collect();
+    match parts.as_slice() {
+        ["layers", layer, path, _] => format!("layers.{layer}.{path}"),
+        _ => module.to_string(),
+    }
+}
+
+impl RoutingStats {
+    /// Add one module's dense probabilities `(tokens, E)`.
+    pub fn add(&mut self, module: &str, probs: &[Vec<f64>]) {
+        let Some(e) = probs.first().map(Vec::len) else { return };
+        let n = probs.len() as f64;
+        let ln_e = (e as f64).ln().max(f64::MIN_POSITIVE);
+        let mut usage = vec![0.0; e];
+        let mut entropy = 0.0;
+        for p in probs {
+            for (u, v) in usage.iter_mut().zip(p) {
+                *u += v / n;
+            }
+            entropy += -p.iter().filter(|v| **v > 0.0).map(|v| v * v.ln()).sum::<f64>() / ln_e / n;
+        }
+        let g = self.groups.entry(routing_group(module)).or_insert_with(|| (vec![0.0; e], 0.0, 0));
+        for (a, u) in g.0.iter_mut().zip(usage) {
+            *a += u;
+        }
+        g.1 += entropy;
+        g.2 += 1;
+    }
+
+    /// Per group: (mean usage per expert, mean normalized entropy).
+    pub fn summary(&self) -> BTreeMap<String, (Vec<f64>, f64)> {
+        self.groups
+            .iter()
+            .map(|(k, (u, h, n))| {
+                let n = (*n).max(1) as f64;
+                (k.clone(), (u.iter().map(|v| v / n).collect(), h / n))
+            })
+            .collect()
+    }
 }
 
 fn host_rows(t: &Tensor<2>) -> Vec<Vec<f64>> {
@@ -66,6 +123,12 @@ impl Objective for RoutedObjective {
                 }
             }
         }
+        if let Some(stats) = &mut self.routing {
+            for r in &ctx.routes {
+                let [b, t, e] = r.probs.dims();
+                stats.add(&r.module, &host_rows(&r.probs.clone().reshape([b * t, e])));
+            }
+        }
         if let Some((sums, steps)) = &mut self.usage {
             let mut per_expert = vec![0.0; sums.len()];
             let mut records = 0.0;
@@ -83,5 +146,27 @@ impl Objective for RoutedObjective {
             *steps += 1;
         }
         Some(ExtraLoss { weighted, terms })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn routing_stats_average_usage_and_normalized_entropy_per_layer_and_path() {
+        let mut stats = RoutingStats::default();
+        // Two banks of layer 0's action path: one token uniform (entropy 1), one token on
+        // one expert (entropy 0); then a second bank with the same two tokens swapped.
+        stats.add("layers.0.act.mlp.up_proj", &[vec![0.5, 0.5], vec![1.0, 0.0]]);
+        stats.add("layers.0.act.mlp.down_proj", &[vec![0.0, 1.0], vec![0.5, 0.5]]);
+        stats.add("layers.1.und.attn.q_proj", &[vec![0.25, 0.75]]);
+        let s = stats.summary();
+        let (usage, entropy) = &s["layers.0.act"];
+        // usage: bank 1 (0.75, 0.25), bank 2 (0.25, 0.75) → (0.5, 0.5); entropy 0.5 each.
+        assert!((usage[0] - 0.5).abs() < 1e-12 && (usage[1] - 0.5).abs() < 1e-12, "{usage:?}");
+        assert!((entropy - 0.5).abs() < 1e-12, "{entropy}");
+        // H(0.25, 0.75) / ln 2 = 0.8112781244591328 (by hand: −(¼ ln ¼ + ¾ ln ¾) / ln 2).
+        assert!((s["layers.1.und"].1 - 0.8112781244591328).abs() < 1e-12);
     }
 }

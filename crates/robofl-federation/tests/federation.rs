@@ -225,6 +225,21 @@ fn mosaic_federation_runs_and_is_deterministic() {
     assert_eq!(records.len(), 2);
     assert!(records.iter().all(|r| r.participants == vec![0, 1, 2, 3] && r.server_steps == 2));
     assert!(records[1].server_terms.iter().any(|(k, _)| k == "fard"));
+    // Routing evidence per layer and path: normalized entropies in [0, 1], usage rows of
+    // E = 4 that sum to 1.
+    let note = |key: &str| -> serde_json::Value {
+        let (_, v) = records[1].notes.iter().find(|(k, _)| k == key).expect(key);
+        serde_json::from_str(v).unwrap()
+    };
+    let entropy = note("routing_entropy");
+    let groups = entropy.as_object().unwrap();
+    assert!(groups.contains_key("layers.0.act") && groups.contains_key("layers.1.und"), "{entropy}");
+    assert!(groups.values().all(|h| (0.0..=1.0).contains(&h.as_f64().unwrap())), "{entropy}");
+    for (group, usage) in note("expert_usage").as_object().unwrap() {
+        let row: Vec<f64> = usage.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert_eq!(row.len(), 4, "{group}");
+        assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-4, "{group}: {row:?}");
+    }
     assert_eq!(checkpoints.len(), 2);
     let last = &checkpoints[1];
     let ev = last.evidence.as_ref().expect("PCEA collected evidence");
