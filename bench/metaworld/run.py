@@ -32,8 +32,9 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
 METHODS = ["centralized", "fedavg", "fedmoe", "fedvla", "forgevla", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]
 
-FULL = dict(tasks_per_silo=None, episodes=20, noisy_episodes=5, pretrain_steps=2000, rounds=4, local_steps=40,
-            server_steps=40, trials=10, max_steps=200)
+# Sized for this 2-core machine (see README "Sizing"): about 1 h 45 min end to end.
+FULL = dict(tasks_per_silo=None, episodes=10, noisy_episodes=3, pretrain_steps=2000, rounds=4, local_steps=40,
+            server_steps=40, trials=3, max_steps=150)
 QUICK = dict(tasks_per_silo=1, episodes=5, noisy_episodes=3, pretrain_steps=300, rounds=2, local_steps=20,
              server_steps=20, trials=2, max_steps=120)
 
@@ -55,9 +56,28 @@ def silos():
     return out
 
 
+COMMANDS = []
+
+
 def run(cmd, **kw):
-    log(" ".join(str(c) for c in cmd))
+    line = " ".join(str(c) for c in cmd)
+    log(line)
+    COMMANDS.append(line)
     subprocess.run([str(c) for c in cmd], check=True, **kw)
+
+
+def timed(out, stage, fn):
+    """Run `fn` and add its wall time to DIR/timings.json under `stage` (a resumed run keeps
+    the time its earlier invocations spent)."""
+    path = out / "timings.json"
+    timings = json.loads(path.read_text()) if path.exists() else {}
+    started = time.time()
+    result = fn()
+    timings[stage] = timings.get(stage, 0.0) + time.time() - started
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(timings, indent=1))
+    tmp.rename(path)
+    return result
 
 
 def free_port():
@@ -140,7 +160,22 @@ def evaluate(out, robofl, python, env, row, owners, cfg):
     return results
 
 
-def report(out, cfg, rows, owners, seconds):
+def rounds_of(out, row):
+    log_file = out / "run" / row / "rounds.jsonl"
+    if not log_file.exists():
+        return []
+    return [json.loads(l) for l in log_file.read_text().splitlines() if l.strip()]
+
+
+def note(record, key):
+    for k, v in record.get("notes", []):
+        if k == key:
+            return v
+    return None
+
+
+def report(out, cfg, rows, owners, quick):
+    """DIR/results.md with success-coverage.png, success.png, curves.png, routing.png."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,52 +185,111 @@ def report(out, cfg, rows, owners, seconds):
     comm = {m["method"]: m for m in sim["methods"]}
     tasks = [t for _, ts in owners for t in ts]
     rate = {row: {r["task"]: r["successes"] / r["trials"] for r in res} for row, res in rows.items()}
-    lines = ["# Meta-World MT50 under the task-silo protocol", ""]
+    timings = json.loads((out / "timings.json").read_text()) if (out / "timings.json").exists() else {}
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    lines += [f"Produced by `python bench/metaworld/run.py --out {out}{' --quick' if cfg is QUICK else ''}` at commit "
-              f"`{commit}`; wall time {seconds / 60:.1f} min.", "",
-              "Settings: " + ", ".join(f"{k} = {v}" for k, v in cfg.items()) +
-              " (paper: 100 rounds of 500 local and 500 server steps, 100 trials per task).", ""]
-    lines += ["| method | overall | ≥80 % | ≥90 % | ≥95 % | 100 % | MiB / round | client params | train s |",
+    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    lines = ["# Meta-World MT50 under the task-silo protocol", ""]
+    lines += [f"Produced by `MUJOCO_GL=osmesa python bench/metaworld/run.py --out DIR{' --quick' if quick else ''}` at "
+              f"commit `{commit}`{' (with uncommitted changes)' if dirty else ''}; "
+              f"wall time {sum(timings.values()) / 60:.1f} min (" +
+              ", ".join(f"{k} {v / 60:.1f}" for k, v in timings.items()) + " min).", ""]
+    lines += ["Settings: " + ", ".join(f"{k} = {v}" for k, v in cfg.items()) + ".", "",
+              f"Reductions from the paper's schedule (RoboTwin 2.0 protocol): {cfg['rounds']} rounds instead of 100, "
+              f"{cfg['local_steps']} local and {cfg['server_steps']} server steps per round instead of 500, LoRA rank "
+              f"{sim['config']['lora']['rank']} on the tiny world-action model "
+              "(`configs/models/tiny-metaworld.toml`) instead of InternVLA-A1-3B, 64×64 views, "
+              f"{cfg['trials']} trials per task instead of 100, episodes cut at {cfg['max_steps']} steps; "
+              f"{cfg['episodes']} clean demonstrations per task (training variations, seed 0) and "
+              f"{cfg['noisy_episodes']} noisy ones (action noise 0.5, seed 7) for the base.", "",
+              "Seeds: demonstrations 0 (clean) and 7 (noisy corpus), simulation config seed "
+              f"{sim['config'].get('seed')}, evaluation variations `MT1(task, seed=1000)` (disjoint from the "
+              "generator's), one training run per method.", ""]
+    def overall(row):
+        rs = [rate[row].get(t, 0.0) for t in tasks]
+        return 100 * sum(rs) / len(rs)
+
+    thresholds = (0.8, 0.9, 0.95, 1.0)
+    lines += ["## Overall", "",
+              "| method | overall | tasks ≥80 % | ≥90 % | ≥95 % | 100 % | MiB / round / client | trainable client params | train s |",
               "|---|---|---|---|---|---|---|---|---|"]
+    coverage = {}
     for row in rows:
         rs = [rate[row].get(t, 0.0) for t in tasks]
-        overall = 100 * sum(rs) / len(rs)
-        cov = [sum(r >= th for r in rs) for th in (0.8, 0.9, 0.95, 1.0)]
+        coverage[row] = [sum(r >= th for r in rs) for th in thresholds]
         c = comm.get(row, {})
-        lines.append(f"| {row} | {overall:.1f} % | " + " | ".join(map(str, cov)) +
-                     f" | {c.get('mib_per_round', 0):.3f} | {c.get('trainable_client_params', 0)} | {c.get('train_seconds', 0):.0f} |")
-    lines += ["", "Per task (success %):", "", "| task | owner | " + " | ".join(rows) + " |",
-              "|---|---|" + "---|" * len(rows)]
-    for name, ts in owners:
-        for t in ts:
-            lines.append(f"| {t} | {name} | " + " | ".join(f"{100 * rate[r].get(t, 0):.0f}" for r in rows) + " |")
-    # Per task owner (silo), and the MoSAIC ablation next to FedAvg and FedMoE.
+        lines.append(f"| {row} | {overall(row):.1f} % | " + " | ".join(map(str, coverage[row])) +
+                     f" | {c.get('mib_per_round', 0):.3f} | {c.get('trainable_client_params', 0):,} | "
+                     f"{c.get('train_seconds', 0):.0f} |")
+    peak = sim.get("peak_rss_mib")
+    lines += ["", f"Peak resident memory of the whole simulation process (every method, one after another): "
+              f"{peak:.0f} MiB." if peak else "", "",
+              "![success](success.png) ![coverage](success-coverage.png)", ""]
+    ablation = [r for r in ["fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"] if r in rows]
+    lines += ["## MoSAIC ablation", "", "| method | FARD | PCEA | overall | tasks ≥80 % |", "|---|---|---|---|---|"]
+    for row in ablation:
+        fard = "yes" if row.startswith("mosaic-fard") else ("—" if not row.startswith("mosaic") else "no")
+        pcea = "yes" if row == "mosaic-fard-pcea" else ("—" if not row.startswith("mosaic") else "no")
+        lines.append(f"| {row} | {fard} | {pcea} | {overall(row):.1f} | {coverage[row][0]} |")
+
     def owner_rate(row, name):
         ts = dict(owners)[name]
         return 100 * sum(rate[row].get(t, 0) for t in ts) / len(ts)
 
     names = [n for n, _ in owners]
-    lines += ["", "Per silo (success %):", "", "| method | " + " | ".join(names) + " |",
+    lines += ["", "## Per silo (success %)", "", "| method | " + " | ".join(names) + " |",
               "|---|" + "---|" * len(names)]
     for row in rows:
         lines.append(f"| {row} | " + " | ".join(f"{owner_rate(row, n):.0f}" for n in names) + " |")
-    ablation = [r for r in ["fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"] if r in rows]
-    lines += ["", "MoSAIC ablation (overall success %, FARD, PCEA):", "", "| method | FARD | PCEA | overall |",
-              "|---|---|---|---|"]
-    for row in ablation:
-        rs = [rate[row].get(t, 0.0) for t in tasks]
-        fard = "yes" if row.startswith("mosaic-fard") else ("—" if not row.startswith("mosaic") else "no")
-        pcea = "yes" if row == "mosaic-fard-pcea" else ("—" if not row.startswith("mosaic") else "no")
-        lines.append(f"| {row} | {fard} | {pcea} | {100 * sum(rs) / len(rs):.1f} |")
-    # Per-round training curves from each method's rounds.jsonl.
-    curves = {}
-    for row in rows:
-        log_file = out / "run" / row / "rounds.jsonl"
-        if log_file.exists():
-            recs = [json.loads(l) for l in log_file.read_text().splitlines() if l.strip()]
-            curves[row] = [(r["round"], sum(m["mean_action_loss"] for _, m in r["client_metrics"]) /
-                            max(1, len(r["client_metrics"])), r["server_mean_loss"]) for r in recs]
+    lines += ["", "## Per task (success %)", "", "| task | owner | " + " | ".join(rows) + " |",
+              "|---|---|" + "---|" * len(rows)]
+    for name, ts in owners:
+        for t in ts:
+            lines.append(f"| {t} | {name} | " + " | ".join(f"{100 * rate[r].get(t, 0):.0f}" for r in rows) + " |")
+
+    # Per-round curves and the routing evidence of the MoSAIC server.
+    recs = {row: rounds_of(out, row) for row in rows}
+    lines += ["", "## Per round", "", "| method | round | participants | mean client action loss | server loss |",
+              "|---|---|---|---|---|"]
+    for row, rs in recs.items():
+        for r in rs:
+            client = sum(m["mean_action_loss"] for _, m in r["client_metrics"]) / max(1, len(r["client_metrics"]))
+            lines.append(f"| {row} | {r['round']} | {len(r['participants'])} | {client:.4f} | {r['server_mean_loss']:.4f} |")
+    routing = {row: [(r["round"], json.loads(note(r, "routing_entropy")), json.loads(note(r, "expert_usage")))
+                     for r in rs if note(r, "routing_entropy")] for row, rs in recs.items()}
+    routing = {k: v for k, v in routing.items() if v}
+    if routing:
+        groups = sorted(next(iter(routing.values()))[-1][1])
+        lines += ["", "## Routing evidence (MoSAIC server, last round)", "",
+                  "Mean token entropy of the dense router distribution divided by ln E (1: uniform over the E "
+                  "experts, 0: one expert), per layer and path, over the server's refinement steps:", "",
+                  "| method | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
+        for row, rs in routing.items():
+            lines.append(f"| {row} | " + " | ".join(f"{rs[-1][1].get(g, float('nan')):.3f}" for g in groups) + " |")
+        lines += ["", "Expert usage (mean dense probability per expert slot = client) in the last round:", ""]
+        for row, rs in routing.items():
+            usage = rs[-1][2]
+            k = len(next(iter(usage.values())))
+            lines += [f"{row}:", "", "| group | " + " | ".join(f"e{e}" for e in range(k)) + " |",
+                      "|---|" + "---|" * k]
+            for g in groups:
+                lines.append(f"| {g} | " + " | ".join(f"{v:.3f}" for v in usage[g]) + " |")
+            lines.append("")
+        fig, ax = plt.subplots(figsize=(5, 3))
+        for row, rs in routing.items():
+            ax.plot([r for r, _, _ in rs], [sum(h.values()) / len(h) for _, h, _ in rs], marker="o", label=row)
+        ax.set_xlabel("round")
+        ax.set_ylabel("mean normalized routing entropy")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "routing.png", dpi=120)
+        lines += ["![routing entropy per round](routing.png)", ""]
+    weights = [(r["round"], note(r, "adaptive_weights")) for r in recs.get("forgevla", []) if note(r, "adaptive_weights")]
+    if weights:
+        lines += ["ForgeVLA-style adaptive aggregation weights (client:weight, smoothed angle):", ""]
+        lines += [f"- round {r}: {w}" for r, w in weights] + [""]
+    curves = {row: [(r["round"], sum(m["mean_action_loss"] for _, m in r["client_metrics"]) /
+                     max(1, len(r["client_metrics"])), r["server_mean_loss"]) for r in rs] for row, rs in recs.items() if rs}
     if curves:
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3))
         for row, pts in curves.items():
@@ -208,18 +302,43 @@ def report(out, cfg, rows, owners, seconds):
         a2.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / "curves.png", dpi=120)
-        lines += ["", "Per-round curves: `curves.png` (mean client action loss, server loss)."]
-    peak = sim.get("peak_rss_mib")
-    lines += ["", f"Peak resident memory of the simulation: {peak:.0f} MiB." if peak else ""]
+        lines += ["![per-round curves](curves.png)", ""]
+    lines += ["## Commands", "", "Run by this invocation (earlier invocations of a resumed run are in their logs):", "",
+              "```", *COMMANDS, "```", ""]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     fig, ax = plt.subplots(figsize=(8, 3))
-    overall = [100 * sum(rate[r].get(t, 0) for t in tasks) / len(tasks) for r in rows]
-    ax.bar(list(rows), overall)
+    ax.bar(list(rows), [overall(r) for r in rows])
     ax.set_ylabel("success %")
-    ax.set_title("Meta-World MT50 task silos")
+    ax.set_title("Meta-World MT50 task silos: overall success")
     plt.xticks(rotation=30, ha="right")
     fig.tight_layout()
     fig.savefig(out / "success.png", dpi=120)
+    fig, ax = plt.subplots(figsize=(9, 3))
+    width = 0.8 / len(thresholds)
+    for i, th in enumerate(thresholds):
+        ax.bar([j + i * width for j in range(len(rows))], [coverage[r][i] for r in rows], width,
+               label=f"≥{int(th * 100)} %")
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(rows))], list(rows), rotation=30, ha="right")
+    ax.set_ylabel("tasks")
+    ax.set_title("success-threshold coverage")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "success-coverage.png", dpi=120)
+
+
+def publish(out):
+    """Copy the report and its figures to docs/results/ (the full run's published results)."""
+    import shutil
+
+    target = ROOT / "docs" / "results"
+    target.mkdir(parents=True, exist_ok=True)
+    text = (out / "results.md").read_text()
+    for png in ["success.png", "success-coverage.png", "curves.png", "routing.png"]:
+        if (out / png).exists():
+            shutil.copy(out / png, target / f"metaworld-mt50-{png}")
+            text = text.replace(f"({png})", f"(metaworld-mt50-{png})")
+    (target / "metaworld-mt50.md").write_text(text)
+    log(f"published {target / 'metaworld-mt50.md'}")
 
 
 def main():
@@ -227,8 +346,8 @@ def main():
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--robofl", default=str(ROOT / "target" / "release" / "robofl"))
+    ap.add_argument("--no-publish", action="store_true", help="do not copy a full run's report to docs/results/")
     args = ap.parse_args()
-    started = time.time()
     cfg = QUICK if args.quick else FULL
     out = Path(args.out).resolve()
     (out / "eval").mkdir(parents=True, exist_ok=True)
@@ -237,20 +356,25 @@ def main():
     owners = [(n, ts[: cfg["tasks_per_silo"]] if cfg["tasks_per_silo"] else ts) for n, ts in silos()]
     tasks = [t for _, ts in owners for t in ts]
     log(f"stage data: {len(tasks)} tasks")
-    stage_data(out, cfg, tasks, python, env)
+    timed(out, "data", lambda: stage_data(out, cfg, tasks, python, env))
     log("stage base")
     if not (out / "base" / "base.safetensors").exists():
-        run([args.robofl, "pretrain", "--model", ROOT / "configs" / "models" / "tiny-metaworld.toml", "--out",
-             out / "base", "--dataset", out / "data" / "noisy", "--steps", cfg["pretrain_steps"]])
+        timed(out, "base", lambda: run([args.robofl, "pretrain", "--model", ROOT / "configs" / "models" / "tiny-metaworld.toml",
+                                        "--out", out / "base", "--dataset", out / "data" / "noisy", "--steps",
+                                        cfg["pretrain_steps"]]))
     log("stage train")
     manifest = subset_manifest(out, owners)
     if not (out / "run" / "report.json").exists():
-        run([args.robofl, "simulate", "--config", simulate_config(out, cfg), "--dataset", out / "data" / "train",
-             "--manifest", manifest, "--base", out / "base", "--out", out / "run"])
+        timed(out, "train", lambda: run([args.robofl, "simulate", "--config", simulate_config(out, cfg), "--dataset",
+                                         out / "data" / "train", "--manifest", manifest, "--base", out / "base",
+                                         "--out", out / "run"]))
     log("stage eval")
-    rows = {row: evaluate(out, args.robofl, python, env, row, owners, cfg) for row in ["base", *METHODS]}
+    rows = {row: timed(out, "eval", lambda row=row: evaluate(out, args.robofl, python, env, row, owners, cfg))
+            for row in ["base", *METHODS]}
     log("stage report")
-    report(out, cfg, rows, owners, time.time() - started)
+    report(out, cfg, rows, owners, args.quick)
+    if not args.quick and not args.no_publish:
+        publish(out)
     print((out / "results.md").read_text())
 
 
