@@ -32,7 +32,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
 METHODS = ["centralized", "fedavg", "fedmoe", "fedvla", "forgevla", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]
 
-# Sized for this 2-core machine (see README "Sizing"): about 1 h 45 min end to end.
+# Sized for this 2-core machine (bench/metaworld/README.md, "Sizing"): 75 min end to end here.
 FULL = dict(tasks_per_silo=None, episodes=10, noisy_episodes=3, pretrain_steps=2000, rounds=4, local_steps=40,
             server_steps=40, trials=3, max_steps=150)
 QUICK = dict(tasks_per_silo=1, episodes=5, noisy_episodes=3, pretrain_steps=300, rounds=2, local_steps=20,
