@@ -189,8 +189,7 @@ pub fn server(args: ServerArgs) -> Result<()> {
     init_logging(args.log_json);
     use robofl_federation::engine::run_rounds;
     use robofl_federation::simulate::{
-        claim_run_dir, restore_round_state, save_round_state, FederationParts, Progress, RoundLog,
-        RunArtifacts,
+        claim_run_dir, commit_round, restore_round_state, FederationParts, Progress, RoundLog, RunArtifacts,
     };
     let config = load_config(&args.config)?;
     federated_method(&args.method)?;
@@ -262,24 +261,13 @@ pub fn server(args: ServerArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let earlier_seconds = latest.train_seconds;
     // `wire.jsonl`: wire bytes against logical payload per round (of this server process).
-    let mut wire_log = std::fs::read_to_string(method_dir.join("wire.jsonl")).unwrap_or_default();
+    let mut wire_log = RoundLog::continuing(&method_dir.join("wire.jsonl"));
     run_rounds(strategy.as_mut(), &mut transport, &engine, &mut artifacts, |r, strategy, transport| {
-        latest.round = r.round;
-        latest.train_seconds = earlier_seconds + started.elapsed().as_secs_f64();
-        latest.records.push(r.clone());
-        save_round_state(&method_dir, &latest, strategy, &[])?;
-        log.append(r)?;
+        let seconds = earlier_seconds + started.elapsed().as_secs_f64();
+        commit_round(&method_dir, &mut latest, r, seconds, strategy, &[], &mut log)?;
         observe_round(&shared, transport, r);
         if let Some(w) = &transport.last_wire {
-            wire_log.push_str(&serde_json::to_string(w).expect("serializable"));
-            wire_log.push('\n');
-            let file = method_dir.join("wire.jsonl");
-            robofl_adapters::tensor_store::write_atomically(&file, wire_log.as_bytes()).map_err(|e| {
-                robofl_federation::strategy::FederationError::Artifact {
-                    file: file.clone(),
-                    message: e.to_string(),
-                }
-            })?;
+            wire_log.append(w)?;
         }
         tracing::info!(
             round = r.round,

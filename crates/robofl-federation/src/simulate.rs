@@ -303,22 +303,27 @@ pub fn write_policy_io(dir: &Path, io: Option<&PolicyIo>) -> Result<(), Simulate
     }
 }
 
-/// A method's `rounds.jsonl`: one JSON record per finished round, rewritten whole after
-/// each round (temporary file, then rename), so a crash leaves the last finished round's
-/// log intact.
+/// A per-round JSON-lines log (a method's `rounds.jsonl`, a server's `wire.jsonl`): one
+/// record per finished round, rewritten whole after each round (temporary file, then
+/// rename), so a crash leaves the last finished round's log intact.
 pub struct RoundLog {
     file: PathBuf,
     text: String,
 }
 
 impl RoundLog {
-    /// The log of `method_dir`, starting from the records of rounds already finished.
+    /// `method_dir/rounds.jsonl`, starting from the records of rounds already finished.
     pub fn new(method_dir: &Path, earlier: &[RoundRecord]) -> Self {
         let text = earlier.iter().map(|r| serde_json::to_string(r).expect("serializable") + "\n").collect();
         RoundLog { file: method_dir.join("rounds.jsonl"), text }
     }
 
-    pub fn append(&mut self, record: &RoundRecord) -> Result<(), FederationError> {
+    /// `file`, continuing after the lines it already holds (none if it does not exist).
+    pub fn continuing(file: &Path) -> Self {
+        RoundLog { file: file.to_path_buf(), text: std::fs::read_to_string(file).unwrap_or_default() }
+    }
+
+    pub fn append(&mut self, record: &impl Serialize) -> Result<(), FederationError> {
         self.text.push_str(&serde_json::to_string(record).expect("serializable"));
         self.text.push('\n');
         tensor_store::write_atomically(&self.file, self.text.as_bytes())
@@ -560,6 +565,24 @@ pub fn save_round_state(
         }
     }
     Ok(())
+}
+
+/// Round `record` is finished after `train_seconds` in all: persist the state after it
+/// ([`save_round_state`], the commit point), then append it to the method's log.
+pub fn commit_round(
+    method_dir: &Path,
+    latest: &mut LatestRound,
+    record: &RoundRecord,
+    train_seconds: f64,
+    strategy: &dyn Strategy,
+    clients: &[Client],
+    log: &mut RoundLog,
+) -> Result<(), FederationError> {
+    latest.round = record.round;
+    latest.train_seconds = train_seconds;
+    latest.records.push(record.clone());
+    save_round_state(method_dir, latest, strategy, clients)?;
+    log.append(record)
 }
 
 /// Restore the strategy and clients from the last complete round, if any.
@@ -821,11 +844,16 @@ pub fn simulate(
                 &engine,
                 &mut artifacts,
                 |r, strategy, transport| {
-                    latest.round = r.round;
-                    latest.train_seconds = earlier_seconds + started.elapsed().as_secs_f64();
-                    latest.records.push(r.clone());
-                    save_round_state(&method_dir, &latest, strategy, &transport.clients)?;
-                    log.append(r)?;
+                    let seconds = earlier_seconds + started.elapsed().as_secs_f64();
+                    commit_round(
+                        &method_dir,
+                        &mut latest,
+                        r,
+                        seconds,
+                        strategy,
+                        &transport.clients,
+                        &mut log,
+                    )?;
                     progress(Progress::Round { method, record: r });
                     Ok(())
                 },
