@@ -66,6 +66,29 @@ impl Default for ClientOptions {
 const FIRST_BACKOFF: Duration = Duration::from_millis(100);
 const MAX_BACKOFF: Duration = Duration::from_secs(5);
 
+/// Exponential backoff (100 ms doubling to 5 s) while the server has been away for less
+/// than the client's patience.
+struct Backoff {
+    since: Instant,
+    pause: Duration,
+    patience: Duration,
+}
+
+impl Backoff {
+    fn new(patience: Duration) -> Self {
+        Backoff { since: Instant::now(), pause: FIRST_BACKOFF, patience }
+    }
+
+    fn patient(&self) -> bool {
+        self.since.elapsed() < self.patience
+    }
+
+    async fn wait(&mut self) {
+        tokio::time::sleep(self.pause).await;
+        self.pause = (self.pause * 2).min(MAX_BACKOFF);
+    }
+}
+
 /// `progress.json` in the state directory: the commit point of the client's progress.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 struct Progress {
@@ -185,22 +208,20 @@ impl Session<'_> {
         F: FnMut(FederationClient<Channel>, &Self) -> Fut,
         Fut: std::future::Future<Output = Result<T, Status>>,
     {
-        let since = Instant::now();
-        let mut pause = FIRST_BACKOFF;
+        let mut backoff = Backoff::new(self.options.patience);
         loop {
             match call(self.rpc.clone(), self).await {
                 Ok(v) => return Ok(v),
-                Err(s) if transient(&s) && since.elapsed() < self.options.patience => {
+                Err(s) if transient(&s) && backoff.patient() => {
                     warn!(
                         client = self.id,
                         call = what,
                         error = s.message(),
                         code = %s.code(),
-                        retry_ms = pause.as_millis() as u64,
+                        retry_ms = backoff.pause.as_millis() as u64,
                         "server call failed; retrying"
                     );
-                    tokio::time::sleep(pause).await;
-                    pause = (pause * 2).min(MAX_BACKOFF);
+                    backoff.wait().await;
                 }
                 Err(s) => return Err(self.fail(format!("{what}: {}", s.message()))),
             }
@@ -210,8 +231,7 @@ impl Session<'_> {
     /// The round's download, resumed from the bytes already held when a stream breaks.
     async fn download(&mut self, round: u32) -> Result<Vec<u8>, NetClientError> {
         let mut assembler = Assembler::new(usize::MAX);
-        let since = Instant::now();
-        let mut pause = FIRST_BACKOFF;
+        let mut backoff = Backoff::new(self.options.patience);
         loop {
             let offset = assembler.received() as u64;
             let request = self.tagged(DownloadRequest { round, offset });
@@ -230,15 +250,14 @@ impl Session<'_> {
                     warn!(client = self.id, round, error = s.message(), "download refused; starting over");
                     assembler = Assembler::new(usize::MAX);
                 }
-                Err(s) if !transient(&s) || since.elapsed() > self.options.patience => {
+                Err(s) if !transient(&s) || !backoff.patient() => {
                     return Err(self.fail(format!("download of round {round}: {}", s.message())))
                 }
                 Err(s) => {
                     warn!(client = self.id, round, error = s.message(), "download broke; resuming")
                 }
             }
-            tokio::time::sleep(pause).await;
-            pause = (pause * 2).min(MAX_BACKOFF);
+            backoff.wait().await;
         }
         match assembler.finish() {
             Ok(bytes) => Ok(bytes),
@@ -325,15 +344,13 @@ async fn connect(url: &str, options: &ClientOptions) -> Result<Channel, String> 
     if let Some(tls) = &options.tls {
         endpoint = endpoint.tls_config(tls.clone()).map_err(|e| format!("TLS settings: {e}"))?;
     }
-    let since = Instant::now();
-    let mut pause = FIRST_BACKOFF;
+    let mut backoff = Backoff::new(options.patience);
     loop {
         match endpoint.connect().await {
             Ok(channel) => return Ok(channel),
-            Err(e) if since.elapsed() < options.patience => {
-                warn!(server = url, error = %e, retry_ms = pause.as_millis() as u64, "server not reachable; retrying");
-                tokio::time::sleep(pause).await;
-                pause = (pause * 2).min(MAX_BACKOFF);
+            Err(e) if backoff.patient() => {
+                warn!(server = url, error = %e, retry_ms = backoff.pause.as_millis() as u64, "server not reachable; retrying");
+                backoff.wait().await;
             }
             Err(e) => return Err(format!("not reachable for {} s: {e}", options.patience.as_secs())),
         }
