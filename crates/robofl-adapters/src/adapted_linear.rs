@@ -11,6 +11,7 @@ use crate::{
     init,
     lora::Lora,
     lora::LoraConfig,
+    module_path::ModulePath,
     router::{Gating, RoutingConfig},
 };
 
@@ -43,14 +44,14 @@ pub struct AdaptedLinear {
     pub experts: Option<ExpertBank>,
     /// This projection's module path.
     #[module(skip)]
-    pub path: String,
+    pub path: ModulePath,
 }
 
 impl AdaptedLinear {
     /// Build the base from `seed` and the adapter from a seed derived from the path, so
     /// attaching adapters never changes base weights.
     pub fn new(
-        path: &str,
+        path: ModulePath,
         d_in: usize,
         d_out: usize,
         bias: bool,
@@ -58,8 +59,8 @@ impl AdaptedLinear {
         seed: u64,
         device: &Device,
     ) -> Self {
-        let base = Dense::new(d_in, d_out, bias, init::derive_seed(seed, path), device);
-        let mut out = AdaptedLinear { base, lora: None, experts: None, path: path.to_string() };
+        let base = Dense::new(d_in, d_out, bias, init::derive_seed(seed, &path.to_string()), device);
+        let mut out = AdaptedLinear { base, lora: None, experts: None, path };
         out.attach(kind, seed, device);
         out
     }
@@ -104,7 +105,7 @@ impl AdaptedLinear {
         if let Some(bank) = &self.experts {
             let (d, route) = bank.delta(rows, ctx);
             let e = route.probs.dims()[1];
-            ctx.record_route(&self.path, route.probs.reshape([b, t, e]), route.active.reshape([b, t, e]));
+            ctx.record_route(self.path, route.probs.reshape([b, t, e]), route.active.reshape([b, t, e]));
             delta = delta + d;
         }
         base + delta.reshape([b, t, self.d_out()])

@@ -5,11 +5,13 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::module_path::ModulePath;
+
 /// Dense (pre-top-k) router probabilities of one expert bank in one forward.
 #[derive(Clone, Debug)]
 pub struct RouteRecord {
-    /// Module path of the expert bank's projection.
-    pub module: String,
+    /// The expert bank's projection.
+    pub module: ModulePath,
     /// `(batch, tokens, experts)`.
     pub probs: Tensor<3>,
     /// 1 where the token used the expert (after top-k, and the expert gate if any), same
@@ -63,7 +65,7 @@ impl ForwardContext {
         x * Tensor::<D>::from_data(TensorData::new(mask, shape), &device)
     }
 
-    pub fn record_route(&mut self, module: &str, probs: Tensor<3>, active: Tensor<3>) {
-        self.routes.push(RouteRecord { module: module.to_string(), probs, active });
+    pub fn record_route(&mut self, module: ModulePath, probs: Tensor<3>, active: Tensor<3>) {
+        self.routes.push(RouteRecord { module, probs, active });
     }
 }

@@ -72,13 +72,4 @@ impl ExpertBank {
         let delta = h.reshape([n, e * r]).matmul(b_all).mul_scalar(self.scale);
         (delta, route)
     }
-
-    /// Expert `e`'s dense residual `ΔW_e = γ B_e A_e`, `(d_out, d_in)`.
-    pub fn expert_delta_weight(&self, e: usize) -> Tensor<2> {
-        let [_, r, d_in] = self.lora_a.val().dims();
-        let d_out = self.lora_b.val().dims()[1];
-        let a = self.lora_a.val().narrow(0, e, 1).reshape([r, d_in]);
-        let b = self.lora_b.val().narrow(0, e, 1).reshape([d_out, r]);
-        b.matmul(a).mul_scalar(self.scale)
-    }
 }

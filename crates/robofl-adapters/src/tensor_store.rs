@@ -4,6 +4,7 @@
 //! Files are written to a temporary sibling and renamed, so a crash never leaves a
 //! half-written checkpoint under the final name.
 
+use robofl_data::atomic_file::write_atomically;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -56,6 +57,8 @@ pub enum TensorStoreError {
     Missing { key: String },
     #[error("tensor '{key}' holds a non-finite value")]
     NonFinite { key: String },
+    #[error("tensor '{key}': {reason}")]
+    Encode { key: String, reason: String },
 }
 
 /// Tracks the dotted module path while burn walks a module tree.
@@ -206,47 +209,63 @@ pub fn save(
     metadata: &BTreeMap<String, String>,
 ) -> Result<(), TensorStoreError> {
     let io = |source| TensorStoreError::Io { file: file.to_path_buf(), source };
-    let serialized = to_bytes(tensors, metadata)
-        .map_err(|reason| TensorStoreError::Format { file: file.to_path_buf(), reason })?;
+    let serialized = to_bytes(tensors, metadata)?;
     write_atomically(file, &serialized).map_err(io)
 }
 
 /// `tensors` and `metadata` as safetensors bytes (what [`save`] writes, what crosses the
-/// network).
-pub fn to_bytes(tensors: &TensorMap, metadata: &BTreeMap<String, String>) -> Result<Vec<u8>, String> {
+/// network). The same tensors and metadata always give the same bytes.
+pub fn to_bytes(
+    tensors: &TensorMap,
+    metadata: &BTreeMap<String, String>,
+) -> Result<Vec<u8>, TensorStoreError> {
     let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
         .map(|(k, t)| (k.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect(), t.shape.clone()))
         .collect();
-    let views: Vec<(String, TensorView<'_>)> = bytes
-        .iter()
-        .map(|(k, b, s)| {
-            (k.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("length matches shape"))
-        })
-        .collect();
+    let mut views: Vec<(String, TensorView<'_>)> = Vec::with_capacity(bytes.len());
+    for (k, b, s) in &bytes {
+        let view = TensorView::new(Dtype::F32, s.clone(), b)
+            .map_err(|e| TensorStoreError::Encode { key: k.clone(), reason: e.to_string() })?;
+        views.push((k.clone(), view));
+    }
     let meta: std::collections::HashMap<String, String> = metadata.clone().into_iter().collect();
-    safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())
+    let encoded = safetensors::serialize(views, Some(meta))
+        .map_err(|e| TensorStoreError::Encode { key: "(all)".into(), reason: e.to_string() })?;
+    Ok(canonical_header(encoded))
 }
 
-/// Write `bytes` to `file` through a synced temporary sibling and a rename.
-pub fn write_atomically(file: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    if let Some(dir) = file.parent() {
-        if !dir.as_os_str().is_empty() {
-            std::fs::create_dir_all(dir)?;
-        }
-    }
-    let mut tmp = file.as_os_str().to_owned();
-    tmp.push(format!(".tmp-{}", std::process::id()));
-    let tmp = PathBuf::from(tmp);
-    {
-        use std::io::Write;
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        // On disk before the rename makes it visible: a power loss cannot leave an empty
-        // file under the final name.
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, file)
+/// The header of a safetensors file, as its format defines it.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Header {
+    #[serde(rename = "__metadata__", default, skip_serializing_if = "BTreeMap::is_empty")]
+    metadata: BTreeMap<String, String>,
+    #[serde(flatten)]
+    tensors: BTreeMap<String, HeaderTensor>,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct HeaderTensor {
+    dtype: String,
+    shape: Vec<usize>,
+    data_offsets: [usize; 2],
+}
+
+/// `safetensors::serialize` writes the metadata from a `HashMap`, in a different order in
+/// every process; the header is rewritten here with sorted keys (same offsets, same
+/// 8-byte padding), so that a run repeated with the same config and seed writes the same
+/// bytes.
+fn canonical_header(encoded: Vec<u8>) -> Vec<u8> {
+    let n = u64::from_le_bytes(encoded[..8].try_into().expect("8 bytes")) as usize;
+    let header: Header =
+        serde_json::from_slice(&encoded[8..8 + n]).expect("safetensors wrote a valid header");
+    let mut text = serde_json::to_vec(&header).expect("a header serializes");
+    text.resize(text.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + encoded.len() - 8 - n);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&encoded[8 + n..]);
+    out
 }
 
 /// Read every tensor (all must be F32) and the metadata of a safetensors file.

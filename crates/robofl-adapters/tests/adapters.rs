@@ -9,7 +9,8 @@ use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};
 use robofl_adapters::router::{dual_gated, initial_gate_logit, top_k_renormalized};
 use robofl_adapters::{
-    tensor_store, AdaptedLinear, AdapterKind, ForwardContext, Gating, HostTensor, LoraConfig, TensorMap,
+    tensor_store, AdaptedLinear, AdapterKind, ForwardContext, Gating, HostTensor, LoraConfig, ModulePath,
+    TensorMap,
 };
 
 fn t2(v: &[f32], shape: [usize; 2], d: &Device) -> Tensor<2> {
@@ -18,6 +19,10 @@ fn t2(v: &[f32], shape: [usize; 2], d: &Device) -> Tensor<2> {
 
 fn t3(v: &[f32], shape: [usize; 3], d: &Device) -> Tensor<3> {
     Tensor::from_data(TensorData::new(v.to_vec(), shape), d)
+}
+
+fn module(path: &str) -> ModulePath {
+    path.parse().expect("a valid module path")
 }
 
 /// Paper, "Routed Expert Integration": π holds the renormalised top-k weights.
@@ -132,7 +137,7 @@ fn routed_expert_integration_matches_reference() {
         top_k: 2,
         gating: Gating::TopK,
     };
-    let mut lin = AdaptedLinear::new("layers.0.und.self_attn.q_proj", 3, 2, false, &kind, 1, &d);
+    let mut lin = AdaptedLinear::new(module("layers.0.und.self_attn.q_proj"), 3, 2, false, &kind, 1, &d);
     lin.base.weight = Param::from_tensor(t2(&[0.1, 0.2, 0.3, -0.3, 0.1, 0.0], [2, 3], &d));
     let bank = lin.experts.as_mut().unwrap();
     bank.lora_a = Param::from_tensor(t3(
@@ -153,7 +158,7 @@ fn routed_expert_integration_matches_reference() {
     assert_close(&h, &[-5.109319429031233, 1.1059165741873949, 2.351343111687526, -4.082566759323132], 1e-5);
     // The dense pre-top-k probabilities are exposed for pooling under the module path.
     assert_eq!(ctx.routes.len(), 1);
-    assert_eq!(ctx.routes[0].module, "layers.0.und.self_attn.q_proj");
+    assert_eq!(ctx.routes[0].module, module("layers.0.und.self_attn.q_proj"));
     assert_close(
         &values(ctx.routes[0].probs.clone()),
         &[
@@ -173,8 +178,8 @@ fn routed_expert_integration_matches_reference() {
 fn fresh_lora_is_the_identity_update_with_kaiming_a() {
     let d = Device::flex();
     let kind = AdapterKind::Lora(LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 });
-    let lin = AdaptedLinear::new("x", 16, 8, true, &kind, 3, &d);
-    let plain = AdaptedLinear::new("x", 16, 8, true, &AdapterKind::None, 3, &d);
+    let lin = AdaptedLinear::new(ModulePath::StateProj, 16, 8, true, &kind, 3, &d);
+    let plain = AdaptedLinear::new(ModulePath::StateProj, 16, 8, true, &AdapterKind::None, 3, &d);
     let z = Tensor::<3>::ones([2, 5, 16], &d);
     let mut ctx = ForwardContext::eval();
     assert_eq!(values(lin.forward(z.clone(), &mut ctx)), values(plain.forward(z, &mut ctx)));
@@ -191,7 +196,7 @@ fn fresh_lora_is_the_identity_update_with_kaiming_a() {
 fn lora_update_is_scaled_b_times_a() {
     let d = Device::flex();
     let kind = AdapterKind::Lora(LoraConfig { rank: 2, alpha: 1.0, dropout: 0.0 });
-    let mut lin = AdaptedLinear::new("x", 2, 1, false, &kind, 0, &d);
+    let mut lin = AdaptedLinear::new(ModulePath::StateProj, 2, 1, false, &kind, 0, &d);
     lin.base.weight = Param::from_tensor(t2(&[0.0, 0.0], [1, 2], &d));
     let lora = lin.lora.as_mut().unwrap();
     lora.lora_a = Param::from_tensor(t2(&[1.0, 0.0, 0.0, 1.0], [2, 2], &d));
@@ -206,7 +211,7 @@ fn lora_update_is_scaled_b_times_a() {
 fn tensor_store_round_trips_and_names_the_bad_tensor() {
     let d = Device::flex();
     let kind = AdapterKind::Lora(LoraConfig::default());
-    let lin = AdaptedLinear::new("p", 8, 4, true, &kind, 5, &d);
+    let lin = AdaptedLinear::new(ModulePath::StateProj, 8, 4, true, &kind, 5, &d);
     let tensors = tensor_store::collect(&lin, |_| true);
     let keys: Vec<&str> = tensors.keys().map(String::as_str).collect();
     assert_eq!(keys, vec!["base.bias", "base.weight", "lora.lora_a", "lora.lora_b"]);
@@ -219,23 +224,36 @@ fn tensor_store_round_trips_and_names_the_bad_tensor() {
     assert_eq!(back, tensors);
     assert_eq!(meta_back.get("k").map(String::as_str), Some("v"));
 
-    let other = AdaptedLinear::new("p", 8, 4, true, &kind, 99, &d);
+    let other = AdaptedLinear::new(ModulePath::StateProj, 8, 4, true, &kind, 99, &d);
     let restored = tensor_store::apply(other, &back, |_| true).unwrap();
     assert_eq!(tensor_store::collect(&restored, |_| true), tensors);
 
     let mut wrong = TensorMap::new();
     wrong.insert("base.weight".into(), HostTensor::new(vec![3, 8], vec![0.0; 24]));
-    let err = tensor_store::apply(AdaptedLinear::new("p", 8, 4, true, &kind, 1, &d), &wrong, |_| false)
-        .unwrap_err();
+    let err = tensor_store::apply(
+        AdaptedLinear::new(ModulePath::StateProj, 8, 4, true, &kind, 1, &d),
+        &wrong,
+        |_| false,
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("base.weight") && err.to_string().contains("[4, 8]"), "{err}");
     let mut unknown = TensorMap::new();
     unknown.insert("base.nope".into(), HostTensor::new(vec![1], vec![0.0]));
-    let err = tensor_store::apply(AdaptedLinear::new("p", 8, 4, true, &kind, 1, &d), &unknown, |_| false)
-        .unwrap_err();
+    let err = tensor_store::apply(
+        AdaptedLinear::new(ModulePath::StateProj, 8, 4, true, &kind, 1, &d),
+        &unknown,
+        |_| false,
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("base.nope"), "{err}");
     let mut nan = TensorMap::new();
     nan.insert("base.bias".into(), HostTensor::new(vec![4], vec![f32::NAN; 4]));
-    assert!(tensor_store::apply(AdaptedLinear::new("p", 8, 4, true, &kind, 1, &d), &nan, |_| false).is_err());
+    assert!(tensor_store::apply(
+        AdaptedLinear::new(ModulePath::StateProj, 8, 4, true, &kind, 1, &d),
+        &nan,
+        |_| false
+    )
+    .is_err());
 
     std::fs::write(dir.path().join("broken.safetensors"), b"\x10\x00\x00").unwrap();
     let err = tensor_store::load(&dir.path().join("broken.safetensors")).unwrap_err();
@@ -256,11 +274,11 @@ fn gating_is_part_of_the_adapter_kind() {
     assert!(text.contains(r#""gating":"dual""#), "{text}");
     assert_eq!(serde_json::from_str::<AdapterKind>(&text).unwrap(), dual);
     let d = Device::flex();
-    let lin = AdaptedLinear::new("layers.0.act.mlp.up_proj", 4, 2, false, &dual, 1, &d);
+    let lin = AdaptedLinear::new(module("layers.0.act.mlp.up_proj"), 4, 2, false, &dual, 1, &d);
     let keys: Vec<String> = tensor_store::collect(&lin, |_| true).into_keys().collect();
     assert!(keys.contains(&"experts.router.expert_gate".to_string()), "{keys:?}");
     let plain = AdaptedLinear::new(
-        "layers.0.act.mlp.up_proj",
+        module("layers.0.act.mlp.up_proj"),
         4,
         2,
         false,
@@ -269,4 +287,26 @@ fn gating_is_part_of_the_adapter_kind() {
         &d,
     );
     assert!(!tensor_store::collect(&plain, |_| true).keys().any(|k| k.contains("expert_gate")));
+}
+
+/// Same tensors and metadata, same bytes: the safetensors header is written in a fixed
+/// order, whatever order the metadata map of the encoder iterates in (a fresh `HashMap`
+/// per call, each with its own hash seed), and it reads back unchanged.
+#[test]
+fn safetensors_bytes_are_deterministic_and_read_back() {
+    let mut tensors = TensorMap::new();
+    tensors.insert("b.weight".into(), HostTensor::new(vec![2, 3], (0..6).map(|i| i as f32 * 0.5).collect()));
+    tensors.insert("a.bias".into(), HostTensor::new(vec![3], vec![1.0, -2.0, 3.5]));
+    let metadata: std::collections::BTreeMap<String, String> =
+        (0..24).map(|i| (format!("key{i:02}"), format!("value {i}"))).collect();
+    let first = tensor_store::to_bytes(&tensors, &metadata).unwrap();
+    for _ in 0..8 {
+        assert_eq!(tensor_store::to_bytes(&tensors, &metadata).unwrap(), first);
+    }
+    let header_len = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+    assert_eq!(header_len % 8, 0, "the header keeps the format's 8-byte alignment");
+    let (back, meta) = tensor_store::from_bytes(&first, std::path::Path::new("memory")).unwrap();
+    assert_eq!(meta, metadata);
+    assert_eq!(back["b.weight"].data, tensors["b.weight"].data);
+    assert_eq!(back["a.bias"].shape, vec![3]);
 }

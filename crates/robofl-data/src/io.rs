@@ -3,12 +3,22 @@
 //! normalized. Training from a dataset writes it next to the checkpoint
 //! (`policy_io.json`); `robofl serve` announces it and applies it to every request.
 
+use std::path::{Path, PathBuf};
+
 use serde::{Deserialize, Serialize};
 
 use crate::suite::{ACTION_DIM, STATE_DIM};
 
 /// The contract file beside a checkpoint trained on a dataset.
 pub const POLICY_IO_FILE: &str = "policy_io.json";
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyIoError {
+    #[error("{file}: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    #[error("{file}: not a policy I/O contract: {message}")]
+    Format { file: PathBuf, message: String },
+}
 
 /// Per-dimension normalization (LeRobot's conventions).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -178,6 +188,34 @@ impl PolicyIo {
         }
         a
     }
+}
+
+impl PolicyIo {
+    /// Write `dir/policy_io.json`.
+    pub fn save(&self, dir: &Path) -> Result<(), PolicyIoError> {
+        let file = dir.join(POLICY_IO_FILE);
+        let text = serde_json::to_string_pretty(self).expect("a policy contract serializes");
+        crate::atomic_file::write_atomically(&file, text.as_bytes())
+            .map_err(|source| PolicyIoError::Io { file, source })
+    }
+
+    /// `dir/policy_io.json`, or `None` where there is none (a built-in-suite checkpoint).
+    pub fn load(dir: &Path) -> Result<Option<Self>, PolicyIoError> {
+        let file = dir.join(POLICY_IO_FILE);
+        match std::fs::read_to_string(&file) {
+            Ok(text) => serde_json::from_str(&text)
+                .map(Some)
+                .map_err(|e| PolicyIoError::Format { file, message: e.to_string() }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(source) => Err(PolicyIoError::Io { file, source }),
+        }
+    }
+}
+
+/// `policy_io.json` beside a checkpoint trained on a dataset; nothing for the built-in
+/// suite, whose contract is the default.
+pub fn save_policy_io(dir: &Path, io: Option<&PolicyIo>) -> Result<(), PolicyIoError> {
+    io.map_or(Ok(()), |io| io.save(dir))
 }
 
 #[cfg(test)]

@@ -6,14 +6,17 @@
 //! - [`tokenizer`]: the instruction tokenizer of the understanding path.
 //! - [`manifest`]: task-silo manifests (which client owns which tasks).
 //! - [`io`]: a policy's input/output contract (observation keys, normalization).
+//! - [`atomic_file`]: whole-or-absent file writes.
 //! - [`frames`]: demonstrations cut into model-ready frames (views, history for the
 //!   generation path, action chunks with padding masks, padded state/action).
 
+pub mod atomic_file;
 pub mod frames;
 pub mod io;
 pub mod manifest;
 pub mod suite;
 pub mod tokenizer;
+pub mod world;
 
 pub use frames::{Demonstration, EpisodeFrames, FrameSpec, Observation, RecordedFrames, TrainingFrame};
 pub use manifest::{Manifest, Owner};

@@ -96,11 +96,6 @@ const EMBEDDED: [(&str, &str); 5] = [
 ];
 
 impl Manifest {
-    /// Names of the embedded manifests.
-    pub fn embedded_names() -> impl Iterator<Item = &'static str> {
-        EMBEDDED.iter().map(|(n, _)| *n)
-    }
-
     /// An embedded manifest by name, or a TOML file by path.
     pub fn load(name_or_path: &str) -> Result<Self, ManifestError> {
         if let Some((_, text)) = EMBEDDED.iter().find(|(n, _)| *n == name_or_path) {

@@ -11,39 +11,13 @@ use robofl_adapters::LoraConfig;
 use robofl_model::ModelConfig;
 use serde::{Deserialize, Serialize};
 
+use crate::method::Method;
+
 const MIB: f64 = 1024.0 * 1024.0;
-
-/// A method as the accounting sees it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum CommMethod {
-    /// No communication; one LoRA on pooled data.
-    Centralized,
-    FedAvg,
-    /// Every MoSAIC variant: the client side is one LoRA, whatever the server does.
-    Robofl,
-    /// Client-side sub-MoE of `client_experts` experts with their router rows.
-    FedMoe,
-    /// FedVLA-style: the client holds all E experts and their routers.
-    FedVla,
-}
-
-impl CommMethod {
-    pub fn parse(s: &str) -> Option<Self> {
-        Some(match s {
-            "centralized" => CommMethod::Centralized,
-            "fedavg" | "forgevla" => CommMethod::FedAvg,
-            "robofl" | "mosaic" | "mosaic-fard" | "mosaic-fard-pcea" => CommMethod::Robofl,
-            "fedmoe" => CommMethod::FedMoe,
-            "fedvla" => CommMethod::FedVla,
-            _ => return None,
-        })
-    }
-}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Resources {
-    pub method: CommMethod,
+    pub method: Method,
     pub trainable_client_params: usize,
     pub up_params: usize,
     pub down_params: usize,
@@ -57,7 +31,7 @@ pub struct Resources {
 /// `client_experts` on each FedMoE client.
 pub fn resources(
     model: &ModelConfig,
-    method: CommMethod,
+    method: Method,
     lora: &LoraConfig,
     experts: usize,
     client_experts: usize,
@@ -68,18 +42,18 @@ pub fn resources(
     let bank = |e: usize| e * (adapter + router);
     // FedVLA's dual gate adds one learned threshold per expert per adapted module.
     let dual_gated_bank = bank(experts) + experts * model.adapted_modules().len();
+    // Every MoSAIC variant's client holds one LoRA, whatever its server does.
     let trainable = match method {
-        CommMethod::Centralized | CommMethod::FedAvg | CommMethod::Robofl => adapter + head,
-        CommMethod::FedMoe => bank(client_experts) + head,
-        CommMethod::FedVla => dual_gated_bank + head,
+        Method::FedMoe => bank(client_experts) + head,
+        Method::FedVla => dual_gated_bank + head,
+        _ => adapter + head,
     };
-    let exchanged = if method == CommMethod::Centralized { 0 } else { trainable };
+    let exchanged = if method.is_federated() { trainable } else { 0 };
     let state = |trainable: usize| (model.base_params() * 4 + trainable * 16) as f64 / MIB;
     let server_trainable = match method {
-        CommMethod::Centralized => adapter + head,
-        CommMethod::FedAvg => adapter + head,
-        CommMethod::Robofl | CommMethod::FedMoe => bank(experts) + head,
-        CommMethod::FedVla => dual_gated_bank + head,
+        Method::FedVla => dual_gated_bank + head,
+        m if m.is_mosaic() || m == Method::FedMoe => bank(experts) + head,
+        _ => adapter + head,
     };
     Resources {
         method,

@@ -10,10 +10,9 @@
 
 use robofl_adapters::lowrank::{weighted_rank_projection, LoraFactors, LowRankError};
 use robofl_adapters::pcea::{uniform_weights, PceaWeights};
-use robofl_adapters::TensorMap;
-use robofl_model::routing::triplet_of;
+use robofl_adapters::{ModulePath, Part, TensorMap};
 
-use crate::slot::{expert_modules, slot_factors, LORA_A, LORA_B};
+use crate::slot::{expert_count, expert_modules, slot_factors};
 
 /// How experts are weighted into the global adapter.
 #[derive(Clone, Debug)]
@@ -26,8 +25,8 @@ pub enum ConversionWeights {
 }
 
 impl ConversionWeights {
-    pub fn for_module(&self, module: &str, experts: usize) -> Vec<f64> {
-        match (self, triplet_of(module)) {
+    pub fn for_module(&self, module: ModulePath, experts: usize) -> Vec<f64> {
+        match (self, module.triplet()) {
             (ConversionWeights::Pcea(w), Some((triplet, _))) => w.for_triplet(&triplet).to_vec(),
             _ => uniform_weights(experts),
         }
@@ -42,17 +41,44 @@ pub enum ConversionError {
     Missing { module: String },
     #[error("module '{module}': {weights} conversion weights for {experts} experts")]
     Weights { module: String, weights: usize, experts: usize },
+    #[error("tensor '{key}' belongs to no expert bank of an adapted module")]
+    UnknownTensor { key: String },
+    #[error("PCEA evidence names triplet '{triplet}', which no expert bank of the checkpoint belongs to")]
+    UnknownTriplet { triplet: String },
 }
 
-fn insert(out: &mut TensorMap, module: &str, f: LoraFactors) {
-    out.insert(format!("{module}{LORA_A}"), f.a);
-    out.insert(format!("{module}{LORA_B}"), f.b);
+/// Every tensor must belong to an expert bank, and PCEA's evidence may only name
+/// triplets of those banks: a stray name is a mismatched checkpoint, never a silent
+/// fallback to uniform or `w̄` weights.
+fn check_names(experts: &TensorMap, weights: &ConversionWeights) -> Result<(), ConversionError> {
+    let bank_part = |k: &String| {
+        matches!(
+            ModulePath::parse_key(k),
+            Some((_, Part::ExpertsA | Part::ExpertsB | Part::Router | Part::ExpertGate))
+        )
+    };
+    if let Some(key) = experts.keys().find(|k| !bank_part(k)) {
+        return Err(ConversionError::UnknownTensor { key: key.clone() });
+    }
+    if let ConversionWeights::Pcea(w) = weights {
+        let triplets: std::collections::BTreeSet<String> =
+            expert_modules(experts).into_iter().filter_map(|m| m.triplet()).map(|(t, _)| t).collect();
+        if let Some(t) = w.triplets.keys().find(|t| !triplets.contains(*t)) {
+            return Err(ConversionError::UnknownTriplet { triplet: t.clone() });
+        }
+    }
+    Ok(())
 }
 
-fn factors(adapter: &TensorMap, module: &str) -> Option<LoraFactors> {
+fn insert(out: &mut TensorMap, module: ModulePath, f: LoraFactors) {
+    out.insert(module.key(Part::LoraA), f.a);
+    out.insert(module.key(Part::LoraB), f.b);
+}
+
+fn factors(adapter: &TensorMap, module: ModulePath) -> Option<LoraFactors> {
     Some(LoraFactors {
-        a: adapter.get(&format!("{module}{LORA_A}"))?.clone(),
-        b: adapter.get(&format!("{module}{LORA_B}"))?.clone(),
+        a: adapter.get(&module.key(Part::LoraA))?.clone(),
+        b: adapter.get(&module.key(Part::LoraB))?.clone(),
     })
 }
 
@@ -63,23 +89,26 @@ pub fn global_adapter(
     rank: usize,
     weights: &ConversionWeights,
 ) -> Result<TensorMap, ConversionError> {
+    check_names(experts, weights)?;
     let mut out = TensorMap::new();
     for module in expert_modules(experts) {
-        let count = experts[&format!("{module}.experts.lora_a")].shape[0];
-        let w = weights.for_module(&module, count);
+        let missing = || ConversionError::Missing { module: module.to_string() };
+        let count = expert_count(experts, module).ok_or_else(missing)?;
+        let w = weights.for_module(module, count);
         if w.len() != count {
-            return Err(ConversionError::Weights { module, weights: w.len(), experts: count });
+            return Err(ConversionError::Weights {
+                module: module.to_string(),
+                weights: w.len(),
+                experts: count,
+            });
         }
         let slots: Vec<LoraFactors> = (0..count)
-            .map(|e| {
-                slot_factors(experts, &module, e)
-                    .ok_or_else(|| ConversionError::Missing { module: module.clone() })
-            })
+            .map(|e| slot_factors(experts, module, e).ok_or_else(missing))
             .collect::<Result<_, _>>()?;
         let terms: Vec<(f64, &LoraFactors)> = w.iter().copied().zip(slots.iter()).collect();
         let f = weighted_rank_projection(&terms, gamma, rank)
-            .map_err(|source| ConversionError::LowRank { module: module.clone(), source })?;
-        insert(&mut out, &module, f);
+            .map_err(|source| ConversionError::LowRank { module: module.to_string(), source })?;
+        insert(&mut out, module, f);
     }
     Ok(out)
 }
@@ -94,13 +123,12 @@ pub fn personalized_adapter(
 ) -> Result<TensorMap, ConversionError> {
     let mut out = TensorMap::new();
     for module in expert_modules(experts) {
-        let own = slot_factors(experts, &module, slot)
-            .ok_or_else(|| ConversionError::Missing { module: module.clone() })?;
-        let glob =
-            factors(global, &module).ok_or_else(|| ConversionError::Missing { module: module.clone() })?;
+        let missing = || ConversionError::Missing { module: module.to_string() };
+        let own = slot_factors(experts, module, slot).ok_or_else(missing)?;
+        let glob = factors(global, module).ok_or_else(missing)?;
         let f = weighted_rank_projection(&[(0.5, &own), (0.5, &glob)], gamma, rank)
-            .map_err(|source| ConversionError::LowRank { module: module.clone(), source })?;
-        insert(&mut out, &module, f);
+            .map_err(|source| ConversionError::LowRank { module: module.to_string(), source })?;
+        insert(&mut out, module, f);
     }
     Ok(out)
 }
@@ -114,11 +142,8 @@ pub fn convert_experts(
     weights: &ConversionWeights,
 ) -> Result<(TensorMap, Vec<TensorMap>), ConversionError> {
     let global = global_adapter(experts, gamma, rank, weights)?;
-    let slots = expert_modules(experts)
-        .iter()
-        .next()
-        .map(|m| experts[&format!("{m}.experts.lora_a")].shape[0])
-        .unwrap_or(0);
+    let slots =
+        expert_modules(experts).into_iter().next().and_then(|m| expert_count(experts, m)).unwrap_or(0);
     let personalized = (0..slots)
         .map(|k| personalized_adapter(experts, &global, k, gamma, rank))
         .collect::<Result<Vec<_>, _>>()?;

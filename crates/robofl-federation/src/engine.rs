@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::client::Client;
 use crate::messages::{mib, ClientId, ClientMetrics, Download, Upload};
+use crate::rejection::UploadRejection;
 use crate::strategy::{AggregateReport, ArtifactSink, FederationError, Strategy};
 
 /// Why a client did not deliver an upload this round.
@@ -23,6 +24,16 @@ pub struct PeerFailure {
 pub trait Transport {
     /// Deliver each download and collect the uploads (or failures) of the round.
     fn exchange(&mut self, downloads: &[Download]) -> Vec<Result<Upload, PeerFailure>>;
+
+    /// Clients that live in this process (a simulation's): their state is committed
+    /// and restored with the server's. Remote clients keep their own.
+    fn local_clients(&self) -> &[Client] {
+        &[]
+    }
+
+    fn local_clients_mut(&mut self) -> &mut [Client] {
+        &mut []
+    }
 }
 
 /// Every client in this process, run one after another.
@@ -54,6 +65,14 @@ impl Transport for InMemoryTransport {
                 client.run_round(d).map_err(|e| PeerFailure { client: d.client, reason: e.to_string() })
             })
             .collect()
+    }
+
+    fn local_clients(&self) -> &[Client] {
+        &self.clients
+    }
+
+    fn local_clients_mut(&mut self) -> &mut [Client] {
+        &mut self.clients
     }
 }
 
@@ -90,25 +109,31 @@ pub struct RoundRecord {
 
 /// An upload must carry exactly the tensors it was sent, with the same shapes, all
 /// finite, for the round and client it was sent to.
-pub fn validate_upload(download: &Download, upload: &Upload) -> Result<(), String> {
+pub fn validate_upload(download: &Download, upload: &Upload) -> Result<(), UploadRejection> {
     if upload.round != download.round {
-        return Err(format!("upload is for round {}, the round is {}", upload.round, download.round));
+        return Err(UploadRejection::RoundNotOpen { round: upload.round, open: download.round });
     }
     if upload.client != download.client {
-        return Err(format!("upload claims client {}", upload.client));
+        return Err(UploadRejection::Slot { client: download.client, claimed: upload.client });
     }
-    let same = |sent: &TensorMap, got: &TensorMap, what: &str| -> Result<(), String> {
+    let same = |sent: &TensorMap, got: &TensorMap, group: &'static str| -> Result<(), UploadRejection> {
         for (k, t) in sent {
-            let g = got.get(k).ok_or_else(|| format!("{what} tensor '{k}' is missing"))?;
+            let key = || k.clone();
+            let g = got.get(k).ok_or_else(|| UploadRejection::MissingTensor { group, key: key() })?;
             if g.shape != t.shape {
-                return Err(format!("{what} tensor '{k}' has shape {:?}, expected {:?}", g.shape, t.shape));
+                return Err(UploadRejection::Shape {
+                    group,
+                    key: key(),
+                    found: g.shape.clone(),
+                    expected: t.shape.clone(),
+                });
             }
             if g.data.iter().any(|v| !v.is_finite()) {
-                return Err(format!("{what} tensor '{k}' holds a non-finite value"));
+                return Err(UploadRejection::NonFinite { group, key: key() });
             }
         }
         if let Some(extra) = got.keys().find(|k| !sent.contains_key(*k)) {
-            return Err(format!("{what} tensor '{extra}' was not sent"));
+            return Err(UploadRejection::Unsent { group, key: extra.clone() });
         }
         Ok(())
     };
@@ -139,24 +164,22 @@ pub fn run_rounds<T: Transport>(
                 Err(f) => failures.push(f),
                 Ok(u) => {
                     let Some(d) = downloads.iter().find(|d| d.client == u.client) else {
-                        rejected.push(PeerFailure {
-                            client: u.client,
-                            reason: "no download was sent to this client".into(),
-                        });
+                        let refusal = UploadRejection::NotIncluded { round, client: u.client };
+                        rejected.push(PeerFailure { client: u.client, reason: refusal.to_string() });
                         continue;
                     };
                     // The first accepted upload stands; a replay or a second attempt is
                     // refused without touching it.
-                    if uploads.iter().any(|x| x.client == u.client) {
-                        rejected.push(PeerFailure {
-                            client: u.client,
-                            reason: format!("a second upload for round {round}; the first one stands"),
-                        });
-                        continue;
-                    }
-                    match validate_upload(d, &u) {
+                    let verdict = if uploads.iter().any(|x| x.client == u.client) {
+                        Err(UploadRejection::Replay { round })
+                    } else {
+                        validate_upload(d, &u)
+                    };
+                    match verdict {
                         Ok(()) => uploads.push(u),
-                        Err(reason) => rejected.push(PeerFailure { client: u.client, reason }),
+                        Err(refusal) => {
+                            rejected.push(PeerFailure { client: u.client, reason: refusal.to_string() })
+                        }
                     }
                 }
             }

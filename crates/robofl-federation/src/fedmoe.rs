@@ -22,7 +22,7 @@
 
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::load_balance::LAMBDA_AUX;
-use robofl_adapters::{AdapterKind, Gating, HostTensor, LoraConfig, TensorMap};
+use robofl_adapters::{AdapterKind, Gating, HostTensor, LoraConfig, ModulePath, Part, TensorMap};
 
 use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
@@ -201,7 +201,7 @@ impl Strategy for FedMoe {
         // 1. each global expert: the (weighted) mean of the clients that held it
         for (key, global) in self.bank.iter_mut() {
             let n: usize = global.shape[1..].iter().product();
-            let router = key.ends_with("router.weight");
+            let router = matches!(ModulePath::parse_key(key), Some((_, Part::Router)));
             let mut acc = vec![0f64; global.data.len()];
             let mut weight = vec![0f64; self.experts];
             for u in uploads {

@@ -13,7 +13,10 @@
 //! - [`moe_checkpoint`]: the server MoE checkpoint;
 //! - [`comm`]: communication and resource accounting;
 //! - [`state`]: what a participant carries between rounds, for resuming a run;
-//! - [`simulate`]: a whole federation in one process.
+//! - [`method`]: the methods by name.
+//!
+//! Runs (configs, corpora, run directories, the round loop of `robofl simulate` and
+//! `robofl server`) live a layer up, in `robofl-run`.
 
 pub mod centralized;
 pub mod client;
@@ -24,10 +27,11 @@ pub mod fedavg;
 pub mod fedmoe;
 pub mod learner;
 pub mod messages;
+pub mod method;
 pub mod moe_checkpoint;
 pub mod mosaic;
 pub mod objective;
-pub mod simulate;
+pub mod rejection;
 pub mod slot;
 pub mod state;
 pub mod strategy;

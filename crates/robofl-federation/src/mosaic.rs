@@ -24,8 +24,8 @@ use crate::objective::{RoutedObjective, RoutingStats};
 use crate::slot::install_slot;
 use crate::state::StateBlob;
 use crate::strategy::{
-    average_heads, check_strategy_name, downloads_for, AggregateReport, ArtifactSink, DeployedAdapter,
-    Deployment, FederationError, Strategy,
+    average_heads, check_strategy_name, downloads_for, server_state, AggregateReport, ArtifactSink,
+    DeployedAdapter, Deployment, FederationError, Strategy,
 };
 
 /// MoSAIC's settings (paper, "MoSAIC Configuration"); E = K is the client count.
@@ -214,19 +214,13 @@ impl Strategy for Mosaic {
     }
 
     fn save_state(&self) -> StateBlob {
-        let mut s = StateBlob::new();
-        s.put_json("strategy", &self.name);
-        self.server.save_state(&mut s, "server");
-        s.put_tensors("head", &self.head);
-        if let Some(g) = &self.global {
-            s.put_tensors("global", g);
-        }
+        let mut maps: Vec<(String, &TensorMap)> = vec![("head".into(), &self.head)];
+        maps.extend(self.global.iter().map(|g| ("global".to_string(), g)));
         for (k, p) in self.personalized.iter().enumerate() {
-            if let Some(p) = p {
-                s.put_tensors(&format!("personalized.{k}"), p);
-            }
+            maps.extend(p.iter().map(|p| (format!("personalized.{k}"), p)));
         }
-        s
+        let named: Vec<(&str, &TensorMap)> = maps.iter().map(|(n, m)| (n.as_str(), *m)).collect();
+        server_state(&self.name, &self.server, &named)
     }
 
     fn restore_state(&mut self, state: &StateBlob) -> Result<(), FederationError> {

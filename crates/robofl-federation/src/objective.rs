@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use burn::tensor::Tensor;
 use robofl_adapters::fard::fard_loss;
 use robofl_adapters::pcea::Evidence;
-use robofl_adapters::ForwardContext;
+use robofl_adapters::{ForwardContext, ModulePath};
 use robofl_model::batch::TrainingBatch;
 use robofl_model::routing::{summarize, PoolingMasks};
 use robofl_model::trainer::{ExtraLoss, Objective};
@@ -45,18 +45,9 @@ pub struct RoutingStats {
     groups: BTreeMap<String, (Vec<f64>, f64, usize)>,
 }
 
-/// `layers.3.act.mlp.up_proj` → `layers.3.act`; other modules keep their name.
-fn routing_group(module: &str) -> String {
-    let parts: Vec<&str> = module.splitn(4, '.').collect();
-    match parts.as_slice() {
-        ["layers", layer, path, _] => format!("layers.{layer}.{path}"),
-        _ => module.to_string(),
-    }
-}
-
 impl RoutingStats {
     /// Add one module's dense probabilities `(tokens, E)`.
-    pub fn add(&mut self, module: &str, probs: &[Vec<f64>]) {
+    pub fn add(&mut self, module: ModulePath, probs: &[Vec<f64>]) {
         let Some(e) = probs.first().map(Vec::len) else { return };
         let n = probs.len() as f64;
         let ln_e = (e as f64).ln().max(f64::MIN_POSITIVE);
@@ -68,7 +59,7 @@ impl RoutingStats {
             }
             entropy += -p.iter().filter(|v| **v > 0.0).map(|v| v * v.ln()).sum::<f64>() / ln_e / n;
         }
-        let g = self.groups.entry(routing_group(module)).or_insert_with(|| (vec![0.0; e], 0.0, 0));
+        let g = self.groups.entry(module.routing_group()).or_insert_with(|| (vec![0.0; e], 0.0, 0));
         for (a, u) in g.0.iter_mut().zip(usage) {
             *a += u;
         }
@@ -127,7 +118,7 @@ impl Objective for RoutedObjective {
         if let Some(stats) = &mut self.routing {
             for r in &ctx.routes {
                 let [b, t, e] = r.probs.dims();
-                stats.add(&r.module, &host_rows(&r.probs.clone().reshape([b * t, e])));
+                stats.add(r.module, &host_rows(&r.probs.clone().reshape([b * t, e])));
             }
         }
         if let Some((sums, steps)) = &mut self.usage {
@@ -159,9 +150,9 @@ mod tests {
         let mut stats = RoutingStats::default();
         // Two banks of layer 0's action path: one token uniform (entropy 1), one token on
         // one expert (entropy 0); then a second bank with the same two tokens swapped.
-        stats.add("layers.0.act.mlp.up_proj", &[vec![0.5, 0.5], vec![1.0, 0.0]]);
-        stats.add("layers.0.act.mlp.down_proj", &[vec![0.0, 1.0], vec![0.5, 0.5]]);
-        stats.add("layers.1.und.attn.q_proj", &[vec![0.25, 0.75]]);
+        stats.add("layers.0.act.mlp.up_proj".parse().unwrap(), &[vec![0.5, 0.5], vec![1.0, 0.0]]);
+        stats.add("layers.0.act.mlp.down_proj".parse().unwrap(), &[vec![0.0, 1.0], vec![0.5, 0.5]]);
+        stats.add("layers.1.und.self_attn.q_proj".parse().unwrap(), &[vec![0.25, 0.75]]);
         let s = stats.summary();
         let (usage, entropy) = &s["layers.0.act"];
         // usage: bank 1 (0.75, 0.25), bank 2 (0.25, 0.75) → (0.5, 0.5); entropy 0.5 each.

@@ -8,15 +8,9 @@
 use std::collections::BTreeSet;
 
 use robofl_adapters::lowrank::LoraFactors;
-use robofl_adapters::{HostTensor, TensorMap};
+use robofl_adapters::{HostTensor, ModulePath, Part, TensorMap};
 
 use crate::messages::ClientId;
-
-pub const LORA_A: &str = ".lora.lora_a";
-pub const LORA_B: &str = ".lora.lora_b";
-pub const EXPERTS_A: &str = ".experts.lora_a";
-pub const EXPERTS_B: &str = ".experts.lora_b";
-pub const ROUTER: &str = ".experts.router.weight";
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SlotError {
@@ -30,14 +24,29 @@ pub enum SlotError {
     NoSlot { client: ClientId, experts: usize },
 }
 
-/// Module paths carrying a LoRA adapter in `tensors`.
-pub fn lora_modules(tensors: &TensorMap) -> BTreeSet<String> {
-    tensors.keys().filter_map(|k| k.strip_suffix(LORA_A)).map(str::to_string).collect()
+/// The modules whose `part` tensor is in `tensors`.
+fn modules_with(tensors: &TensorMap, part: Part) -> BTreeSet<ModulePath> {
+    tensors
+        .keys()
+        .filter_map(|k| ModulePath::parse_key(k))
+        .filter(|(_, p)| *p == part)
+        .map(|(m, _)| m)
+        .collect()
 }
 
-/// Module paths carrying an expert bank in `tensors`.
-pub fn expert_modules(tensors: &TensorMap) -> BTreeSet<String> {
-    tensors.keys().filter_map(|k| k.strip_suffix(EXPERTS_A)).map(str::to_string).collect()
+/// Modules carrying a LoRA adapter in `tensors`.
+pub fn lora_modules(tensors: &TensorMap) -> BTreeSet<ModulePath> {
+    modules_with(tensors, Part::LoraA)
+}
+
+/// Modules carrying an expert bank in `tensors`.
+pub fn expert_modules(tensors: &TensorMap) -> BTreeSet<ModulePath> {
+    modules_with(tensors, Part::ExpertsA)
+}
+
+/// E of the expert bank at `module`.
+pub fn expert_count(experts: &TensorMap, module: ModulePath) -> Option<usize> {
+    experts.get(&module.key(Part::ExpertsA)).and_then(|a| a.shape.first().copied())
 }
 
 fn slice_len(t: &HostTensor) -> usize {
@@ -45,9 +54,12 @@ fn slice_len(t: &HostTensor) -> usize {
 }
 
 /// Expert `slot`'s factors at `module`.
-pub fn slot_factors(experts: &TensorMap, module: &str, slot: usize) -> Option<LoraFactors> {
-    let a = experts.get(&format!("{module}{EXPERTS_A}"))?;
-    let b = experts.get(&format!("{module}{EXPERTS_B}"))?;
+pub fn slot_factors(experts: &TensorMap, module: ModulePath, slot: usize) -> Option<LoraFactors> {
+    let a = experts.get(&module.key(Part::ExpertsA))?;
+    let b = experts.get(&module.key(Part::ExpertsB))?;
+    if slot >= a.shape[0] || slot >= b.shape[0] {
+        return None;
+    }
     let take = |t: &HostTensor| {
         let n = slice_len(t);
         HostTensor::new(t.shape[1..].to_vec(), t.data[slot * n..(slot + 1) * n].to_vec())
@@ -61,20 +73,24 @@ pub fn slot_factors(experts: &TensorMap, module: &str, slot: usize) -> Option<Lo
 pub fn install_slot(experts: &mut TensorMap, client: ClientId, upload: &TensorMap) -> Result<(), SlotError> {
     let server = expert_modules(experts);
     let uploaded = lora_modules(upload);
+    let lora_part = |k: &String| matches!(ModulePath::parse_key(k), Some((_, Part::LoraA | Part::LoraB)));
+    if let Some(key) = upload.keys().find(|k| !lora_part(k)) {
+        return Err(SlotError::UnknownModule { client, module: key.clone() });
+    }
     if let Some(m) = uploaded.difference(&server).next() {
-        return Err(SlotError::UnknownModule { client, module: m.clone() });
+        return Err(SlotError::UnknownModule { client, module: m.to_string() });
     }
     if let Some(m) = server.difference(&uploaded).next() {
-        return Err(SlotError::MissingModule { client, module: m.clone() });
+        return Err(SlotError::MissingModule { client, module: m.to_string() });
     }
     let mut writes = Vec::new();
-    for module in &server {
-        for (from, to) in [(LORA_A, EXPERTS_A), (LORA_B, EXPERTS_B)] {
-            let key = format!("{module}{from}");
+    for &module in &server {
+        for (from, to) in [(Part::LoraA, Part::ExpertsA), (Part::LoraB, Part::ExpertsB)] {
+            let key = module.key(from);
             let src = upload
                 .get(&key)
-                .ok_or_else(|| SlotError::MissingModule { client, module: module.clone() })?;
-            let dst = &experts[&format!("{module}{to}")];
+                .ok_or_else(|| SlotError::MissingModule { client, module: module.to_string() })?;
+            let dst = &experts[&module.key(to)];
             if client >= dst.shape[0] {
                 return Err(SlotError::NoSlot { client, experts: dst.shape[0] });
             }
@@ -86,7 +102,7 @@ pub fn install_slot(experts: &mut TensorMap, client: ClientId, upload: &TensorMa
                     found: src.shape.clone(),
                 });
             }
-            writes.push((format!("{module}{to}"), src));
+            writes.push((module.key(to), src));
         }
     }
     for (key, src) in writes {

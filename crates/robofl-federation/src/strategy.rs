@@ -35,10 +35,6 @@ pub enum FederationError {
     Artifact { file: PathBuf, message: String },
     #[error("round {round}: {received} of {needed} required clients reported")]
     TooFewParticipants { round: usize, received: usize, needed: usize },
-    #[error("round {round}: upload from client {client} is for round {claimed}")]
-    WrongRound { round: usize, client: ClientId, claimed: usize },
-    #[error("round {round}: client {client} has no slot (the federation has {clients} clients)")]
-    UnknownClient { round: usize, client: ClientId, clients: usize },
 }
 
 /// Where a strategy writes what a round produces (the server MoE checkpoint is saved

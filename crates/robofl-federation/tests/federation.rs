@@ -6,25 +6,31 @@ use std::sync::Arc;
 use burn::tensor::Device;
 use robofl_adapters::lowrank::LoraFactors;
 use robofl_adapters::pcea::Evidence;
+use robofl_adapters::ModulePath;
 use robofl_adapters::{AdapterKind, Gating, HostTensor, LoraConfig, TensorMap};
 use robofl_data::frames::collect_demonstrations;
 use robofl_data::suite::TaskSuite;
 use robofl_data::Demonstration;
 use robofl_federation::client::Client;
-use robofl_federation::comm::{resources, CommMethod};
+use robofl_federation::comm::resources;
 use robofl_federation::conversion::{global_adapter, personalized_adapter, ConversionWeights};
 use robofl_federation::engine::{run_rounds, validate_upload, EngineConfig, InMemoryTransport};
 use robofl_federation::fedavg::FedAvg;
 use robofl_federation::fedmoe::FedMoe;
 use robofl_federation::learner::{Learner, ServerSetup};
 use robofl_federation::messages::Download;
+use robofl_federation::method::Method;
 use robofl_federation::moe_checkpoint::MoeCheckpoint;
 use robofl_federation::mosaic::{Mosaic, MosaicConfig};
-use robofl_federation::simulate::SimulateConfig;
 use robofl_federation::slot::{install_slot, slot_factors, SlotError};
 use robofl_federation::strategy::{ArtifactSink, FederationError, NoArtifacts, Strategy};
 use robofl_model::optim::OptimConfig;
 use robofl_model::{ModelConfig, WorldActionModel};
+
+/// A module path written out in a test.
+fn m(path: &str) -> ModulePath {
+    path.parse().expect("a valid module path")
+}
 
 fn bank(experts: usize, r: usize, d_in: usize, d_out: usize, offset: f32) -> TensorMap {
     let mut m = TensorMap::new();
@@ -59,12 +65,12 @@ fn slot_install_does_not_average() {
     let before = experts.clone();
     let upload = lora_upload(2, 5, 4, 0.125);
     install_slot(&mut experts, 1, &upload).unwrap();
-    let got = slot_factors(&experts, "layers.0.und.mlp.up_proj", 1).unwrap();
+    let got = slot_factors(&experts, m("layers.0.und.mlp.up_proj"), 1).unwrap();
     assert_eq!(got.a.data, upload["layers.0.und.mlp.up_proj.lora.lora_a"].data);
     assert_eq!(got.b.data, upload["layers.0.und.mlp.up_proj.lora.lora_b"].data);
     for e in [0, 2] {
-        let old = slot_factors(&before, "layers.0.und.mlp.up_proj", e).unwrap();
-        let now = slot_factors(&experts, "layers.0.und.mlp.up_proj", e).unwrap();
+        let old = slot_factors(&before, m("layers.0.und.mlp.up_proj"), e).unwrap();
+        let now = slot_factors(&experts, m("layers.0.und.mlp.up_proj"), e).unwrap();
         assert_eq!((old.a.data, old.b.data), (now.a.data, now.b.data), "slot {e} untouched");
     }
     let router = "layers.0.und.mlp.up_proj.experts.router.weight";
@@ -122,7 +128,7 @@ fn conversion_and_redistribution_match_dense_sums() {
     let module = "layers.0.und.mlp.up_proj";
     let global = global_adapter(&experts, gamma, 4, &ConversionWeights::Uniform).unwrap();
     let slots: Vec<Vec<f64>> =
-        (0..e).map(|k| dense(&slot_factors(&experts, module, k).unwrap(), gamma)).collect();
+        (0..e).map(|k| dense(&slot_factors(&experts, m(module), k).unwrap(), gamma)).collect();
     let mean: Vec<f64> = (0..d_out * d_in).map(|i| (slots[0][i] + slots[1][i]) / 2.0).collect();
     let g = dense(&adapter_factors(&global, module), gamma);
     assert_dense_close(&g, &mean);
@@ -145,16 +151,17 @@ fn pcea_conversion_uses_triplet_weights_and_uniform_state_projection() {
     ev.add("layers.0.mlp.up_proj", &[0.9, 0.1], &[0.8, 0.2], &[0.7, 0.3]);
     let w = robofl_adapters::pcea::pcea_weights(&ev).unwrap();
     let conv = ConversionWeights::Pcea(w.clone());
-    assert_eq!(conv.for_module("layers.0.act.mlp.up_proj", 2), w.triplets["layers.0.mlp.up_proj"]);
-    assert_eq!(conv.for_module("layers.0.und.mlp.up_proj", 2), w.triplets["layers.0.mlp.up_proj"]);
-    assert_eq!(conv.for_module("layers.1.gen.self_attn.q_proj", 2), w.global, "unobserved triplet uses w̄");
-    assert_eq!(conv.for_module("state_proj", 2), vec![0.5, 0.5]);
+    assert_eq!(conv.for_module(m("layers.0.act.mlp.up_proj"), 2), w.triplets["layers.0.mlp.up_proj"]);
+    assert_eq!(conv.for_module(m("layers.0.und.mlp.up_proj"), 2), w.triplets["layers.0.mlp.up_proj"]);
+    assert_eq!(conv.for_module(m("layers.1.gen.self_attn.q_proj"), 2), w.global, "unobserved triplet uses w̄");
+    assert_eq!(conv.for_module(m("state_proj"), 2), vec![0.5, 0.5]);
     // The weighted conversion is Π_r of Σ w̃_e ΔW_e.
     let experts = bank(2, 2, 6, 4, 0.3);
     let global = global_adapter(&experts, 2.0, 4, &conv).unwrap();
     let module = "layers.0.und.mlp.up_proj";
     let wt = &w.triplets["layers.0.mlp.up_proj"];
-    let s: Vec<Vec<f64>> = (0..2).map(|k| dense(&slot_factors(&experts, module, k).unwrap(), 2.0)).collect();
+    let s: Vec<Vec<f64>> =
+        (0..2).map(|k| dense(&slot_factors(&experts, m(module), k).unwrap(), 2.0)).collect();
     let want: Vec<f64> = (0..24).map(|i| wt[0] * s[0][i] + wt[1] * s[1][i]).collect();
     assert_dense_close(&dense(&adapter_factors(&global, module), 2.0), &want);
 }
@@ -294,13 +301,13 @@ fn dropped_client_keeps_its_slot_and_uploads_hold_no_base_weights() {
     }
     let mut keep = Keep(Vec::new());
     strategy.aggregate(1, &uploads, &mut keep).unwrap();
-    let slot3_after_round1 = slot_factors(&keep.0[0].tensors, "layers.1.act.mlp.down_proj", 3).unwrap();
+    let slot3_after_round1 = slot_factors(&keep.0[0].tensors, m("layers.1.act.mlp.down_proj"), 3).unwrap();
     // Round 2 without client 3: its slot is not overwritten by anyone.
     let downloads = strategy.configure_round(2, &[0, 1, 2]).unwrap();
     let uploads = transport.exchange_all(&downloads);
     let before_server = slot3_after_round1.a.data.clone();
     strategy.aggregate(2, &uploads, &mut keep).unwrap();
-    let slot3 = slot_factors(&keep.0[1].tensors, "layers.1.act.mlp.down_proj", 3).unwrap();
+    let slot3 = slot_factors(&keep.0[1].tensors, m("layers.1.act.mlp.down_proj"), 3).unwrap();
     // The server refined it for two steps, but it was not replaced by another upload.
     let moved: f32 = slot3.a.data.iter().zip(&before_server).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
     assert!(moved < 0.05, "slot 3 stays client 3's expert (max change {moved})");
@@ -330,16 +337,16 @@ fn engine_validates_uploads_against_their_download() {
     let key = upload.adapter.keys().next().unwrap().clone();
     let mut nan = upload.clone();
     nan.adapter.get_mut(&key).unwrap().data[0] = f32::NAN;
-    assert!(validate_upload(&downloads[0], &nan).unwrap_err().contains("non-finite"));
+    assert!(validate_upload(&downloads[0], &nan).unwrap_err().to_string().contains("non-finite"));
     let mut shape = upload.clone();
     shape.adapter.insert(key.clone(), HostTensor::new(vec![1], vec![0.0]));
-    assert!(validate_upload(&downloads[0], &shape).unwrap_err().contains("shape"));
+    assert!(validate_upload(&downloads[0], &shape).unwrap_err().to_string().contains("shape"));
     let mut late = upload.clone();
     late.round = 7;
-    assert!(validate_upload(&downloads[0], &late).unwrap_err().contains("round 7"));
+    assert!(validate_upload(&downloads[0], &late).unwrap_err().to_string().contains("round 7"));
     let mut extra = upload;
     extra.adapter.insert("und_token_embed".into(), HostTensor::new(vec![1], vec![0.0]));
-    assert!(validate_upload(&downloads[0], &extra).unwrap_err().contains("was not sent"));
+    assert!(validate_upload(&downloads[0], &extra).unwrap_err().to_string().contains("was not sent"));
 }
 
 /// FedMoE: each client trains a sub-MoE of its assigned experts; each expert becomes the
@@ -368,7 +375,7 @@ fn within(got: f64, want: f64, tol: f64) -> bool {
 fn comm_accounting_reproduces_table_3() {
     let model = ModelConfig::preset("internvla-a1-3b").unwrap();
     let lora = LoraConfig::default();
-    let fedavg = resources(&model, CommMethod::FedAvg, &lora, 8, 4);
+    let fedavg = resources(&model, Method::FedAvg, &lora, 8, 4);
     assert!(
         within(fedavg.trainable_client_params as f64, 40.85e6, 0.005),
         "{}",
@@ -376,32 +383,23 @@ fn comm_accounting_reproduces_table_3() {
     );
     assert!(within(fedavg.mib_per_round, 311.63, 0.005), "{}", fedavg.mib_per_round);
     assert_eq!(
-        resources(&model, CommMethod::Robofl, &lora, 8, 4).trainable_client_params,
+        resources(&model, Method::MosaicFardPcea, &lora, 8, 4).trainable_client_params,
         fedavg.trainable_client_params
     );
-    let fedmoe = resources(&model, CommMethod::FedMoe, &lora, 8, 4);
+    let fedmoe = resources(&model, Method::FedMoe, &lora, 8, 4);
     assert!(
         within(fedmoe.trainable_client_params as f64, 158.11e6, 0.005),
         "{}",
         fedmoe.trainable_client_params
     );
     assert!(within(fedmoe.mib_per_round, 1206.28, 0.005), "{}", fedmoe.mib_per_round);
-    let fedvla = resources(&model, CommMethod::FedVla, &lora, 8, 4);
+    let fedvla = resources(&model, Method::FedVla, &lora, 8, 4);
     assert!(
         within(fedvla.trainable_client_params as f64, 312.93e6, 0.005),
         "{}",
         fedvla.trainable_client_params
     );
-    assert_eq!(resources(&model, CommMethod::Centralized, &lora, 8, 4).mib_per_round, 0.0);
-}
-
-#[test]
-fn embedded_simulation_config_parses_and_bad_methods_are_named() {
-    let c = SimulateConfig::embedded_default();
-    assert_eq!(c.manifest, "builtin");
-    let text = toml::to_string(&c).unwrap().replace("\"fedmoe\"", "\"fedsgd\"");
-    let err = SimulateConfig::parse(&text, "sim.toml").unwrap_err().to_string();
-    assert!(err.contains("sim.toml") && err.contains("fedsgd"), "{err}");
+    assert_eq!(resources(&model, Method::Centralized, &lora, 8, 4).mib_per_round, 0.0);
 }
 
 /// FedAvg: factors averaged separately, weighted by n_k (hand-computed).

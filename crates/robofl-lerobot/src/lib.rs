@@ -4,6 +4,8 @@
 //!   statistics (`meta/stats.json`, or v2.1's `meta/episodes_stats.jsonl` aggregated),
 //!   tasks (`meta/tasks.parquet` / `meta/tasks.jsonl`) and episode metadata
 //!   (`meta/episodes/…parquet` / `meta/episodes.jsonl`);
+//! - [`stats`]: normalization statistics, pooled from per-episode ones where needed;
+//! - [`frames`]: an episode's raw frames from its data file(s);
 //! - [`table`]: parquet frames through the record API (numeric columns, fixed-size lists,
 //!   images stored as encoded PNG/JPEG bytes);
 //! - [`sampler`]: what the model trains on — view slots, normalized states, delta or
@@ -13,8 +15,10 @@
 //! Video-backed image features are refused with an error naming the feature: decoding
 //! AV1/H.264 would need FFmpeg, which this build does not link.
 
+pub mod frames;
 pub mod meta;
 pub mod sampler;
+pub mod stats;
 pub mod table;
 
 use std::path::PathBuf;

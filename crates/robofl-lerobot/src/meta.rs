@@ -1,4 +1,5 @@
-//! A LeRobot dataset's metadata and raw frames.
+//! A LeRobot dataset's metadata: features, tasks, episodes and statistics. Its frames are
+//! read by [`crate::frames`].
 //!
 //! | | v3.0 | v2.1 |
 //! |---|---|---|
@@ -13,6 +14,7 @@ use std::path::{Path, PathBuf};
 use robofl_data::io::FeatureStats;
 use serde::Deserialize;
 
+use crate::stats::{aggregate_stats, flatten_numbers, stats_from_json};
 use crate::table::{cell, read_rows, Value};
 use crate::LeRobotError;
 
@@ -83,22 +85,6 @@ pub struct EpisodeMeta {
     pub data_file: String,
 }
 
-/// The frames of one episode, columns as read (before any normalization).
-#[derive(Clone, Debug, PartialEq)]
-pub struct EpisodeFrames {
-    pub episode: usize,
-    pub frame_index: Vec<usize>,
-    pub task_index: Vec<usize>,
-    /// Seconds from the episode's start.
-    pub timestamp: Vec<f64>,
-    /// Frame index over the whole dataset.
-    pub index: Vec<usize>,
-    /// Numeric features by key, one vector per frame.
-    pub vectors: BTreeMap<String, Vec<Vec<f32>>>,
-    /// Image features by key, one encoded image (PNG/JPEG bytes) per frame.
-    pub images: BTreeMap<String, Vec<Vec<u8>>>,
-}
-
 pub struct LeRobotDataset {
     pub root: PathBuf,
     pub info: DatasetInfo,
@@ -154,84 +140,6 @@ pub fn format_path(template: &str, values: &[(&str, u64)], file: &Path) -> Resul
     }
     out.push_str(rest);
     Ok(out)
-}
-
-fn stats_from_json(
-    file: &Path,
-    value: &serde_json::Value,
-) -> Result<BTreeMap<String, FeatureStats>, LeRobotError> {
-    let obj = value
-        .as_object()
-        .ok_or_else(|| LeRobotError::Json { file: file.into(), message: "stats must be an object".into() })?;
-    let mut out = BTreeMap::new();
-    for (key, s) in obj {
-        let get = |name: &str| -> Result<Vec<f32>, LeRobotError> {
-            let v =
-                s.get(name).ok_or_else(|| LeRobotError::field(file, format!("{key}.{name}"), "missing"))?;
-            flatten_numbers(v)
-                .ok_or_else(|| LeRobotError::field(file, format!("{key}.{name}"), "not numeric"))
-        };
-        if s.get("mean").is_none() {
-            continue;
-        }
-        out.insert(
-            key.clone(),
-            FeatureStats { mean: get("mean")?, std: get("std")?, min: get("min")?, max: get("max")? },
-        );
-    }
-    Ok(out)
-}
-
-fn flatten_numbers(v: &serde_json::Value) -> Option<Vec<f32>> {
-    match v {
-        serde_json::Value::Number(n) => Some(vec![n.as_f64()? as f32]),
-        serde_json::Value::Array(a) => {
-            let mut out = Vec::new();
-            for x in a {
-                out.extend(flatten_numbers(x)?);
-            }
-            Some(out)
-        }
-        _ => None,
-    }
-}
-
-/// Pool per-episode statistics (counts as weights; the variance of the union).
-fn aggregate_stats(episodes: &[(f64, BTreeMap<String, FeatureStats>)]) -> BTreeMap<String, FeatureStats> {
-    let mut out = BTreeMap::new();
-    let Some((_, first)) = episodes.first() else { return out };
-    for key in first.keys() {
-        let parts: Vec<(f64, &FeatureStats)> =
-            episodes.iter().filter_map(|(n, m)| m.get(key).map(|s| (*n, s))).collect();
-        let d = parts[0].1.dims();
-        let total: f64 = parts.iter().map(|(n, _)| n).sum();
-        let mut mean = vec![0f64; d];
-        for (n, s) in &parts {
-            for (acc, m) in mean.iter_mut().zip(&s.mean) {
-                *acc += n * *m as f64 / total;
-            }
-        }
-        let mut var = vec![0f64; d];
-        for (n, s) in &parts {
-            for i in 0..d.min(s.dims()) {
-                let (m, sd) = (s.mean[i] as f64, s.std[i] as f64);
-                var[i] += n * (sd * sd + (m - mean[i]).powi(2)) / total;
-            }
-        }
-        let fold = |pick: fn(&FeatureStats) -> &Vec<f32>, f: fn(f32, f32) -> f32| -> Vec<f32> {
-            (0..d).map(|i| parts.iter().map(|(_, s)| pick(s)[i]).reduce(f).unwrap_or(0.0)).collect()
-        };
-        out.insert(
-            key.clone(),
-            FeatureStats {
-                mean: mean.iter().map(|&v| v as f32).collect(),
-                std: var.iter().map(|v| v.sqrt() as f32).collect(),
-                min: fold(|s| &s.min, f32::min),
-                max: fold(|s| &s.max, f32::max),
-            },
-        );
-    }
-    out
 }
 
 impl LeRobotDataset {
@@ -446,154 +354,6 @@ impl LeRobotDataset {
             )
         })
     }
-
-    /// Read the frames of every episode in `episodes` (indices into [`Self::episodes`]),
-    /// with the numeric features `vectors` and image features `images`. Each data file is
-    /// read once.
-    pub fn read_episodes(
-        &self,
-        episodes: &[usize],
-        vectors: &[&str],
-        images: &[&str],
-    ) -> Result<Vec<EpisodeFrames>, LeRobotError> {
-        let info_file = self.root.join("meta/info.json");
-        for key in images {
-            let f = self.feature(key)?;
-            if f.dtype == "video" {
-                return Err(LeRobotError::Video { file: info_file, feature: key.to_string() });
-            }
-            if f.dtype != "image" {
-                return Err(LeRobotError::field(
-                    &info_file,
-                    format!("features.{key}"),
-                    format!("is '{}', not an image", f.dtype),
-                ));
-            }
-        }
-        for key in vectors {
-            let f = self.feature(key)?;
-            if !matches!(f.dtype.as_str(), "float32" | "float64" | "int64" | "int32" | "bool") {
-                return Err(LeRobotError::field(
-                    &info_file,
-                    format!("features.{key}"),
-                    format!("is '{}', not numeric", f.dtype),
-                ));
-            }
-        }
-        let mut by_file: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
-        for &e in episodes {
-            by_file.entry(self.episodes[e].data_file.as_str()).or_default().push(e);
-        }
-        let mut columns: Vec<&str> = vec!["episode_index", "frame_index", "task_index", "timestamp", "index"];
-        columns.extend(vectors);
-        columns.extend(images);
-        let mut out: BTreeMap<usize, EpisodeFrames> = BTreeMap::new();
-        for (relative, members) in by_file {
-            let file = self.root.join(relative);
-            let (present, rows) = read_rows(&file, Some(&columns))?;
-            if let Some(missing) = columns.iter().find(|c| !present.iter().any(|p| p == *c)) {
-                return Err(LeRobotError::field(&file, *missing, "column is missing"));
-            }
-            for &e in &members {
-                let meta = &self.episodes[e];
-                let mut frames = EpisodeFrames {
-                    episode: meta.index,
-                    frame_index: Vec::new(),
-                    task_index: Vec::new(),
-                    timestamp: Vec::new(),
-                    index: Vec::new(),
-                    vectors: vectors.iter().map(|k| (k.to_string(), Vec::new())).collect(),
-                    images: images.iter().map(|k| (k.to_string(), Vec::new())).collect(),
-                };
-                for r in rows
-                    .iter()
-                    .filter(|r| r.get("episode_index").and_then(Value::as_i64) == Some(meta.index as i64))
-                {
-                    let int = |c: &str| -> Result<usize, LeRobotError> {
-                        cell(&file, r, c)?
-                            .as_i64()
-                            .map(|v| v as usize)
-                            .ok_or_else(|| LeRobotError::field(&file, c, "not an integer"))
-                    };
-                    frames.frame_index.push(int("frame_index")?);
-                    frames.task_index.push(int("task_index")?);
-                    frames.index.push(int("index")?);
-                    frames.timestamp.push(
-                        cell(&file, r, "timestamp")?
-                            .as_f64()
-                            .ok_or_else(|| LeRobotError::field(&file, "timestamp", "not a number"))?,
-                    );
-                    for key in vectors {
-                        let expected: usize = self.info.features[*key].shape.iter().product();
-                        let v = cell(&file, r, key)?
-                            .as_f32_vec()
-                            .ok_or_else(|| LeRobotError::field(&file, *key, "not a numeric vector"))?;
-                        if v.len() != expected {
-                            return Err(LeRobotError::field(
-                                &file,
-                                *key,
-                                format!(
-                                    "episode {} frame {}: {} values, info.json says shape {:?}",
-                                    meta.index,
-                                    frames.frame_index.len() - 1,
-                                    v.len(),
-                                    self.info.features[*key].shape
-                                ),
-                            ));
-                        }
-                        frames.vectors.get_mut(*key).expect("initialised").push(v);
-                    }
-                    for key in images {
-                        let bytes = self.image_bytes(&file, r, key)?;
-                        frames.images.get_mut(*key).expect("initialised").push(bytes);
-                    }
-                }
-                if frames.frame_index.len() != meta.length {
-                    return Err(LeRobotError::field(
-                        &file,
-                        "episode_index",
-                        format!(
-                            "episode {} has {} frames here, its metadata says {}",
-                            meta.index,
-                            frames.frame_index.len(),
-                            meta.length
-                        ),
-                    ));
-                }
-                if let Some(task) = frames.task_index.iter().find(|&&t| t >= self.tasks.len()) {
-                    return Err(LeRobotError::field(
-                        &file,
-                        "task_index",
-                        format!("task {task} is not in the task table"),
-                    ));
-                }
-                out.insert(e, frames);
-            }
-        }
-        Ok(episodes.iter().map(|e| out.remove(e).expect("every episode was read")).collect())
-    }
-
-    /// Encoded bytes of an image cell: `{bytes, path}` (bytes embedded, or a file relative
-    /// to the dataset root).
-    fn image_bytes(
-        &self,
-        file: &Path,
-        row: &BTreeMap<String, Value>,
-        key: &str,
-    ) -> Result<Vec<u8>, LeRobotError> {
-        match cell(file, row, key)? {
-            Value::Struct(s) => match (s.get("bytes"), s.get("path")) {
-                (Some(Value::Bytes(b)), _) if !b.is_empty() => Ok(b.clone()),
-                (_, Some(Value::Str(p))) => {
-                    let path = self.root.join(p);
-                    std::fs::read(&path).map_err(|source| LeRobotError::Io { file: path, source })
-                }
-                _ => Err(LeRobotError::field(file, key, "image cell has neither bytes nor a path")),
-            },
-            Value::Bytes(b) => Ok(b.clone()),
-            _ => Err(LeRobotError::field(file, key, "not an image cell ({bytes, path})")),
-        }
-    }
 }
 
 #[cfg(test)]
@@ -610,20 +370,5 @@ mod tests {
         );
         let err = format_path("x/{nope}.parquet", &[], f).unwrap_err().to_string();
         assert!(err.contains("nope") && err.contains("info.json"), "{err}");
-    }
-
-    #[test]
-    fn pooled_stats_equal_stats_of_the_union() {
-        let a = vec![vec![1.0f32], vec![3.0]];
-        let b = vec![vec![10.0f32], vec![20.0], vec![30.0]];
-        let union: Vec<Vec<f32>> = a.iter().chain(&b).cloned().collect();
-        let per = |rows: &Vec<Vec<f32>>| {
-            (rows.len() as f64, [("x".to_string(), FeatureStats::of(rows))].into_iter().collect())
-        };
-        let pooled = aggregate_stats(&[per(&a), per(&b)]);
-        let want = FeatureStats::of(&union);
-        assert!((pooled["x"].mean[0] - want.mean[0]).abs() < 1e-5);
-        assert!((pooled["x"].std[0] - want.std[0]).abs() < 1e-4);
-        assert_eq!((pooled["x"].min[0], pooled["x"].max[0]), (1.0, 30.0));
     }
 }

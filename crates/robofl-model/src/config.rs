@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use robofl_adapters::LoraConfig;
+use robofl_adapters::{LoraConfig, ModulePath, PathKind, Projection};
 use robofl_data::{suite::View, FrameSpec};
 use serde::{Deserialize, Serialize};
 
@@ -68,12 +68,6 @@ pub enum ConfigError {
 const TINY: &str = include_str!("../../../configs/models/tiny.toml");
 const INTERNVLA_A1_3B: &str = include_str!("../../../configs/models/internvla-a1-3b.toml");
 
-/// The projections of one path block that can carry an adapter, by module-path suffix.
-pub const ATTENTION_PROJECTIONS: [&str; 4] = ["q_proj", "k_proj", "v_proj", "o_proj"];
-pub const MLP_PROJECTIONS: [&str; 3] = ["gate_proj", "up_proj", "down_proj"];
-/// The three paths, by module-path segment.
-pub const PATHS: [&str; 3] = ["und", "gen", "act"];
-
 /// Prefixes of the shared action head: trainable on clients, exchanged whole.
 pub const ACTION_HEAD: [&str; 4] =
     ["action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out"];
@@ -81,7 +75,7 @@ pub const ACTION_HEAD: [&str; 4] =
 /// One adaptable projection: its module path and shape.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct AdaptedModule {
-    pub path: String,
+    pub path: ModulePath,
     pub d_in: usize,
     pub d_out: usize,
 }
@@ -144,12 +138,26 @@ impl ModelConfig {
         Ok(())
     }
 
-    pub fn path_dims(&self, path: &str) -> PathDims {
+    pub fn path_dims(&self, path: PathKind) -> PathDims {
         match path {
-            "und" => self.und,
-            "gen" => self.gen,
-            "act" => self.act,
-            other => panic!("unknown path {other}"),
+            PathKind::Und => self.und,
+            PathKind::Gen => self.gen,
+            PathKind::Act => self.act,
+        }
+    }
+
+    /// `(d_in, d_out)` of `projection` in `path`: the one table of projection shapes that
+    /// both the model's layers and the accounting read.
+    pub fn projection_shape(&self, path: PathKind, projection: Projection) -> (usize, usize) {
+        let d = self.path_dims(path);
+        let q = self.num_heads * self.head_dim;
+        let kv = self.num_kv_heads * self.head_dim;
+        match projection {
+            Projection::Q => (d.hidden, q),
+            Projection::K | Projection::V => (d.hidden, kv),
+            Projection::O => (q, d.hidden),
+            Projection::Gate | Projection::Up => (d.hidden, d.mlp),
+            Projection::Down => (d.mlp, d.hidden),
         }
     }
 
@@ -178,27 +186,16 @@ impl ModelConfig {
     /// Every adaptable projection in module-path order: q/k/v/o and gate/up/down of each
     /// path of each layer, then the state projection.
     pub fn adapted_modules(&self) -> Vec<AdaptedModule> {
-        let q = self.num_heads * self.head_dim;
-        let kv = self.num_kv_heads * self.head_dim;
         let mut out = Vec::new();
         for layer in 0..self.num_layers {
-            for path in PATHS {
-                let d = self.path_dims(path);
-                let shapes = [
-                    ("self_attn.q_proj", d.hidden, q),
-                    ("self_attn.k_proj", d.hidden, kv),
-                    ("self_attn.v_proj", d.hidden, kv),
-                    ("self_attn.o_proj", q, d.hidden),
-                    ("mlp.gate_proj", d.hidden, d.mlp),
-                    ("mlp.up_proj", d.hidden, d.mlp),
-                    ("mlp.down_proj", d.mlp, d.hidden),
-                ];
-                for (name, d_in, d_out) in shapes {
-                    out.push(AdaptedModule { path: format!("layers.{layer}.{path}.{name}"), d_in, d_out });
+            for path in PathKind::ALL {
+                for projection in Projection::ALL {
+                    let (d_in, d_out) = self.projection_shape(path, projection);
+                    out.push(AdaptedModule { path: ModulePath::layer(layer, path, projection), d_in, d_out });
                 }
             }
         }
-        out.push(AdaptedModule { path: "state_proj".into(), d_in: self.state_dim, d_out: self.act.hidden });
+        out.push(AdaptedModule { path: ModulePath::StateProj, d_in: self.state_dim, d_out: self.act.hidden });
         out
     }
 
@@ -221,7 +218,7 @@ impl ModelConfig {
         let projections: usize = self
             .adapted_modules()
             .iter()
-            .map(|m| m.d_in * m.d_out + if m.path == "state_proj" { m.d_out } else { 0 })
+            .map(|m| m.d_in * m.d_out + if m.path == ModulePath::StateProj { m.d_out } else { 0 })
             .sum();
         let norms = self.num_layers * 2 * (du + dg + da) + dg + da;
         let gen_head = dg * self.latent_dim + self.latent_dim;

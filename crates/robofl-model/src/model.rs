@@ -4,12 +4,12 @@
 use burn::module::{Module, ModuleMapper, Param};
 use burn::tensor::{activation, Device, Tensor};
 use rand::Rng;
-use robofl_adapters::{init, AdaptedLinear, AdapterKind, Dense, ForwardContext};
+use robofl_adapters::{init, AdaptedLinear, AdapterKind, Dense, ForwardContext, ModulePath, PathKind};
 
 use crate::batch::{ObservationBatch, TrainingBatch};
 use crate::config::{ModelConfig, ACTION_HEAD};
 use crate::flow_matching;
-use crate::mot::{attention_bias, Block, LayerKv, MotLayer, PathId};
+use crate::mot::{attention_bias, Block, LayerKv, MotLayer};
 use crate::norm::RmsNorm;
 
 /// λ_gen, the generation-loss weight (paper, "MoSAIC Configuration").
@@ -77,9 +77,9 @@ impl TrainScope {
     }
 }
 
-/// LoRA factors, expert factors and routers.
+/// LoRA factors, expert factors, routers and gates of an adapted module.
 pub fn is_adapter_path(path: &str) -> bool {
-    path.contains(".lora.") || path.contains(".experts.")
+    ModulePath::is_adapter_key(path)
 }
 
 pub fn is_action_head_path(path: &str) -> bool {
@@ -116,7 +116,15 @@ impl WorldActionModel {
                 [c.gen_tokens(), dg],
                 device,
             ),
-            state_proj: AdaptedLinear::new("state_proj", c.state_dim, da, true, adapters, seed, device),
+            state_proj: AdaptedLinear::new(
+                ModulePath::StateProj,
+                c.state_dim,
+                da,
+                true,
+                adapters,
+                seed,
+                device,
+            ),
             action_in_proj: dense("action_in_proj", c.action_dim, da),
             action_time_mlp_in: dense("action_time_mlp_in", 2 * da, da),
             action_time_mlp_out: dense("action_time_mlp_out", da, da),
@@ -129,32 +137,16 @@ impl WorldActionModel {
         }
     }
 
-    /// Every adapted projection, in module-path order.
+    /// Every adapted projection, in the order of [`ModelConfig::adapted_modules`]: layer,
+    /// then path, then projection, then the state projection.
     pub fn adapted_linears(&self) -> Vec<&AdaptedLinear> {
-        let mut out = Vec::new();
-        for l in &self.layers {
-            for b in [&l.und, &l.gen, &l.act] {
-                let a = &b.self_attn;
-                out.extend([&a.q_proj, &a.k_proj, &a.v_proj, &a.o_proj]);
-                out.extend([&b.mlp.gate_proj, &b.mlp.up_proj, &b.mlp.down_proj]);
-            }
-        }
-        out.push(&self.state_proj);
-        out
+        let blocks = self.layers.iter().flat_map(|l| l.blocks());
+        blocks.flat_map(|b| b.projections()).chain([&self.state_proj]).collect()
     }
 
     pub fn adapted_linears_mut(&mut self) -> Vec<&mut AdaptedLinear> {
-        let mut out = Vec::new();
-        for l in &mut self.layers {
-            for b in [&mut l.und, &mut l.gen, &mut l.act] {
-                let a = &mut b.self_attn;
-                out.extend([&mut a.q_proj, &mut a.k_proj, &mut a.v_proj, &mut a.o_proj]);
-                let m = &mut b.mlp;
-                out.extend([&mut m.gate_proj, &mut m.up_proj, &mut m.down_proj]);
-            }
-        }
-        out.push(&mut self.state_proj);
-        out
+        let blocks = self.layers.iter_mut().flat_map(|l| l.blocks_mut());
+        blocks.flat_map(|b| b.projections_mut()).chain([&mut self.state_proj]).collect()
     }
 
     /// Replace the adapters of every adapted module by fresh ones of `kind`.
@@ -214,7 +206,11 @@ impl WorldActionModel {
                 v
             })
             .collect();
-        Tokens { segments: vec![(PathId::Und, und), (PathId::Gen, gen), (PathId::Act, state)], blocks, valid }
+        Tokens {
+            segments: vec![(PathKind::Und, und), (PathKind::Gen, gen), (PathKind::Act, state)],
+            blocks,
+            valid,
+        }
     }
 
     /// Noisy action tokens fused with the flow time through the action-time MLP:
@@ -323,7 +319,7 @@ impl WorldActionModel {
             })
             .collect();
         let bias = attention_bias(&vec![Block::Actions; h], &keys, &valid, &device);
-        let mut segments = vec![(PathId::Act, self.embed_actions(x_t, t))];
+        let mut segments = vec![(PathKind::Act, self.embed_actions(x_t, t))];
         for (layer, kv) in self.layers.iter().zip(&prefix.kv) {
             segments = layer.forward(segments, Some(kv), bias.clone(), ctx).0;
         }
@@ -348,7 +344,7 @@ impl WorldActionModel {
 
 /// Token segments in mask order, each token's attention block, and per-sample validity.
 struct Tokens {
-    segments: Vec<(PathId, Tensor<3>)>,
+    segments: Vec<(PathKind, Tensor<3>)>,
     blocks: Vec<Block>,
     valid: Vec<Vec<bool>>,
 }

@@ -8,18 +8,10 @@
 
 use burn::module::Module;
 use burn::tensor::{activation, Device, Tensor, TensorData};
-use robofl_adapters::{AdaptedLinear, AdapterKind, ForwardContext};
+use robofl_adapters::{AdaptedLinear, AdapterKind, ForwardContext, ModulePath, PathKind, Projection};
 
 use crate::config::ModelConfig;
 use crate::norm::RmsNorm;
-
-/// Which path a token belongs to.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PathId {
-    Und,
-    Gen,
-    Act,
-}
 
 /// Attention block of a token in the block-causal order `U | G | state | actions`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -66,33 +58,52 @@ pub struct PathBlock {
 impl PathBlock {
     fn new(
         config: &ModelConfig,
-        prefix: &str,
-        path: &str,
+        layer: usize,
+        path: PathKind,
         kind: &AdapterKind,
         seed: u64,
         device: &Device,
     ) -> Self {
         let d = config.path_dims(path);
-        let q = config.num_heads * config.head_dim;
-        let kv = config.num_kv_heads * config.head_dim;
-        let lin = |name: &str, d_in, d_out| {
-            AdaptedLinear::new(&format!("{prefix}.{path}.{name}"), d_in, d_out, false, kind, seed, device)
+        let lin = |projection| {
+            let (d_in, d_out) = config.projection_shape(path, projection);
+            let module = ModulePath::layer(layer, path, projection);
+            AdaptedLinear::new(module, d_in, d_out, false, kind, seed, device)
         };
         PathBlock {
             input_norm: RmsNorm::new(d.hidden, config.rms_eps, device),
             self_attn: SelfAttention {
-                q_proj: lin("self_attn.q_proj", d.hidden, q),
-                k_proj: lin("self_attn.k_proj", d.hidden, kv),
-                v_proj: lin("self_attn.v_proj", d.hidden, kv),
-                o_proj: lin("self_attn.o_proj", q, d.hidden),
+                q_proj: lin(Projection::Q),
+                k_proj: lin(Projection::K),
+                v_proj: lin(Projection::V),
+                o_proj: lin(Projection::O),
             },
             post_attention_norm: RmsNorm::new(d.hidden, config.rms_eps, device),
             mlp: Mlp {
-                gate_proj: lin("mlp.gate_proj", d.hidden, d.mlp),
-                up_proj: lin("mlp.up_proj", d.hidden, d.mlp),
-                down_proj: lin("mlp.down_proj", d.mlp, d.hidden),
+                gate_proj: lin(Projection::Gate),
+                up_proj: lin(Projection::Up),
+                down_proj: lin(Projection::Down),
             },
         }
+    }
+
+    /// The block's adapted projections in [`Projection::ALL`] order.
+    pub fn projections(&self) -> [&AdaptedLinear; 7] {
+        let (a, m) = (&self.self_attn, &self.mlp);
+        [&a.q_proj, &a.k_proj, &a.v_proj, &a.o_proj, &m.gate_proj, &m.up_proj, &m.down_proj]
+    }
+
+    pub fn projections_mut(&mut self) -> [&mut AdaptedLinear; 7] {
+        let (a, m) = (&mut self.self_attn, &mut self.mlp);
+        [
+            &mut a.q_proj,
+            &mut a.k_proj,
+            &mut a.v_proj,
+            &mut a.o_proj,
+            &mut m.gate_proj,
+            &mut m.up_proj,
+            &mut m.down_proj,
+        ]
     }
 }
 
@@ -118,22 +129,30 @@ pub struct LayerKv {
 
 impl MotLayer {
     pub fn new(config: &ModelConfig, layer: usize, kind: &AdapterKind, seed: u64, device: &Device) -> Self {
-        let prefix = format!("layers.{layer}");
         MotLayer {
-            und: PathBlock::new(config, &prefix, "und", kind, seed, device),
-            gen: PathBlock::new(config, &prefix, "gen", kind, seed, device),
-            act: PathBlock::new(config, &prefix, "act", kind, seed, device),
+            und: PathBlock::new(config, layer, PathKind::Und, kind, seed, device),
+            gen: PathBlock::new(config, layer, PathKind::Gen, kind, seed, device),
+            act: PathBlock::new(config, layer, PathKind::Act, kind, seed, device),
             num_heads: config.num_heads,
             num_kv_heads: config.num_kv_heads,
             head_dim: config.head_dim,
         }
     }
 
-    fn block(&self, path: PathId) -> &PathBlock {
+    /// The blocks of the three paths in [`PathKind::ALL`] order.
+    pub fn blocks(&self) -> [&PathBlock; 3] {
+        [&self.und, &self.gen, &self.act]
+    }
+
+    pub fn blocks_mut(&mut self) -> [&mut PathBlock; 3] {
+        [&mut self.und, &mut self.gen, &mut self.act]
+    }
+
+    fn block(&self, path: PathKind) -> &PathBlock {
         match path {
-            PathId::Und => &self.und,
-            PathId::Gen => &self.gen,
-            PathId::Act => &self.act,
+            PathKind::Und => &self.und,
+            PathKind::Gen => &self.gen,
+            PathKind::Act => &self.act,
         }
     }
 
@@ -143,11 +162,11 @@ impl MotLayer {
     /// segments and this layer's keys/values of `past` plus the segments.
     pub fn forward(
         &self,
-        segments: Vec<(PathId, Tensor<3>)>,
+        segments: Vec<(PathKind, Tensor<3>)>,
         past: Option<&LayerKv>,
         bias: Tensor<4>,
         ctx: &mut ForwardContext,
-    ) -> (Vec<(PathId, Tensor<3>)>, LayerKv) {
+    ) -> (Vec<(PathKind, Tensor<3>)>, LayerKv) {
         let (h, hkv, dh) = (self.num_heads, self.num_kv_heads, self.head_dim);
         // 1. path-specific norm and Q/K/V: (B, T_i, H·D), (B, T_i, H_kv·D)
         let mut qs = Vec::new();

@@ -17,6 +17,17 @@ use burn::tensor::{Device, Tensor};
 use robofl_adapters::{tensor_store, HostTensor, TensorMap, TensorStoreError};
 use serde::{Deserialize, Serialize};
 
+/// Why saved optimizer state cannot be restored.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum OptimStateError {
+    #[error("metadata 'format' is not robofl-adamw-v1")]
+    Format,
+    #[error("metadata '{0}' missing")]
+    Metadata(&'static str),
+    #[error("tensor '{0}' missing")]
+    Tensor(String),
+}
+
 /// Optimizer and schedule settings; defaults are the paper's.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -171,7 +182,7 @@ impl AdamW {
     pub fn load(file: &Path, config: OptimConfig, device: &Device) -> Result<Self, TensorStoreError> {
         let (tensors, meta) = tensor_store::load(file)?;
         Self::from_state_tensors(&tensors, &meta, config, device)
-            .map_err(|reason| TensorStoreError::Format { file: file.to_path_buf(), reason })
+            .map_err(|e| TensorStoreError::Format { file: file.to_path_buf(), reason: e.to_string() })
     }
 
     /// Restore what [`AdamW::state_tensors`] returned; the error says which entry is bad.
@@ -180,24 +191,20 @@ impl AdamW {
         meta: &BTreeMap<String, String>,
         config: OptimConfig,
         device: &Device,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, OptimStateError> {
         if meta.get("format").map(String::as_str) != Some("robofl-adamw-v1") {
-            return Err("metadata 'format' is not robofl-adamw-v1".into());
+            return Err(OptimStateError::Format);
         }
-        let step = meta
-            .get("step")
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| "metadata 'step' missing".to_string())?;
+        let step = meta.get("step").and_then(|s| s.parse().ok()).ok_or(OptimStateError::Metadata("step"))?;
         let steps: BTreeMap<String, u64> = meta
             .get("param_steps")
             .and_then(|s| serde_json::from_str(s).ok())
-            .ok_or_else(|| "metadata 'param_steps' missing".to_string())?;
+            .ok_or(OptimStateError::Metadata("param_steps"))?;
         let mut state = BTreeMap::new();
         for (path, param_step) in steps {
             let get = |suffix: &str| {
-                tensors
-                    .get(&format!("{path}.{suffix}"))
-                    .ok_or_else(|| format!("tensor '{path}.{suffix}' missing"))
+                let key = format!("{path}.{suffix}");
+                tensors.get(&key).ok_or(OptimStateError::Tensor(key))
             };
             let (m, v) = (get("exp_avg")?, get("exp_avg_sq")?);
             state.insert(
@@ -206,15 +213,6 @@ impl AdamW {
             );
         }
         Ok(AdamW { config, step, state })
-    }
-
-    /// Forget the moments of parameters under `prefix` (e.g. a slot reset).
-    pub fn reset_prefix(&mut self, prefix: &str) {
-        self.state.retain(|k, _| !k.starts_with(prefix));
-    }
-
-    pub fn tracked_params(&self) -> impl Iterator<Item = &str> {
-        self.state.keys().map(String::as_str)
     }
 }
 

@@ -19,26 +19,6 @@ use robofl_adapters::RouteRecord;
 
 use crate::batch::ObservationBatch;
 
-/// The triplet of a path module (`layers.3.act.mlp.up_proj` → (`layers.3.mlp.up_proj`,
-/// 2)); `None` for modules outside the three paths (the state projection).
-pub fn triplet_of(module: &str) -> Option<(String, usize)> {
-    let mut parts = module.splitn(4, '.');
-    let (layers, layer, path, rest) = (parts.next()?, parts.next()?, parts.next()?, parts.next()?);
-    if layers != "layers" {
-        return None;
-    }
-    let index = crate::config::PATHS.iter().position(|p| *p == path)?;
-    Some((format!("layers.{layer}.{rest}"), index))
-}
-
-/// The module of `triplet` in path `index` (inverse of [`triplet_of`]).
-pub fn path_module(triplet: &str, index: usize) -> String {
-    let mut parts = triplet.splitn(3, '.');
-    let (layers, layer, rest) =
-        (parts.next().unwrap_or(""), parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-    format!("{layers}.{layer}.{}.{rest}", crate::config::PATHS[index])
-}
-
 /// Per-token masks of one batch, row-major `(B, T)`.
 pub struct PoolingMasks {
     batch: usize,
@@ -124,7 +104,7 @@ pub fn summarize(
     let mut device = None;
     for r in routes {
         device.get_or_insert_with(|| r.probs.device());
-        let triplet = triplet_of(&r.module);
+        let triplet = r.module.triplet().map(|(name, path)| (name, path.index()));
         balance.push(load_balance::module_load_balance(
             r.probs.clone(),
             &masks.load_balance(triplet.as_ref().map(|t| t.1)),

@@ -19,6 +19,17 @@ use crate::config::ConfigError;
 use crate::model::WorldActionModel;
 use crate::optim::{AdamW, OptimConfig};
 
+/// Why a saved frame loader does not fit this loader.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum LoaderStateError {
+    #[error("the saved frame order covers {saved} frames, not this loader's {here} frames")]
+    Frames { saved: usize, here: usize },
+    #[error("cursor {cursor} is past the {frames} frames")]
+    Cursor { cursor: usize, frames: usize },
+    #[error("rng word position '{0}'")]
+    WordPosition(String),
+}
+
 /// Cycles through a shuffled list of (demonstration, step) frames, reshuffling at the end
 /// of each pass. The epoch setting repeats the step loop; it does not promise a full pass.
 #[derive(Clone)]
@@ -56,23 +67,21 @@ impl FrameLoader {
     }
 
     /// Continue from `state`, which must describe this loader's demonstrations.
-    pub fn restore(&mut self, state: &LoaderState) -> Result<(), String> {
+    pub fn restore(&mut self, state: &LoaderState) -> Result<(), LoaderStateError> {
         let mut expected = frame_index(&self.demos);
         let mut got = state.order.clone();
         expected.sort_unstable();
         got.sort_unstable();
         if expected != got {
-            return Err(format!(
-                "the saved frame order covers {} frames, not this loader's {} frames",
-                state.order.len(),
-                self.order.len()
-            ));
+            return Err(LoaderStateError::Frames { saved: state.order.len(), here: self.order.len() });
         }
         if state.cursor > state.order.len() {
-            return Err(format!("cursor {} is past the {} frames", state.cursor, state.order.len()));
+            return Err(LoaderStateError::Cursor { cursor: state.cursor, frames: state.order.len() });
         }
-        let word_pos: u128 =
-            state.rng_word_pos.parse().map_err(|_| format!("rng word position '{}'", state.rng_word_pos))?;
+        let word_pos: u128 = state
+            .rng_word_pos
+            .parse()
+            .map_err(|_| LoaderStateError::WordPosition(state.rng_word_pos.clone()))?;
         let mut rng = ChaCha8Rng::from_seed(state.rng_seed);
         rng.set_stream(state.rng_stream);
         rng.set_word_pos(word_pos);

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor};
 use common::{assert_close, fixture, values};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use robofl_adapters::{tensor_store, AdapterKind, ForwardContext, Gating, LoraConfig};
+use robofl_adapters::{tensor_store, AdapterKind, ForwardContext, Gating, LoraConfig, ModulePath, Part};
 use robofl_model::checkpoint;
 use robofl_model::flow_matching::sample_noise;
 use robofl_model::optim::{AdamW, OptimConfig};
@@ -260,9 +260,11 @@ fn internvla_preset_instantiates_adapter_shapes() {
     let d = Device::flex();
     let lora = LoraConfig::default();
     let mut total = 0;
-    for m in
-        config.adapted_modules().iter().filter(|m| m.path.starts_with("layers.27.") || m.path == "state_proj")
-    {
+    let last_layer_or_state = |m: &&robofl_model::config::AdaptedModule| match m.path {
+        ModulePath::Layer { layer, .. } => layer == 27,
+        ModulePath::StateProj => true,
+    };
+    for m in config.adapted_modules().iter().filter(last_layer_or_state) {
         let adapter = robofl_adapters::Lora::new(&lora, m.d_in, m.d_out, 0, &d);
         assert_eq!(adapter.lora_a.val().dims(), [16, m.d_in]);
         assert_eq!(adapter.lora_b.val().dims(), [m.d_out, 16]);
@@ -284,7 +286,7 @@ fn analytic_base_params_match_the_allocated_model() {
 /// positions only, never the state token; q^U skips invalid U positions.
 #[test]
 fn pooled_routes_follow_the_path_masks() {
-    use robofl_model::routing::{pool, summarize, triplet_of, PoolingMasks};
+    use robofl_model::routing::{pool, summarize, PoolingMasks};
     let d = Device::flex();
     let f = fixture();
     let frames = f.frames();
@@ -308,8 +310,6 @@ fn pooled_routes_follow_the_path_masks() {
     let (q, valid) = pool(probs, &masks.act);
     assert_eq!(values(q), vec![0.0, 1.0, 0.0, 1.0]);
     assert_eq!(valid, vec![true, true]);
-    assert_eq!(triplet_of("layers.1.act.mlp.up_proj"), Some(("layers.1.mlp.up_proj".to_string(), 2)));
-    assert_eq!(triplet_of("state_proj"), None);
     // A forward through a routed model yields one triplet per (layer, projection).
     let kind =
         AdapterKind::Experts { lora: LoraConfig::default(), experts: 3, top_k: 2, gating: Gating::TopK };
@@ -322,4 +322,36 @@ fn pooled_routes_follow_the_path_masks() {
     assert_eq!(summary.triplets.len(), f.config.num_layers * 7);
     let aux = values(summary.load_balance)[0];
     assert!(aux.is_finite() && aux > 0.0, "{aux}");
+}
+
+/// One table of adapted modules: the model's adapted linears are the config's modules,
+/// in the same order, and every module's base weight, LoRA factors, expert bank and router
+/// name a real parameter of the model.
+#[test]
+fn every_adapted_module_names_real_parameters() {
+    let f = fixture();
+    let d = Device::flex();
+    let modules = f.config.adapted_modules();
+    let lora = f.model(&AdapterKind::Lora(LoraConfig::default()), &d);
+    let paths: Vec<ModulePath> = lora.adapted_linears().iter().map(|l| l.path).collect();
+    assert_eq!(paths, modules.iter().map(|m| m.path).collect::<Vec<_>>());
+    for (lin, m) in lora.adapted_linears().iter().zip(&modules) {
+        assert_eq!((lin.d_in(), lin.d_out()), (m.d_in, m.d_out), "{}", m.path);
+    }
+    let lora_params = tensor_store::collect(&lora, |_| true);
+    let kind =
+        AdapterKind::Experts { lora: LoraConfig::default(), experts: 2, top_k: 1, gating: Gating::Dual };
+    let experts_params = tensor_store::collect(&f.model(&kind, &d), |_| true);
+    for m in &modules {
+        for part in [Part::BaseWeight, Part::LoraA, Part::LoraB] {
+            assert!(lora_params.contains_key(&m.path.key(part)), "{}", m.path.key(part));
+        }
+        for part in [Part::ExpertsA, Part::ExpertsB, Part::Router, Part::ExpertGate] {
+            assert!(experts_params.contains_key(&m.path.key(part)), "{}", m.path.key(part));
+        }
+    }
+    // Every adapter tensor of the model belongs to an adapted module.
+    for key in experts_params.keys().filter(|k| k.contains(".experts.") || k.contains(".lora.")) {
+        assert!(ModulePath::is_adapter_key(key), "{key}");
+    }
 }

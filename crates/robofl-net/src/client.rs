@@ -133,8 +133,7 @@ impl StateDir {
     fn commit(&self, progress: &Progress) -> Result<(), NetClientError> {
         let file = self.progress_file();
         let text = serde_json::to_string_pretty(progress).expect("serializable");
-        robofl_adapters::tensor_store::write_atomically(&file, text.as_bytes())
-            .map_err(|e| Self::error(&file, e))
+        robofl_data::atomic_file::write_atomically(&file, text.as_bytes()).map_err(|e| Self::error(&file, e))
     }
 
     /// The learner after training `round` and that round's upload, then the commit point,
@@ -146,8 +145,7 @@ impl StateDir {
             .save(&self.learner_file(progress.round))
             .map_err(|e| Self::error(&self.dir, e))?;
         let upload = self.upload_file(progress.round);
-        robofl_adapters::tensor_store::write_atomically(&upload, object)
-            .map_err(|e| Self::error(&upload, e))?;
+        robofl_data::atomic_file::write_atomically(&upload, object).map_err(|e| Self::error(&upload, e))?;
         self.commit(progress)?;
         let keep = [self.learner_file(progress.round), upload, self.progress_file()];
         for path in
@@ -238,7 +236,7 @@ impl Session<'_> {
             let outcome: Result<(), Status> = async {
                 let mut stream = self.rpc.download(request).await?.into_inner();
                 while let Some(chunk) = stream.message().await? {
-                    assembler.push(chunk).map_err(Status::data_loss)?;
+                    assembler.push(chunk).map_err(|e| Status::data_loss(e.to_string()))?;
                 }
                 Ok(())
             }
@@ -339,10 +337,11 @@ impl Session<'_> {
 }
 
 /// Connect, retrying with exponential backoff while the server is not (yet) reachable.
-async fn connect(url: &str, options: &ClientOptions) -> Result<Channel, String> {
-    let mut endpoint = Channel::from_shared(url.to_string()).map_err(|e| e.to_string())?;
+async fn connect(url: &str, options: &ClientOptions) -> Result<Channel, NetClientError> {
+    let fail = |message: String| NetClientError::Server { server: url.to_string(), message };
+    let mut endpoint = Channel::from_shared(url.to_string()).map_err(|e| fail(e.to_string()))?;
     if let Some(tls) = &options.tls {
-        endpoint = endpoint.tls_config(tls.clone()).map_err(|e| format!("TLS settings: {e}"))?;
+        endpoint = endpoint.tls_config(tls.clone()).map_err(|e| fail(format!("TLS settings: {e}")))?;
     }
     let mut backoff = Backoff::new(options.patience);
     loop {
@@ -352,7 +351,7 @@ async fn connect(url: &str, options: &ClientOptions) -> Result<Channel, String> 
                 warn!(server = url, error = %e, retry_ms = backoff.pause.as_millis() as u64, "server not reachable; retrying");
                 backoff.wait().await;
             }
-            Err(e) => return Err(format!("not reachable for {} s: {e}", options.patience.as_secs())),
+            Err(e) => return Err(fail(format!("not reachable for {} s: {e}", options.patience.as_secs()))),
         }
     }
 }
@@ -400,9 +399,7 @@ pub async fn run_client(
             info!(client = id, round = p.round, dir = %store.dir.display(), "resuming");
         }
     }
-    let channel = connect(url, options)
-        .await
-        .map_err(|message| NetClientError::Server { server: url.to_string(), message })?;
+    let channel = connect(url, options).await?;
     let rpc = FederationClient::new(channel).max_decoding_message_size(64 << 20);
     let mut session = Session { url: url.to_string(), id, rpc, options, uploads_started: 0 };
     let reg = session

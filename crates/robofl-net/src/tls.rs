@@ -11,7 +11,7 @@ use rcgen::{
 };
 use tonic::transport::{Certificate, ClientTlsConfig, Identity, ServerTlsConfig};
 
-use robofl_adapters::tensor_store::write_atomically;
+use robofl_data::atomic_file::write_atomically;
 
 const CLIENT_CN_PREFIX: &str = "robofl-client-";
 pub const CA_CERT: &str = "ca.crt";

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use robofl_adapters::tensor_store;
 use robofl_federation::messages::{ClientMetrics, Download, Upload};
-use robofl_federation::state::StateBlob;
+use robofl_federation::state::{StateBlob, StateError};
 use sha2::{Digest, Sha256};
 
 use crate::proto::Chunk;
@@ -22,8 +22,42 @@ fn blob_bytes(blob: &StateBlob) -> Vec<u8> {
     tensor_store::to_bytes(&blob.tensors, &blob.meta).expect("tensors serialize")
 }
 
-fn blob_of(bytes: &[u8], origin: &str) -> Result<StateBlob, String> {
-    let (tensors, meta) = tensor_store::from_bytes(bytes, Path::new(origin)).map_err(|e| e.to_string())?;
+/// Why bytes are not a download or an upload object.
+#[derive(Debug, thiserror::Error)]
+pub enum ObjectError {
+    #[error(transparent)]
+    Tensors(#[from] tensor_store::TensorStoreError),
+    #[error(transparent)]
+    Metadata(#[from] StateError),
+}
+
+/// Why chunks do not assemble into one object.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum AssemblyError {
+    #[error("chunks disagree on the object's size")]
+    SizeChanged,
+    #[error("chunks disagree on the round")]
+    RoundChanged,
+    #[error("object of {total} bytes exceeds the limit of {limit} bytes")]
+    TooLarge { total: u64, limit: usize },
+    #[error("chunk at offset {offset} after {held} bytes")]
+    Gap { offset: u64, held: usize },
+    #[error("chunks run past the object's size")]
+    Overrun,
+    #[error("the last chunk's SHA-256 differs from the one announced")]
+    DigestChanged,
+    #[error("no chunks")]
+    Empty,
+    #[error("stream ended after {held} of {total} bytes")]
+    Truncated { held: usize, total: u64 },
+    #[error("SHA-256 of the object does not match its digest")]
+    DigestMismatch,
+    #[error("the last chunk carried no digest")]
+    NoDigest,
+}
+
+fn blob_of(bytes: &[u8], origin: &str) -> Result<StateBlob, ObjectError> {
+    let (tensors, meta) = tensor_store::from_bytes(bytes, Path::new(origin))?;
     Ok(StateBlob { tensors, meta, source: origin.into() })
 }
 
@@ -38,16 +72,15 @@ pub fn encode_download(d: &Download) -> Vec<u8> {
     blob_bytes(&b)
 }
 
-pub fn decode_download(bytes: &[u8], origin: &str) -> Result<Download, String> {
+pub fn decode_download(bytes: &[u8], origin: &str) -> Result<Download, ObjectError> {
     let b = blob_of(bytes, origin)?;
-    let e = |x: robofl_federation::state::StateError| x.to_string();
     Ok(Download {
-        round: b.json("round").map_err(e)?,
-        client: b.json("client").map_err(e)?,
-        adapter_kind: b.json("adapter_kind").map_err(e)?,
+        round: b.json("round")?,
+        client: b.json("client")?,
+        adapter_kind: b.json("adapter_kind")?,
         adapter: b.tensors_under("adapter"),
         head: b.tensors_under("head"),
-        expert_ids: b.json("expert_ids").map_err(e)?,
+        expert_ids: b.json("expert_ids")?,
     })
 }
 
@@ -63,17 +96,16 @@ pub fn encode_upload(u: &Upload) -> Vec<u8> {
     blob_bytes(&b)
 }
 
-pub fn decode_upload(bytes: &[u8], origin: &str) -> Result<Upload, String> {
+pub fn decode_upload(bytes: &[u8], origin: &str) -> Result<Upload, ObjectError> {
     let b = blob_of(bytes, origin)?;
-    let e = |x: robofl_federation::state::StateError| x.to_string();
-    let metrics: ClientMetrics = b.json("metrics").map_err(e)?;
+    let metrics: ClientMetrics = b.json("metrics")?;
     Ok(Upload {
-        round: b.json("round").map_err(e)?,
-        client: b.json("client").map_err(e)?,
+        round: b.json("round")?,
+        client: b.json("client")?,
         adapter: b.tensors_under("adapter"),
         head: b.tensors_under("head"),
-        frames: b.json("frames").map_err(e)?,
-        expert_usage: b.json("expert_usage").map_err(e)?,
+        frames: b.json("frames")?,
+        expert_usage: b.json("expert_usage")?,
         metrics,
     })
 }
@@ -124,25 +156,25 @@ impl Assembler {
         Assembler { bytes: Vec::new(), total: None, limit, round: None, digest: None }
     }
 
-    pub fn push(&mut self, c: Chunk) -> Result<(), String> {
+    pub fn push(&mut self, c: Chunk) -> Result<(), AssemblyError> {
         if *self.total.get_or_insert(c.total) != c.total {
-            return Err("chunks disagree on the object's size".into());
+            return Err(AssemblyError::SizeChanged);
         }
         if *self.round.get_or_insert(c.round) != c.round {
-            return Err("chunks disagree on the round".into());
+            return Err(AssemblyError::RoundChanged);
         }
-        if c.total as usize > self.limit {
-            return Err(format!("object of {} bytes exceeds the limit of {} bytes", c.total, self.limit));
+        if c.total > self.limit as u64 {
+            return Err(AssemblyError::TooLarge { total: c.total, limit: self.limit });
         }
-        if c.offset as usize != self.bytes.len() {
-            return Err(format!("chunk at offset {} after {} bytes", c.offset, self.bytes.len()));
+        if c.offset != self.bytes.len() as u64 {
+            return Err(AssemblyError::Gap { offset: c.offset, held: self.bytes.len() });
         }
-        if self.bytes.len() + c.data.len() > c.total as usize {
-            return Err("chunks run past the object's size".into());
+        if (self.bytes.len() + c.data.len()) as u64 > c.total {
+            return Err(AssemblyError::Overrun);
         }
         if !c.sha256.is_empty() {
             if self.digest.as_ref().is_some_and(|d| *d != c.sha256) {
-                return Err("the last chunk's SHA-256 differs from the one announced".into());
+                return Err(AssemblyError::DigestChanged);
             }
             self.digest = Some(c.sha256);
         }
@@ -178,15 +210,15 @@ impl Assembler {
     }
 
     /// The object, if complete and its digest matches.
-    pub fn finish(self) -> Result<Vec<u8>, String> {
-        let total = self.total.ok_or("no chunks")?;
+    pub fn finish(self) -> Result<Vec<u8>, AssemblyError> {
+        let total = self.total.ok_or(AssemblyError::Empty)?;
         if self.bytes.len() as u64 != total {
-            return Err(format!("stream ended after {} of {total} bytes", self.bytes.len()));
+            return Err(AssemblyError::Truncated { held: self.bytes.len(), total });
         }
         match self.digest {
             Some(d) if d == digest(&self.bytes) => Ok(self.bytes),
-            Some(_) => Err("SHA-256 of the object does not match its digest".into()),
-            None => Err("the last chunk carried no digest".into()),
+            Some(_) => Err(AssemblyError::DigestMismatch),
+            None => Err(AssemblyError::NoDigest),
         }
     }
 }
@@ -198,9 +230,9 @@ mod tests {
     fn reassemble(cs: Vec<Chunk>, limit: usize) -> Result<Vec<u8>, String> {
         let mut a = Assembler::new(limit);
         for c in cs {
-            a.push(c)?;
+            a.push(c).map_err(|e| e.to_string())?;
         }
-        a.finish()
+        a.finish().map_err(|e| e.to_string())
     }
 
     #[test]

@@ -22,38 +22,68 @@ fn key(map: &[(Value, Value)], name: &str) -> Option<Value> {
         .map(|(_, v)| v.clone())
 }
 
+/// Why a msgpack value is not a usable numpy array.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ArrayError {
+    #[error("array without binary 'data'")]
+    NoData,
+    #[error("array without 'dtype'")]
+    NoDtype,
+    #[error("array without 'shape'")]
+    NoShape,
+    #[error("array 'shape' is not a list of sizes")]
+    BadShape,
+    #[error("unsupported dtype '{0}'")]
+    UnsupportedDtype(String),
+    #[error("array of shape {shape:?} and dtype {dtype} holds {bytes} bytes")]
+    SizeMismatch { shape: Vec<usize>, dtype: String, bytes: usize },
+    #[error("dtype '{0}' is not numeric here")]
+    NotNumeric(String),
+}
+
+/// Why bytes are not one msgpack message.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum UnpackError {
+    #[error("not a msgpack message: {0}")]
+    NotMsgpack(String),
+    #[error("{0} trailing bytes after the msgpack message")]
+    Trailing(usize),
+}
+
 impl NdArray {
     /// The array a msgpack value encodes, if it is one.
-    pub fn from_value(v: &Value) -> Option<Result<NdArray, String>> {
+    pub fn from_value(v: &Value) -> Option<Result<NdArray, ArrayError>> {
         let Value::Map(map) = v else { return None };
         key(map, "__ndarray__")?;
         Some((|| {
             let data = match key(map, "data") {
                 Some(Value::Binary(b)) => b,
-                _ => return Err("array without binary 'data'".to_string()),
+                _ => return Err(ArrayError::NoData),
             };
             let dtype = match key(map, "dtype") {
                 Some(Value::String(s)) => s.into_str().unwrap_or_default(),
-                _ => return Err("array without 'dtype'".to_string()),
+                _ => return Err(ArrayError::NoDtype),
             };
             let shape = match key(map, "shape") {
                 Some(Value::Array(a)) => a
                     .iter()
-                    .map(|d| d.as_u64().map(|x| x as usize))
+                    .map(|d| d.as_u64().and_then(|x| usize::try_from(x).ok()))
                     .collect::<Option<Vec<_>>>()
-                    .ok_or("array 'shape' is not a list of sizes")?,
-                _ => return Err("array without 'shape'".to_string()),
+                    .ok_or(ArrayError::BadShape)?,
+                _ => return Err(ArrayError::NoShape),
             };
-            let width = element_width(&dtype).ok_or_else(|| format!("unsupported dtype '{dtype}'"))?;
-            if shape.iter().product::<usize>() * width != data.len() {
-                return Err(format!("array of shape {shape:?} and dtype {dtype} holds {} bytes", data.len()));
+            let width = element_width(&dtype).ok_or_else(|| ArrayError::UnsupportedDtype(dtype.clone()))?;
+            // A peer's shape may overflow: checked, never wrapped or panicking.
+            let bytes = shape.iter().try_fold(width, |n, &d| n.checked_mul(d));
+            if bytes != Some(data.len()) {
+                return Err(ArrayError::SizeMismatch { shape, dtype, bytes: data.len() });
             }
             Ok(NdArray { dtype, shape, data })
         })())
     }
 
     /// Values as f32 (float and integer dtypes, little-endian or byte-sized).
-    pub fn to_f32(&self) -> Result<Vec<f32>, String> {
+    pub fn to_f32(&self) -> Result<Vec<f32>, ArrayError> {
         let d = &self.data;
         let le = |n: usize| d.chunks_exact(n);
         Ok(match self.dtype.as_str() {
@@ -62,7 +92,7 @@ impl NdArray {
             "|u1" => d.iter().map(|&b| b as f32).collect(),
             "<i4" => le(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32).collect(),
             "<i8" => le(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")) as f32).collect(),
-            other => return Err(format!("dtype '{other}' is not numeric here")),
+            other => return Err(ArrayError::NotNumeric(other.to_string())),
         })
     }
 
@@ -99,11 +129,11 @@ pub fn pack(v: &Value) -> Vec<u8> {
     out
 }
 
-pub fn unpack(bytes: &[u8]) -> Result<Value, String> {
+pub fn unpack(bytes: &[u8]) -> Result<Value, UnpackError> {
     let mut cursor = bytes;
-    let v = rmpv::decode::read_value(&mut cursor).map_err(|e| format!("not a msgpack message: {e}"))?;
+    let v = rmpv::decode::read_value(&mut cursor).map_err(|e| UnpackError::NotMsgpack(e.to_string()))?;
     if !cursor.is_empty() {
-        return Err(format!("{} trailing bytes after the msgpack message", cursor.len()));
+        return Err(UnpackError::Trailing(cursor.len()));
     }
     Ok(v)
 }
@@ -142,6 +172,6 @@ mod tests {
             m[3].1 = Value::Array(vec![Value::from(3u64)]);
         }
         let err = NdArray::from_value(&v).unwrap().unwrap_err();
-        assert!(err.contains("shape [3]"), "{err}");
+        assert!(err.to_string().contains("shape [3]"), "{err}");
     }
 }

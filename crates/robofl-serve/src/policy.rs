@@ -2,7 +2,7 @@
 //! checkpoint's [`PolicyIo`] (keys, image size, normalization, delta actions).
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::tensor::Device;
 use rand_chacha::ChaCha8Rng;
@@ -23,8 +23,8 @@ pub use robofl_data::io::POLICY_IO_FILE;
 pub enum PolicyError {
     #[error(transparent)]
     Checkpoint(#[from] checkpoint::CheckpointError),
-    #[error("{file}: {message}")]
-    PolicyIo { file: PathBuf, message: String },
+    #[error(transparent)]
+    PolicyIo(#[from] robofl_data::io::PolicyIoError),
     #[error("model config: {0}")]
     Config(#[from] robofl_model::config::ConfigError),
 }
@@ -48,16 +48,6 @@ pub struct ServedPolicy {
 /// when the client sends none).
 pub type ViewHistory = Vec<Option<Vec<u8>>>;
 
-fn read_policy_io(dir: &Path) -> Result<Option<PolicyIo>, PolicyError> {
-    let file = dir.join(POLICY_IO_FILE);
-    match std::fs::read_to_string(&file) {
-        Ok(text) => serde_json::from_str(&text)
-            .map(Some)
-            .map_err(|e| PolicyError::PolicyIo { file, message: e.to_string() }),
-        Err(_) => Ok(None),
-    }
-}
-
 impl ServedPolicy {
     /// The base in `base_dir`, with the adapter at `adapter` (a file, or a directory
     /// holding `adapter.safetensors`) if given. The I/O contract is the adapter's
@@ -69,12 +59,12 @@ impl ServedPolicy {
         if let Some(a) = adapter {
             let file = if a.is_dir() { a.join(ADAPTER_FILE) } else { a.to_path_buf() };
             model = checkpoint::load_adapter(&file, model)?.0;
-            io = read_policy_io(file.parent().unwrap_or(Path::new(".")))?;
+            io = PolicyIo::load(file.parent().unwrap_or(Path::new(".")))?;
             source = file.display().to_string();
         }
         let io = match io {
             Some(io) => io,
-            None => match read_policy_io(base_dir)? {
+            None => match PolicyIo::load(base_dir)? {
                 Some(io) => io,
                 None => {
                     let suite = model.config.frame_spec()?;

@@ -83,25 +83,40 @@ fn is_health_check(stream: &TcpStream) -> std::io::Result<bool> {
     Ok(text.starts_with("get /healthz") && !text.contains("upgrade: websocket"))
 }
 
+/// Why a connection ended in error.
+#[derive(Debug, thiserror::Error)]
+enum ConnectionError {
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    #[error("websocket handshake: {0}")]
+    Handshake(String),
+    #[error(transparent)]
+    Websocket(#[from] tungstenite::Error),
+    #[error("client sent text")]
+    Text,
+    #[error("request {number}: {reason}")]
+    Request { number: usize, reason: String },
+}
+
 fn handle(
     mut stream: TcpStream,
     policy: &Mutex<ServedPolicy>,
     config: &ServerConfig,
-) -> Result<Option<usize>, String> {
+) -> Result<Option<usize>, ConnectionError> {
     stream.set_nodelay(true).ok();
     // A peer that connects and never speaks must not hold a connection slot forever.
     stream.set_read_timeout(Some(std::time::Duration::from_secs(10))).ok();
-    if is_health_check(&stream).map_err(|e| e.to_string())? {
+    if is_health_check(&stream)? {
         let mut sink = [0u8; 1024];
         let _ = stream.read(&mut sink);
-        stream.write_all(b"HTTP/1.1 200 OK\r\nContent-Length: 3\r\n\r\nOK\n").map_err(|e| e.to_string())?;
+        stream.write_all(b"HTTP/1.1 200 OK\r\nContent-Length: 3\r\n\r\nOK\n")?;
         return Ok(None);
     }
-    let mut ws = tungstenite::accept(stream).map_err(|e| format!("websocket handshake: {e}"))?;
+    let mut ws = tungstenite::accept(stream).map_err(|e| ConnectionError::Handshake(e.to_string()))?;
     // Robots may pause between requests for as long as they like.
     ws.get_ref().set_read_timeout(None).ok();
-    let metadata = policy.lock().expect("policy lock").metadata();
-    ws.send(Message::binary(pack(&metadata))).map_err(|e| e.to_string())?;
+    let metadata = policy.lock().unwrap_or_else(|e| e.into_inner()).metadata();
+    ws.send(Message::binary(pack(&metadata)))?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut history = ViewHistory::new();
     let mut requests = 0usize;
@@ -115,7 +130,7 @@ fn handle(
             Err(tungstenite::Error::Protocol(
                 tungstenite::error::ProtocolError::ResetWithoutClosingHandshake,
             )) => return Ok(Some(requests)),
-            Err(e) => return Err(e.to_string()),
+            Err(e) => return Err(e.into()),
         };
         let started = Instant::now();
         let bytes = match message {
@@ -124,13 +139,16 @@ fn handle(
             Message::Ping(_) | Message::Pong(_) | Message::Frame(_) => continue,
             Message::Text(_) => {
                 fail(&mut ws, "expected a binary msgpack frame, got text")?;
-                return Err("client sent text".into());
+                return Err(ConnectionError::Text);
             }
         };
-        let result = unpack(&bytes).and_then(|obs| {
+        let result = unpack(&bytes).map_err(|e| e.to_string()).and_then(|obs| {
             let infer_started = Instant::now();
-            let (shape, actions) =
-                policy.lock().expect("policy lock").infer(&obs, &mut history, &mut rng).map_err(|e| e.0)?;
+            let (shape, actions) = policy
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .infer(&obs, &mut history, &mut rng)
+                .map_err(|e| e.0)?;
             Ok((shape, actions, infer_started.elapsed().as_secs_f64() * 1e3))
         });
         match result {
@@ -143,22 +161,22 @@ fn handle(
                     ("actions", NdArray::f32_value(&shape, &actions)),
                     ("server_timing", map(timing)),
                 ]);
-                ws.send(Message::binary(pack(&reply))).map_err(|e| e.to_string())?;
+                ws.send(Message::binary(pack(&reply)))?;
                 requests += 1;
                 previous_total = Some(started.elapsed().as_secs_f64() * 1e3);
             }
             Err(reason) => {
                 fail(&mut ws, &reason)?;
-                return Err(format!("request {}: {reason}", requests + 1));
+                return Err(ConnectionError::Request { number: requests + 1, reason });
             }
         }
     }
 }
 
-fn fail(ws: &mut tungstenite::WebSocket<TcpStream>, reason: &str) -> Result<(), String> {
-    ws.send(Message::text(format!("robofl serve: {reason}"))).map_err(|e| e.to_string())?;
+fn fail(ws: &mut tungstenite::WebSocket<TcpStream>, reason: &str) -> Result<(), ConnectionError> {
+    ws.send(Message::text(format!("robofl serve: {reason}")))?;
     let frame = CloseFrame { code: CloseCode::Error, reason: ERROR_CLOSE_REASON.into() };
-    ws.close(Some(frame)).map_err(|e| e.to_string())?;
+    ws.close(Some(frame))?;
     // Drain until the client acknowledges the close.
     while ws.read().is_ok() {}
     Ok(())

@@ -45,7 +45,7 @@ rank = 4
 alpha = 8.0
 dropout = 0.05
 
-[mosaic]
+[routing]
 top_k = 2
 
 [fedmoe]

@@ -1,0 +1,242 @@
+//! The run config: one TOML file shared by `robofl simulate`, `robofl server` and every
+//! `robofl client` of a federation, so all of them build the same strategies and clients.
+//! Its embedded default is `configs/simulate/builtin.toml`.
+
+use std::path::{Path, PathBuf};
+
+use robofl_adapters::LoraConfig;
+use robofl_federation::method::Method;
+use robofl_federation::mosaic::MosaicConfig;
+use robofl_lerobot::DatasetConfig;
+use robofl_model::optim::OptimConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::RunError;
+
+const DEFAULT: &str = include_str!("../../../configs/simulate/builtin.toml");
+const DEFAULT_FILE: &str = "configs/simulate/builtin.toml";
+
+/// `[base]`: the frozen base every method adapts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaseConfig {
+    /// A base checkpoint directory; empty: pretrain one into `<run>/base/`.
+    pub checkpoint: String,
+    pub pretrain_steps: usize,
+    pub pretrain_batch_size: usize,
+    pub pretrain_lr: f64,
+    /// Action noise of the (weaker) pretraining corpus.
+    pub pretrain_noise: f32,
+    pub pretrain_episodes: usize,
+}
+
+/// `[routing]`: routed experts, wherever they route — MoSAIC's server, FedMoE's and
+/// FedVLA's clients and servers (paper, "MoSAIC Configuration").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RoutingConfig {
+    /// k_route: experts each token is routed to.
+    pub top_k: usize,
+    /// λ_aux, the load-balancing weight.
+    pub lambda_aux: f32,
+}
+
+/// `[mosaic]`: what only the MoSAIC server reads.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MosaicSection {
+    /// λ_FARD.
+    pub lambda_fard: f32,
+    /// Rounds of λ_FARD's linear warm-up.
+    pub fard_warmup_rounds: usize,
+}
+
+/// The paper's values, as MoSAIC's own defaults.
+impl Default for RoutingConfig {
+    fn default() -> Self {
+        let m = MosaicConfig::default();
+        RoutingConfig { top_k: m.top_k, lambda_aux: m.lambda_aux }
+    }
+}
+
+impl Default for MosaicSection {
+    fn default() -> Self {
+        let m = MosaicConfig::default();
+        MosaicSection { lambda_fard: m.lambda_fard, fard_warmup_rounds: m.fard_warmup_rounds }
+    }
+}
+
+/// `[fedmoe]`: the FedMoE and FedVLA-style expert counts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FedMoeConfig {
+    /// E, global experts; 0: the number of clients.
+    pub experts: usize,
+    /// E_c, experts per FedMoE client; 0: E / 2.
+    pub client_experts: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Model preset or TOML file.
+    pub model: String,
+    /// Task-silo manifest: an embedded name or a TOML file.
+    pub manifest: String,
+    pub seed: u64,
+    pub methods: Vec<Method>,
+    pub rounds: usize,
+    /// L, local steps per round.
+    pub local_steps: usize,
+    /// M, server steps per round.
+    pub server_steps: usize,
+    pub client_batch_size: usize,
+    pub server_batch_size: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    pub final_lr: f64,
+    /// Warm-up steps as a fraction of each optimizer's total steps.
+    pub warmup_fraction: f64,
+    pub episodes_per_task: usize,
+    pub min_participants: usize,
+    pub eval_episodes: usize,
+    pub eval_execute: usize,
+    pub base: BaseConfig,
+    pub lora: LoraConfig,
+    #[serde(default)]
+    pub routing: RoutingConfig,
+    #[serde(default)]
+    pub mosaic: MosaicSection,
+    pub fedmoe: FedMoeConfig,
+    /// Train on a LeRobot dataset instead of the built-in suite (the manifest's task
+    /// names are the dataset's task strings). Evaluation is then the held-out action
+    /// error of `eval_holdout_episodes` episodes per task.
+    #[serde(default)]
+    pub dataset: Option<DatasetConfig>,
+    #[serde(default = "default_holdout")]
+    pub eval_holdout_episodes: usize,
+}
+
+fn default_holdout() -> usize {
+    1
+}
+
+/// Keys that moved, with where they live now: an old config is refused with a pointer,
+/// never half-read.
+const MOVED_KEYS: [(&str, &str, &str); 2] = [
+    ("mosaic", "top_k", "[routing] top_k (FedMoE and FedVLA route too)"),
+    ("mosaic", "lambda_aux", "[routing] lambda_aux (FedMoE and FedVLA balance their routers too)"),
+];
+
+impl RunConfig {
+    pub fn embedded_default() -> Self {
+        Self::parse(DEFAULT, DEFAULT_FILE).expect("the embedded default is valid")
+    }
+
+    pub fn parse(text: &str, file: &str) -> Result<Self, RunError> {
+        let bad = |message: String| RunError::Config { file: file.into(), message };
+        if let Ok(table) = text.parse::<toml::Table>() {
+            for (section, key, now) in MOVED_KEYS {
+                if table.get(section).and_then(|s| s.get(key)).is_some() {
+                    return Err(bad(format!("[{section}] {key} has moved to {now}")));
+                }
+            }
+        }
+        let c: RunConfig = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        c.check(file)?;
+        Ok(c)
+    }
+
+    /// Values that parse but make no sense; `file` names where they came from.
+    fn check(&self, file: &str) -> Result<(), RunError> {
+        let bad = |message: &str| Err(RunError::Config { file: file.into(), message: message.into() });
+        if self.rounds == 0 {
+            return bad("rounds: must be at least 1");
+        }
+        if self.server_steps == 0 && self.methods.contains(&Method::MosaicFardPcea) {
+            return bad(
+                "methods: mosaic-fard-pcea needs server_steps > 0 (PCEA's evidence is the routing of the \
+                 server's refinement steps)",
+            );
+        }
+        if self.client_batch_size == 0 || self.server_batch_size == 0 {
+            return bad("client_batch_size and server_batch_size must be at least 1");
+        }
+        Ok(())
+    }
+
+    pub fn load(file: &Path) -> Result<Self, RunError> {
+        let text = std::fs::read_to_string(file)
+            .map_err(|source| RunError::Io { file: file.to_path_buf(), source })?;
+        Self::parse(&text, &file.display().to_string())
+    }
+
+    /// The file a config came from, or the embedded default.
+    pub fn load_or_default(file: Option<&PathBuf>) -> Result<Self, RunError> {
+        match file {
+            Some(f) => Self::load(f),
+            None => Ok(Self::embedded_default()),
+        }
+    }
+
+    /// Check the config after overrides (command-line flags) changed it in place.
+    pub fn recheck(self, what: &str) -> Result<Self, RunError> {
+        self.check(what)?;
+        Ok(self)
+    }
+
+    /// The schedule of an optimizer that runs `total_steps` steps.
+    pub fn optim(&self, total_steps: usize) -> OptimConfig {
+        OptimConfig {
+            lr: self.lr,
+            final_lr: self.final_lr,
+            warmup_steps: (self.warmup_fraction * total_steps as f64).round() as usize,
+            decay_steps: total_steps,
+            ..OptimConfig::default()
+        }
+    }
+
+    /// MoSAIC's settings for one of its variants.
+    pub fn mosaic_config(&self, method: Method) -> MosaicConfig {
+        MosaicConfig {
+            top_k: self.routing.top_k,
+            fard: method.uses_fard(),
+            pcea: method.uses_pcea(),
+            lambda_aux: self.routing.lambda_aux,
+            lambda_fard: self.mosaic.lambda_fard,
+            fard_warmup_rounds: self.mosaic.fard_warmup_rounds,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_config_parses_and_bad_methods_are_named() {
+        let c = RunConfig::embedded_default();
+        assert_eq!(c.manifest, "builtin");
+        let text = toml::to_string(&c).unwrap().replace("\"fedmoe\"", "\"fedsgd\"");
+        let err = RunConfig::parse(&text, "sim.toml").unwrap_err().to_string();
+        assert!(err.contains("sim.toml") && err.contains("fedsgd"), "{err}");
+    }
+
+    #[test]
+    fn robofl_names_the_full_method_in_a_config() {
+        let c = RunConfig::embedded_default();
+        let text = toml::to_string(&c).unwrap().replace("\"mosaic-fard-pcea\"", "\"robofl\"");
+        let parsed = RunConfig::parse(&text, "sim.toml").unwrap();
+        assert_eq!(parsed.methods, c.methods);
+    }
+
+    #[test]
+    fn moved_routing_keys_are_refused_with_their_new_place() {
+        let text = DEFAULT.replace("[mosaic]\n", "[mosaic]\ntop_k = 2\n");
+        let err = RunConfig::parse(&text, "old.toml").unwrap_err().to_string();
+        assert!(err.contains("old.toml") && err.contains("[routing] top_k"), "{err}");
+        let text = DEFAULT.replace("[mosaic]\n", "[mosaic]\nlambda_aux = 0.01\n");
+        let err = RunConfig::parse(&text, "old.toml").unwrap_err().to_string();
+        assert!(err.contains("[routing] lambda_aux"), "{err}");
+    }
+}

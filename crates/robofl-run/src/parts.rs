@@ -1,0 +1,170 @@
+//! Everything a method's federation is built from — data, silos, base, strategy,
+//! clients — built the same way for `robofl simulate` and for the networked
+//! `robofl server` / `robofl client`, so both build bit-identical strategies and clients
+//! from one config.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use robofl_adapters::init::derive_seed;
+use robofl_adapters::AdapterKind;
+use robofl_data::io::save_policy_io;
+use robofl_data::manifest::Manifest;
+use robofl_data::suite::TaskId;
+use robofl_data::Demonstration;
+use robofl_federation::client::Client;
+use robofl_federation::engine::EngineConfig;
+use robofl_federation::fedavg::FedAvg;
+use robofl_federation::fedmoe::FedMoe;
+use robofl_federation::learner::{Learner, ServerSetup};
+use robofl_federation::method::Method;
+use robofl_federation::mosaic::Mosaic;
+use robofl_federation::strategy::{Deployment, Strategy};
+use robofl_model::{ModelConfig, WorldActionModel};
+
+use crate::base::base_model;
+use crate::corpus::{Corpus, Silos};
+use crate::driver::Progress;
+use crate::run_dir::save_deployment;
+use crate::{RunConfig, RunError};
+
+pub struct FederationParts {
+    pub config: RunConfig,
+    pub corpus: Corpus,
+    pub silos: Silos,
+    pub base: WorldActionModel,
+    pub client_demos: Vec<Arc<[Demonstration]>>,
+    pub server_demos: Arc<[Demonstration]>,
+    /// E of FedMoE and FedVLA (the config's, or the client count).
+    pub experts: usize,
+    /// E_c of FedMoE (the config's, or E / 2).
+    pub client_experts: usize,
+}
+
+impl FederationParts {
+    /// Load the data and silos and load (or pretrain into `run_dir/base`) the base.
+    pub fn open(
+        config: &RunConfig,
+        run_dir: &Path,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<Self, RunError> {
+        let model_config = ModelConfig::load(&config.model)?;
+        let corpus = Corpus::load(config, &model_config)?;
+        let manifest = Manifest::load(&config.manifest)?;
+        let silos = Silos::new(&manifest, &corpus.task_names())?;
+        if silos.server.is_empty() && config.server_steps > 0 {
+            return Err(RunError::Config {
+                file: config.manifest.clone(),
+                message: format!(
+                    "the server group has no tasks, but server_steps = {}: the server refines on its own data \
+                     (give it tasks or set server_steps = 0)",
+                    config.server_steps
+                ),
+            });
+        }
+        let k = silos.clients.len();
+        let device = robofl_model::default_device();
+        let base = base_model(config, &corpus, run_dir, &device.autodiff(), progress)?;
+        let data_seed = derive_seed(config.seed, "demonstrations");
+        let demos_of = |tasks: &[TaskId]| -> Arc<[Demonstration]> {
+            corpus.training(tasks, config.episodes_per_task, data_seed, 0.0).into()
+        };
+        let client_demos: Vec<Arc<[Demonstration]>> =
+            silos.clients.iter().map(|(_, t)| demos_of(t)).collect();
+        let server_demos = demos_of(&silos.server);
+        let experts = if config.fedmoe.experts == 0 { k } else { config.fedmoe.experts };
+        let client_experts = if config.fedmoe.client_experts == 0 {
+            (experts / 2).max(1)
+        } else {
+            config.fedmoe.client_experts
+        };
+        Ok(FederationParts {
+            config: config.clone(),
+            corpus,
+            silos,
+            base,
+            client_demos,
+            server_demos,
+            experts,
+            client_experts,
+        })
+    }
+
+    pub fn clients(&self) -> usize {
+        self.silos.clients.len()
+    }
+
+    /// The server strategy of a federated `method`.
+    pub fn strategy(&self, method: Method) -> Result<Box<dyn Strategy>, RunError> {
+        let config = &self.config;
+        let k = self.clients();
+        let setup = ServerSetup {
+            base: &self.base,
+            demos: self.server_demos.clone(),
+            optim: config.optim(config.rounds * config.server_steps),
+            steps: config.server_steps,
+            batch_size: config.server_batch_size,
+            seed: derive_seed(config.seed, method.name()),
+        };
+        let lora = config.lora.clone();
+        let top_k = config.routing.top_k;
+        Ok(match method {
+            Method::Centralized => {
+                return Err(RunError::Config {
+                    file: "--method".into(),
+                    message: "centralized is not a federation: it has no server strategy".into(),
+                })
+            }
+            Method::FedAvg => Box::new(FedAvg::new(lora, setup)?),
+            Method::ForgeVla => Box::new(FedAvg::forgevla(lora, setup)?),
+            Method::FedMoe => {
+                Box::new(FedMoe::new(lora, k, self.experts, self.client_experts, top_k, setup)?)
+            }
+            Method::FedVla => Box::new(FedMoe::fedvla(lora, k, self.experts, top_k, setup)?),
+            Method::Mosaic | Method::MosaicFard | Method::MosaicFardPcea => {
+                Box::new(Mosaic::new(method.name(), config.mosaic_config(method), lora, k, setup)?)
+            }
+        })
+    }
+
+    /// Client `id` of a federated `method`: its silo's data and its seeds.
+    pub fn client(&self, method: Method, id: usize) -> Result<Client, RunError> {
+        let config = &self.config;
+        let (name, _) = self.silos.clients.get(id).ok_or_else(|| RunError::Config {
+            file: config.manifest.clone(),
+            message: format!("there is no client {id} (the manifest has {})", self.clients()),
+        })?;
+        let client_seed = derive_seed(derive_seed(config.seed, method.name()), &format!("client{id}"));
+        let learner = Learner::new(
+            &self.base,
+            &AdapterKind::None,
+            self.client_demos[id].clone(),
+            config.optim(config.rounds * config.local_steps),
+            config.client_batch_size,
+            client_seed,
+        )?;
+        Ok(Client::new(id, name.clone(), learner, config.local_steps, config.routing.lambda_aux, client_seed))
+    }
+
+    /// Every client of `method`, by slot.
+    pub fn all_clients(&self, method: Method) -> Result<Vec<Client>, RunError> {
+        (0..self.clients()).map(|id| self.client(method, id)).collect()
+    }
+
+    /// The engine settings of this federation.
+    pub fn engine(&self, completed_rounds: usize) -> EngineConfig {
+        let k = self.clients();
+        EngineConfig {
+            rounds: self.config.rounds,
+            clients: k,
+            min_participants: self.config.min_participants.min(k),
+            completed_rounds,
+        }
+    }
+
+    /// Write a deployment (and the data contract) under `method_dir/deployment/`.
+    pub fn save_deployment(&self, method_dir: &Path, deployment: &Deployment) -> Result<(), RunError> {
+        save_deployment(method_dir, deployment, &self.base.config)?;
+        Ok(save_policy_io(&method_dir.join("deployment"), self.corpus.io())?)
+    }
+}
