@@ -30,7 +30,7 @@ pub use adapted_linear::{AdaptedLinear, AdapterKind};
 pub use context::{ForwardContext, RouteRecord};
 pub use dense::Dense;
 pub use expert_bank::ExpertBank;
-pub use lora::{Lora, LoraConfig};
+pub use lora::{Lora, LoraConfig, LoraConfigError};
 pub use module_path::{ModulePath, ModulePathError, Part, PathKind, Projection};
 pub use router::{Gating, Router, RouterOutput, RoutingConfig};
 pub use tensor_store::{HostTensor, TensorMap, TensorStoreError};

@@ -38,7 +38,33 @@ impl Default for LoraConfig {
     }
 }
 
+/// A LoRA setting that would fail or do nothing; each names its field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LoraConfigError {
+    #[error("rank: {rank} must be at least 1 and at most {narrowest} (the narrowest adapted module)")]
+    Rank { rank: usize, narrowest: usize },
+    #[error("alpha: {0} must be finite and greater than 0")]
+    Alpha(f32),
+    #[error("dropout: {0} must be in [0, 1)")]
+    Dropout(f32),
+}
+
 impl LoraConfig {
+    /// `1 ≤ r ≤ narrowest` (a rank past a module's width adds parameters and nothing
+    /// else), α finite and positive, dropout in `[0, 1)`.
+    pub fn check(&self, narrowest: usize) -> Result<(), LoraConfigError> {
+        if self.rank == 0 || self.rank > narrowest {
+            return Err(LoraConfigError::Rank { rank: self.rank, narrowest });
+        }
+        if !(self.alpha.is_finite() && self.alpha > 0.0) {
+            return Err(LoraConfigError::Alpha(self.alpha));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(LoraConfigError::Dropout(self.dropout));
+        }
+        Ok(())
+    }
+
     /// γ = α / r.
     pub fn scale(&self) -> f32 {
         self.alpha / self.rank as f32

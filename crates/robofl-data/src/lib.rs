@@ -16,6 +16,7 @@ pub mod io;
 pub mod manifest;
 pub mod suite;
 pub mod tokenizer;
+pub mod toml_file;
 pub mod world;
 
 pub use frames::{Demonstration, EpisodeFrames, FrameSpec, Observation, RecordedFrames, TrainingFrame};

@@ -107,8 +107,8 @@ impl Manifest {
     }
 
     pub fn parse(text: &str, file: &str) -> Result<Self, ManifestError> {
-        let m: Manifest = toml::from_str(text)
-            .map_err(|e| ManifestError::Parse { file: file.to_string(), message: e.to_string() })?;
+        let m: Manifest = crate::toml_file::from_str(text)
+            .map_err(|message| ManifestError::Parse { file: file.to_string(), message })?;
         m.validate(file)?;
         Ok(m)
     }

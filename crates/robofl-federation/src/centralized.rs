@@ -24,7 +24,9 @@ pub fn train_centralized(
 ) -> Result<(Deployment, Vec<StepLog>), FederationError> {
     let kind = AdapterKind::Lora(lora);
     let mut learner = Learner::new(base, &kind, pooled, optim, batch_size, seed)?;
-    let logs = learner.train(steps, seed, &mut FlowMatchingOnly);
+    let logs = learner
+        .train(steps, seed, &mut FlowMatchingOnly)
+        .map_err(|source| FederationError::Training { who: "centralized LoRA".into(), source })?;
     let (adapter, head) = learner.exchanged();
     Ok((Deployment { clients: Vec::new(), server: DeployedAdapter { kind, adapter, head } }, logs))
 }

@@ -19,6 +19,8 @@ pub enum ClientError {
     Misaddressed { client: ClientId, addressed: ClientId },
     #[error("client {client}: round {round} download: {source}")]
     Download { client: ClientId, round: usize, source: TensorStoreError },
+    #[error("client {client}: round {round} local training: {source}")]
+    Training { client: ClientId, round: usize, source: robofl_model::trainer::NonFinite },
 }
 
 pub struct Client {
@@ -93,6 +95,8 @@ impl Client {
             }
             _ => (self.learner.train(self.local_steps, round_seed, &mut FlowMatchingOnly), None),
         };
+        let logs =
+            logs.map_err(|source| ClientError::Training { client: self.id, round: download.round, source })?;
         let (adapter, head) = self.learner.exchanged();
         let n = logs.len().max(1) as f64;
         Ok(Upload {

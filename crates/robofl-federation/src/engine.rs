@@ -185,10 +185,13 @@ pub fn run_rounds<T: Transport>(
             }
         }
         if uploads.len() < config.min_participants {
+            let mut failures = failures;
+            failures.extend(rejected);
             return Err(FederationError::TooFewParticipants {
                 round,
                 received: uploads.len(),
                 needed: config.min_participants,
+                failures,
             });
         }
         let report: AggregateReport = strategy.aggregate(round, &uploads, artifacts)?;

@@ -173,7 +173,10 @@ impl Strategy for FedAvg {
         if self.server_steps > 0 {
             self.server.load(&self.global, &self.head)?;
             let seed = derive_seed(self.seed, &format!("server/round{round}"));
-            report.server_logs = self.server.train(self.server_steps, seed, &mut FlowMatchingOnly);
+            report.server_logs =
+                self.server.train(self.server_steps, seed, &mut FlowMatchingOnly).map_err(|source| {
+                    FederationError::Training { who: format!("round {round} server refinement"), source }
+                })?;
             (self.global, self.head) = self.server.exchanged();
         }
         Ok(report)

@@ -246,7 +246,10 @@ impl Strategy for FedMoe {
                 routing: None,
             };
             let seed = derive_seed(self.seed, &format!("server/round{round}"));
-            report.server_logs = self.server.train(self.server_steps, seed, &mut objective);
+            report.server_logs =
+                self.server.train(self.server_steps, seed, &mut objective).map_err(|source| {
+                    FederationError::Training { who: format!("round {round} server refinement"), source }
+                })?;
             (self.bank, self.head) = self.server.exchanged();
         }
         let usage: Vec<String> = uploads

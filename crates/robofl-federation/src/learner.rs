@@ -9,7 +9,7 @@ use robofl_data::Demonstration;
 use robofl_model::batch::Batcher;
 use robofl_model::model::{is_action_head_path, is_adapter_path};
 use robofl_model::optim::{AdamW, OptimConfig};
-use robofl_model::trainer::{self, FrameLoader, LoaderState, Objective, StepLog, TrainConfig};
+use robofl_model::trainer::{self, FrameLoader, LoaderState, NonFinite, Objective, StepLog, TrainConfig};
 use robofl_model::{TrainScope, WorldActionModel};
 
 use crate::state::{StateBlob, StateError};
@@ -164,7 +164,13 @@ impl Learner {
         Ok(())
     }
 
-    pub fn train(&mut self, steps: usize, seed: u64, objective: &mut dyn Objective) -> Vec<StepLog> {
+    /// `steps` optimizer steps; a non-finite loss, gradient or learning rate stops them.
+    pub fn train(
+        &mut self,
+        steps: usize,
+        seed: u64,
+        objective: &mut dyn Objective,
+    ) -> Result<Vec<StepLog>, NonFinite> {
         let model = self.model.take().expect("a learner always holds a model");
         let config = TrainConfig { steps, batch_size: self.batch_size, seed };
         let (model, logs) = trainer::train(

@@ -158,7 +158,10 @@ impl Strategy for Mosaic {
             routing: Some(RoutingStats::default()),
         };
         let seed = derive_seed(self.seed, &format!("server/round{round}"));
-        report.server_logs = self.server.train(self.server_steps, seed, &mut objective);
+        report.server_logs =
+            self.server.train(self.server_steps, seed, &mut objective).map_err(|source| {
+                FederationError::Training { who: format!("round {round} server refinement"), source }
+            })?;
         if let Some(stats) = objective.routing.take() {
             let summary = stats.summary();
             let entropy: BTreeMap<&String, f64> = summary.iter().map(|(k, (_, h))| (k, *h)).collect();

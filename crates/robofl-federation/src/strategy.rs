@@ -9,6 +9,7 @@ use robofl_model::trainer::StepLog;
 
 use crate::client::ClientError;
 use crate::conversion::ConversionError;
+use crate::engine::PeerFailure;
 use crate::learner::Learner;
 use crate::messages::{ClientId, Download, Upload};
 use crate::moe_checkpoint::MoeCheckpoint;
@@ -33,8 +34,21 @@ pub enum FederationError {
     Config(#[from] robofl_model::config::ConfigError),
     #[error("{file}: {message}")]
     Artifact { file: PathBuf, message: String },
-    #[error("round {round}: {received} of {needed} required clients reported")]
-    TooFewParticipants { round: usize, received: usize, needed: usize },
+    #[error("round {round}: {received} of {needed} required clients reported{}", why_not(failures))]
+    TooFewParticipants { round: usize, received: usize, needed: usize, failures: Vec<PeerFailure> },
+    #[error("{who}: {source}")]
+    Training { who: String, source: robofl_model::trainer::NonFinite },
+}
+
+/// The reasons the missing clients gave, so the error names the real cause.
+fn why_not(failures: &[PeerFailure]) -> String {
+    let reasons: Vec<String> =
+        failures.iter().map(|f| format!("client {}: {}", f.client, f.reason)).collect();
+    if reasons.is_empty() {
+        String::new()
+    } else {
+        format!(" ({})", reasons.join("; "))
+    }
 }
 
 /// Where a strategy writes what a round produces (the server MoE checkpoint is saved

@@ -102,8 +102,8 @@ impl ModelConfig {
     }
 
     pub fn parse(text: &str, file: &str) -> Result<Self, ConfigError> {
-        let c: ModelConfig = toml::from_str(text)
-            .map_err(|e| ConfigError::Parse { file: file.to_string(), message: e.to_string() })?;
+        let c: ModelConfig = robofl_data::toml_file::from_str(text)
+            .map_err(|message| ConfigError::Parse { file: file.to_string(), message })?;
         c.validate(file)?;
         Ok(c)
     }
@@ -197,6 +197,11 @@ impl ModelConfig {
         }
         out.push(AdaptedModule { path: ModulePath::StateProj, d_in: self.state_dim, d_out: self.act.hidden });
         out
+    }
+
+    /// The smallest `min(d_in, d_out)` over the adapted modules: the largest useful rank.
+    pub fn narrowest_adapted_width(&self) -> usize {
+        self.adapted_modules().iter().map(|m| m.d_in.min(m.d_out)).min().unwrap_or(0)
     }
 
     /// Parameters of the shared action head (weights and biases).

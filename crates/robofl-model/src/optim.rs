@@ -17,6 +17,15 @@ use burn::tensor::{Device, Tensor};
 use robofl_adapters::{tensor_store, HostTensor, TensorMap, TensorStoreError};
 use serde::{Deserialize, Serialize};
 
+/// A schedule that would train on nothing or on NaN; each names its field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OptimConfigError {
+    #[error("lr: {0} must be finite and greater than 0")]
+    Lr(f64),
+    #[error("final_lr: {final_lr} must be finite, greater than 0 and at most lr = {lr}")]
+    FinalLr { final_lr: f64, lr: f64 },
+}
+
 /// Why saved optimizer state cannot be restored.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum OptimStateError {
@@ -139,16 +148,32 @@ pub fn clip_factor(grad_norm: f64, max_norm: Option<f64>) -> f64 {
     }
 }
 
+impl OptimConfig {
+    pub fn check(&self) -> Result<(), OptimConfigError> {
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(OptimConfigError::Lr(self.lr));
+        }
+        if !(self.final_lr.is_finite() && self.final_lr > 0.0 && self.final_lr <= self.lr) {
+            return Err(OptimConfigError::FinalLr { final_lr: self.final_lr, lr: self.lr });
+        }
+        Ok(())
+    }
+}
+
 impl AdamW {
     pub fn new(config: OptimConfig) -> Self {
         AdamW { config, step: 0, state: BTreeMap::new() }
     }
 
     /// One step on every parameter of `module` that has a gradient: global-norm clip,
-    /// then AdamW at the scheduled learning rate.
+    /// then AdamW at the scheduled learning rate. A non-finite gradient norm or learning
+    /// rate leaves `module` and the moments untouched (the report says which).
     pub fn step<M: Module>(&mut self, module: M, grads: GradientsParams) -> (M, StepReport) {
         let grad_norm = global_grad_norm(&module, &grads);
         let lr = self.config.lr_at(self.step);
+        if !grad_norm.is_finite() || !lr.is_finite() {
+            return (module, StepReport { lr, grad_norm });
+        }
         let clip = clip_factor(grad_norm, self.config.max_grad_norm);
         let mut updater = Updater { opt: self, grads, lr, clip, path: PathTracker(Vec::new()) };
         let module = module.map(&mut updater);

@@ -19,6 +19,19 @@ use crate::config::ConfigError;
 use crate::model::WorldActionModel;
 use crate::optim::{AdamW, OptimConfig};
 
+/// Training met a value that would make every later step meaningless; nothing is
+/// written after it.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("step {step}: {term} is {value} (not finite); training stopped")]
+pub struct NonFinite {
+    /// The optimizer step (1-based) at which it happened.
+    pub step: usize,
+    /// `loss` (the total), `action loss`, `generation loss`, an extra term's name,
+    /// `gradient norm` or `learning rate`.
+    pub term: String,
+    pub value: f64,
+}
+
 /// Why a saved frame loader does not fit this loader.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum LoaderStateError {
@@ -178,7 +191,7 @@ pub fn train(
     config: &TrainConfig,
     objective: &mut dyn Objective,
     mut on_step: impl FnMut(&StepLog),
-) -> (WorldActionModel, Vec<StepLog>) {
+) -> (WorldActionModel, Result<Vec<StepLog>, NonFinite>) {
     let device = model.und_token_embed.val().device();
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x7247_a1e5);
     let mut logs = Vec::with_capacity(config.steps);
@@ -199,9 +212,21 @@ pub fn train(
             losses.action.into_scalar::<f32>() as f64,
             losses.gen.into_scalar::<f32>() as f64,
         );
+        let step = optimizer.step + 1;
+        let checked =
+            [("loss", log_values.0), ("action loss", log_values.1), ("generation loss", log_values.2)];
+        let extra = terms.iter().map(|(k, v)| (k.as_str(), *v));
+        if let Some((term, value)) = checked.into_iter().chain(extra).find(|(_, v)| !v.is_finite()) {
+            return (model, Err(NonFinite { step, term: term.to_string(), value }));
+        }
         let grads = GradientsParams::from_grads(total.backward(), &model);
         let (next, report) = optimizer.step(model, grads);
         model = next;
+        for (term, value) in [("gradient norm", report.grad_norm), ("learning rate", report.lr)] {
+            if !value.is_finite() {
+                return (model, Err(NonFinite { step, term: term.to_string(), value }));
+            }
+        }
         let log = StepLog {
             step: optimizer.step,
             loss: log_values.0,
@@ -214,7 +239,7 @@ pub fn train(
         on_step(&log);
         logs.push(log);
     }
-    (model, logs)
+    (model, Ok(logs))
 }
 
 /// Train `model` on `demos` under plain flow matching with a fresh optimizer: the whole
@@ -226,7 +251,7 @@ pub fn fit(
     optim: OptimConfig,
     config: &TrainConfig,
     on_step: impl FnMut(&StepLog),
-) -> Result<(WorldActionModel, AdamW, Vec<StepLog>), ConfigError> {
+) -> Result<(WorldActionModel, AdamW, Vec<StepLog>), FitError> {
     let demos: Arc<[Demonstration]> = demos.into();
     let spec = model.config.frame_spec_for(&demos)?;
     let batcher = Batcher::new(&model.config, robofl_data::frames::action_width(&demos));
@@ -234,5 +259,13 @@ pub fn fit(
     let mut optimizer = AdamW::new(optim);
     let (model, logs) =
         train(model, &mut loader, &batcher, &mut optimizer, config, &mut FlowMatchingOnly, on_step);
-    Ok((model, optimizer, logs))
+    Ok((model, optimizer, logs?))
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    NonFinite(#[from] NonFinite),
 }

@@ -181,10 +181,36 @@ fn short_training_reduces_the_loss() {
         AdamW::new(OptimConfig { lr: 3e-3, warmup_steps: 2, decay_steps: 40, ..Default::default() });
     let config = TrainConfig { steps: 40, batch_size: 8, seed: 0 };
     let (_, logs) = train(model, &mut loader, &f.batcher, &mut opt, &config, &mut FlowMatchingOnly, |_| {});
+    let logs = logs.unwrap();
     let first: f64 = logs[..5].iter().map(|l| l.action_loss).sum::<f64>() / 5.0;
     let last: f64 = logs[35..].iter().map(|l| l.action_loss).sum::<f64>() / 5.0;
     assert!(last < 0.8 * first, "loss {first} -> {last}");
     assert!(logs.iter().all(|l| l.loss.is_finite()));
+}
+
+/// A NaN learning rate or a NaN adapter scale stops training at its first step with an
+/// error naming the step and the term, and leaves the weights as they were.
+#[test]
+fn training_stops_at_the_first_non_finite_value() {
+    let f = fixture();
+    let d = Device::flex().autodiff();
+    let config = TrainConfig { steps: 5, batch_size: 4, seed: 0 };
+    let model = f.model(&AdapterKind::None, &d).with_scope(TrainScope::Full);
+    let before = tensor_store::collect(&model, |_| true);
+    let mut loader = FrameLoader::new(f.demos.as_slice(), f.spec.clone(), 0);
+    let mut opt = AdamW::new(OptimConfig { lr: f64::NAN, ..Default::default() });
+    let (model, logs) =
+        train(model, &mut loader, &f.batcher, &mut opt, &config, &mut FlowMatchingOnly, |_| {});
+    let err = logs.unwrap_err();
+    assert_eq!((err.step, err.term.as_str()), (1, "learning rate"), "{err}");
+    assert_eq!(tensor_store::collect(&model, |_| true), before, "a refused step changes nothing");
+
+    let kind = AdapterKind::Lora(LoraConfig { rank: 2, alpha: f32::NAN, dropout: 0.0 });
+    let model = f.model(&kind, &d).with_scope(TrainScope::AdaptersAndHead);
+    let mut opt = AdamW::new(OptimConfig::default());
+    let (_, logs) = train(model, &mut loader, &f.batcher, &mut opt, &config, &mut FlowMatchingOnly, |_| {});
+    let err = logs.unwrap_err().to_string();
+    assert!(err.contains("step 1") && err.contains("loss is NaN"), "{err}");
 }
 
 /// Same config and seed give the same trained adapter bits.

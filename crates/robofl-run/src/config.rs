@@ -115,6 +115,9 @@ pub struct RunConfig {
     pub dataset: Option<DatasetConfig>,
     #[serde(default = "default_holdout")]
     pub eval_holdout_episodes: usize,
+    /// Where this config came from (a file, or the embedded default), for errors.
+    #[serde(skip)]
+    pub origin: String,
 }
 
 fn default_holdout() -> usize {
@@ -142,25 +145,75 @@ impl RunConfig {
                 }
             }
         }
-        let c: RunConfig = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        let mut c: RunConfig = robofl_data::toml_file::from_str(text).map_err(bad)?;
+        c.origin = file.to_string();
         c.check(file)?;
         Ok(c)
     }
 
     /// Values that parse but make no sense; `file` names where they came from.
     fn check(&self, file: &str) -> Result<(), RunError> {
-        let bad = |message: &str| Err(RunError::Config { file: file.into(), message: message.into() });
-        if self.rounds == 0 {
-            return bad("rounds: must be at least 1");
+        self.check_values().map_err(|message| RunError::Config { file: file.into(), message })
+    }
+
+    /// Every value on its own (what needs the model or the manifest is checked where they
+    /// are known, in [`crate::FederationParts::open`]); the message names the key.
+    fn check_values(&self) -> Result<(), String> {
+        let at_least_one = [
+            ("rounds", self.rounds),
+            ("local_steps", self.local_steps),
+            ("client_batch_size", self.client_batch_size),
+            ("server_batch_size", self.server_batch_size),
+            ("episodes_per_task", self.episodes_per_task),
+            ("min_participants", self.min_participants),
+            ("eval_episodes", self.eval_episodes),
+            ("eval_execute", self.eval_execute),
+            ("base.pretrain_batch_size", self.base.pretrain_batch_size),
+            ("base.pretrain_episodes", self.base.pretrain_episodes),
+            ("routing.top_k", self.routing.top_k),
+        ];
+        if let Some((key, _)) = at_least_one.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("{key}: must be at least 1"));
+        }
+        if self.methods.is_empty() {
+            return Err("methods: names no method".into());
+        }
+        if self.base.checkpoint.is_empty() && self.base.pretrain_steps == 0 {
+            return Err("base.pretrain_steps: must be at least 1 when base.checkpoint is empty".into());
         }
         if self.server_steps == 0 && self.methods.contains(&Method::MosaicFardPcea) {
-            return bad(
-                "methods: mosaic-fard-pcea needs server_steps > 0 (PCEA's evidence is the routing of the \
-                 server's refinement steps)",
+            return Err(
+                "methods: mosaic-fard-pcea needs server_steps > 0 (PCEA's evidence is the routing of \
+                        the server's refinement steps)"
+                    .into(),
             );
         }
-        if self.client_batch_size == 0 || self.server_batch_size == 0 {
-            return bad("client_batch_size and server_batch_size must be at least 1");
+        self.optim(1).check().map_err(|e| e.to_string())?;
+        if !(0.0..1.0).contains(&self.warmup_fraction) {
+            return Err(format!("warmup_fraction: {} must be in [0, 1)", self.warmup_fraction));
+        }
+        if !(self.base.pretrain_lr.is_finite() && self.base.pretrain_lr > 0.0) {
+            return Err(format!(
+                "base.pretrain_lr: {} must be finite and greater than 0",
+                self.base.pretrain_lr
+            ));
+        }
+        let non_negative = [
+            ("base.pretrain_noise", self.base.pretrain_noise),
+            ("routing.lambda_aux", self.routing.lambda_aux),
+            ("mosaic.lambda_fard", self.mosaic.lambda_fard),
+        ];
+        if let Some((key, v)) = non_negative.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
+            return Err(format!("{key}: {v} must be finite and at least 0"));
+        }
+        // The rank's upper bound needs the model; everything else about LoRA does not.
+        self.lora.check(usize::MAX).map_err(|e| format!("lora.{e}"))?;
+        let f = &self.fedmoe;
+        if f.experts != 0 && f.client_experts > f.experts {
+            return Err(format!(
+                "fedmoe.client_experts: {} is more than fedmoe.experts = {}",
+                f.client_experts, f.experts
+            ));
         }
         Ok(())
     }

@@ -52,4 +52,6 @@ pub enum RunError {
     Dataset(#[from] robofl_lerobot::LeRobotError),
     #[error(transparent)]
     PolicyIo(#[from] robofl_data::io::PolicyIoError),
+    #[error("base pretraining: {0}")]
+    Pretraining(#[from] robofl_model::trainer::FitError),
 }

@@ -63,6 +63,8 @@ impl FederationParts {
             });
         }
         let k = silos.clients.len();
+        let (experts, client_experts) = expert_counts(config, k);
+        check_against(config, &model_config, k)?;
         let device = robofl_model::default_device();
         let base = base_model(config, &corpus, run_dir, &device.autodiff(), progress)?;
         let data_seed = derive_seed(config.seed, "demonstrations");
@@ -72,12 +74,6 @@ impl FederationParts {
         let client_demos: Vec<Arc<[Demonstration]>> =
             silos.clients.iter().map(|(_, t)| demos_of(t)).collect();
         let server_demos = demos_of(&silos.server);
-        let experts = if config.fedmoe.experts == 0 { k } else { config.fedmoe.experts };
-        let client_experts = if config.fedmoe.client_experts == 0 {
-            (experts / 2).max(1)
-        } else {
-            config.fedmoe.client_experts
-        };
         Ok(FederationParts {
             config: config.clone(),
             corpus,
@@ -167,4 +163,63 @@ impl FederationParts {
         save_deployment(method_dir, deployment, &self.base.config)?;
         Ok(save_policy_io(&method_dir.join("deployment"), self.corpus.io())?)
     }
+}
+
+/// E and E_c of FedMoE and FedVLA: the config's, or the client count and half of it.
+fn expert_counts(config: &RunConfig, clients: usize) -> (usize, usize) {
+    let experts = if config.fedmoe.experts == 0 { clients } else { config.fedmoe.experts };
+    let client_experts =
+        if config.fedmoe.client_experts == 0 { (experts / 2).max(1) } else { config.fedmoe.client_experts };
+    (experts, client_experts)
+}
+
+/// Check `config` against its model and manifest before anything is written or trained.
+pub fn check_config(config: &RunConfig) -> Result<(), RunError> {
+    let named = |key: &str, e: &dyn std::fmt::Display| RunError::Config {
+        file: config.origin.clone(),
+        message: format!("{key}: {e}"),
+    };
+    let model = ModelConfig::load(&config.model).map_err(|e| named("model", &e))?;
+    let clients = Manifest::load(&config.manifest).map_err(|e| named("manifest", &e))?.num_clients();
+    check_against(config, &model, clients)
+}
+
+/// What the config may only ask of this model and manifest: a rank no wider than the
+/// narrowest adapted module, a quorum the clients can meet, a top-k within each routed
+/// bank, executed actions within a chunk.
+fn check_against(config: &RunConfig, model: &ModelConfig, clients: usize) -> Result<(), RunError> {
+    let (experts, client_experts) = expert_counts(config, clients);
+    let bad = |message: String| Err(RunError::Config { file: config.origin.clone(), message });
+    if let Err(e) = config.lora.check(model.narrowest_adapted_width()) {
+        return bad(format!("lora.{e} of model '{}'", model.name));
+    }
+    if config.min_participants > clients {
+        return bad(format!(
+            "min_participants: {} is more than the {clients} clients of manifest '{}'",
+            config.min_participants, config.manifest
+        ));
+    }
+    if config.eval_execute > model.chunk_size {
+        return bad(format!(
+            "eval_execute: {} is more than the model's chunk of {} actions",
+            config.eval_execute, model.chunk_size
+        ));
+    }
+    if client_experts > experts {
+        return bad(format!("fedmoe.client_experts: {client_experts} is more than the {experts} experts"));
+    }
+    let top_k = config.routing.top_k;
+    for &method in &config.methods {
+        let bank = match method {
+            m if m.is_mosaic() => clients,
+            Method::FedMoe | Method::FedVla => experts,
+            _ => continue,
+        };
+        if top_k > bank {
+            return bad(format!(
+                "routing.top_k: {top_k} is more than the {bank} experts {method} routes over"
+            ));
+        }
+    }
+    Ok(())
 }

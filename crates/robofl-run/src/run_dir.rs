@@ -93,6 +93,7 @@ pub fn read_json<T: serde::de::DeserializeOwned>(file: &Path) -> Result<Option<T
 /// Create `run_dir` for `config`, or check that an existing run there was started with the
 /// same config (the method list aside), and record it in `config.json`.
 pub fn claim_run_dir(config: &RunConfig, run_dir: &Path) -> Result<(), RunError> {
+    crate::parts::check_config(config)?;
     std::fs::create_dir_all(run_dir).map_err(|source| RunError::Io { file: run_dir.into(), source })?;
     check_run_config(config, run_dir)?;
     write_json(&run_dir.join("config.json"), config)
@@ -107,7 +108,7 @@ fn check_run_config(config: &RunConfig, run_dir: &Path) -> Result<(), RunError> 
         file: file.display().to_string(),
         message: format!("unreadable saved config: {e}"),
     })?;
-    let comparable = |c: &RunConfig| RunConfig { methods: Vec::new(), ..c.clone() };
+    let comparable = |c: &RunConfig| RunConfig { methods: Vec::new(), origin: String::new(), ..c.clone() };
     if comparable(&saved) != comparable(config) {
         return Err(RunError::Config {
             file: file.display().to_string(),

@@ -16,12 +16,13 @@ pub struct CommArgs {
     #[arg(long, default_value = "all")]
     method: String,
     /// E, server experts (= clients).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = super::flags::at_least_one)]
     experts: usize,
-    /// Experts per FedMoE client.
-    #[arg(long, default_value_t = 4)]
+    /// Experts per FedMoE client (at most E).
+    #[arg(long, default_value_t = 4, value_parser = super::flags::at_least_one)]
     client_experts: usize,
-    #[arg(long, default_value_t = 16)]
+    /// LoRA rank r (at most the narrowest adapted module's width).
+    #[arg(long, default_value_t = 16, value_parser = super::flags::at_least_one)]
     rank: usize,
 }
 
@@ -29,6 +30,11 @@ pub fn comm(args: CommArgs) -> Result<()> {
     let CommArgs { model, method, experts, client_experts, rank } = args;
     let config = ModelConfig::load(&model)?;
     let lora = LoraConfig { rank, alpha: 2.0 * rank as f32, dropout: 0.05 };
+    lora.check(config.narrowest_adapted_width())
+        .map_err(|e| anyhow::anyhow!("--{e} of model '{}'", config.name))?;
+    if client_experts > experts {
+        anyhow::bail!("--client-experts {client_experts}: at most --experts {experts}");
+    }
     let methods: Vec<Method> = if method == "all" {
         Method::ALL.to_vec()
     } else {

@@ -30,7 +30,7 @@ pub struct ConvertArgs {
     #[arg(long)]
     out: PathBuf,
     /// Rank r of the converted adapters (default: the experts' rank).
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::at_least_one)]
     rank: Option<usize>,
     /// Conversion weights.
     #[arg(long, value_enum, default_value = "pcea")]
@@ -44,6 +44,10 @@ pub fn convert(args: ConvertArgs) -> Result<()> {
         bail!("{}: not an expert-bank checkpoint", moe.display());
     };
     let rank = rank.unwrap_or(lora.rank);
+    let narrowest = ckpt.model_config.narrowest_adapted_width();
+    if rank > narrowest {
+        bail!("--rank {rank}: at most {narrowest} (the narrowest adapted module of {})", moe.display());
+    }
     let conversion = match weights {
         WeightsChoice::Uniform => ConversionWeights::Uniform,
         WeightsChoice::Pcea => match &ckpt.evidence {

@@ -10,7 +10,7 @@ use robofl_model::batch::Batcher;
 use robofl_model::checkpoint::{self, ADAPTER_FILE, BASE_FILE};
 use robofl_model::policy::{self, EvalConfig, TaskResult};
 
-use super::select_tasks;
+use super::{flags, select_tasks};
 
 /// Closed-loop success per task on held-out seeds.
 #[derive(clap::Args)]
@@ -24,10 +24,10 @@ pub struct EvalArgs {
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Evaluation episodes per task.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = flags::at_least_one)]
     episodes: usize,
-    /// Actions executed per predicted chunk.
-    #[arg(long, default_value_t = 4)]
+    /// Actions executed per predicted chunk (at most the model's chunk).
+    #[arg(long, default_value_t = 4, value_parser = flags::at_least_one)]
     execute: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -43,6 +43,12 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         let file = if dir.is_dir() { dir.join(ADAPTER_FILE) } else { dir.clone() };
         model = checkpoint::load_adapter(&file, model)?.0;
         title.push_str(&format!(" + adapter {}", dir.display()));
+    }
+    if execute > model.config.chunk_size {
+        anyhow::bail!(
+            "--execute {execute}: the model predicts chunks of {} actions",
+            model.config.chunk_size
+        );
     }
     let model = burn::module::Module::valid(&model);
     let tasks = select_tasks(&suite, &tasks)?;

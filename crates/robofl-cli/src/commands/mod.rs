@@ -5,6 +5,7 @@ pub mod client;
 pub mod comm;
 pub mod convert;
 pub mod evaluate;
+pub mod flags;
 pub mod peer;
 pub mod serve;
 pub mod server;

@@ -36,10 +36,11 @@ pub struct ServerArgs {
     #[arg(long, default_value = "runs/server")]
     out: PathBuf,
     /// Seconds a round waits for uploads before going on with those that arrived.
-    #[arg(long, default_value_t = 600)]
+    #[arg(long, default_value_t = 600, value_parser = clap::value_parser!(u64).range(1..))]
     deadline: u64,
-    /// Fewest uploads a round closes with; default: the config's `min_participants`.
-    #[arg(long)]
+    /// Fewest uploads a round closes with (1 to the clients); default: the config's
+    /// `min_participants`.
+    #[arg(long, value_parser = super::flags::at_least_one)]
     min_participants: Option<usize>,
     /// Serve Prometheus metrics on this address (`GET /metrics`, plain HTTP).
     #[arg(long)]
@@ -61,6 +62,12 @@ pub fn server(args: ServerArgs) -> Result<()> {
             "TLS credentials (make them with `robofl certs`, or pass --insecure for a local plain-text test)",
         )?)
     };
+    if let Some(m) = args.min_participants {
+        let clients = robofl_data::Manifest::load(&config.manifest)?.num_clients();
+        if m > clients {
+            anyhow::bail!("--min-participants {m}: manifest '{}' has {clients} clients", config.manifest);
+        }
+    }
     claim_run_dir(&config, &args.out)?;
     let method_dir = args.out.join(method.name());
     let mut log_stage = |p: Progress| match p {

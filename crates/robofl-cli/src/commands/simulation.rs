@@ -23,7 +23,7 @@ pub struct SimulateArgs {
     #[arg(long)]
     methods: Option<String>,
     /// Override the number of rounds.
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::at_least_one)]
     rounds: Option<usize>,
     /// Use this base checkpoint directory instead of pretraining one.
     #[arg(long)]

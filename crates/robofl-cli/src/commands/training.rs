@@ -16,7 +16,7 @@ use robofl_model::optim::{AdamW, OptimConfig};
 use robofl_model::trainer::{self, StepLog, TrainConfig};
 use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
 
-use super::select_tasks;
+use super::{flags, select_tasks};
 
 #[derive(clap::Args, Clone)]
 pub struct DataArgs {
@@ -25,7 +25,7 @@ pub struct DataArgs {
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Demonstrations recorded per task (built-in suite).
-    #[arg(long, default_value_t = 24)]
+    #[arg(long, default_value_t = 24, value_parser = flags::at_least_one)]
     episodes: usize,
     /// Train on this LeRobot dataset (v3.0 or v2.1 root) instead of the built-in suite.
     #[arg(long)]
@@ -87,7 +87,7 @@ pub struct PretrainArgs {
     #[command(flatten)]
     schedule: PretrainSteps,
     /// Action noise of the (weaker) pretraining corpus; 0 for clean demonstrations.
-    #[arg(long, default_value_t = 0.6)]
+    #[arg(long, default_value_t = 0.6, value_parser = flags::non_negative_f32)]
     noise: f32,
 }
 
@@ -105,25 +105,26 @@ pub struct TrainArgs {
     data: DataArgs,
     #[command(flatten)]
     schedule: TrainSteps,
-    /// LoRA rank r.
-    #[arg(long, default_value_t = 16)]
+    /// LoRA rank r (at most the narrowest adapted module's width).
+    #[arg(long, default_value_t = 16, value_parser = flags::at_least_one)]
     rank: usize,
     /// LoRA α (scale α / r).
-    #[arg(long, default_value_t = 32.0)]
+    #[arg(long, default_value_t = 32.0, value_parser = flags::positive_f32)]
     alpha: f32,
-    #[arg(long, default_value_t = 0.05)]
+    /// Dropout on the adapter's input, in [0, 1).
+    #[arg(long, default_value_t = 0.05, value_parser = flags::dropout)]
     dropout: f32,
 }
 
 #[derive(clap::Args, Clone)]
 struct PretrainSteps {
-    #[arg(long, default_value_t = 1500)]
+    #[arg(long, default_value_t = 1500, value_parser = flags::at_least_one)]
     steps: usize,
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = flags::at_least_one)]
     batch_size: usize,
     /// Peak learning rate; pretraining from scratch needs more than the paper's
     /// fine-tuning 1e-4.
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = 1e-3, value_parser = flags::positive_f64)]
     lr: f64,
     #[arg(long, default_value_t = 100)]
     warmup: usize,
@@ -133,12 +134,12 @@ struct PretrainSteps {
 
 #[derive(clap::Args, Clone)]
 struct TrainSteps {
-    #[arg(long, default_value_t = 600)]
+    #[arg(long, default_value_t = 600, value_parser = flags::at_least_one)]
     steps: usize,
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = flags::at_least_one)]
     batch_size: usize,
     /// Peak learning rate.
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = 1e-3, value_parser = flags::positive_f64)]
     lr: f64,
     #[arg(long, default_value_t = 50)]
     warmup: usize,
@@ -193,7 +194,10 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let device = robofl_model::default_device();
     let base_model = checkpoint::load_base(&base.join(BASE_FILE), &device.autodiff())?;
     let (demos, io) = training_data(&data, &base_model.config, schedule.seed ^ 0x1a2b, 0.0)?;
-    let kind = AdapterKind::Lora(LoraConfig { rank, alpha, dropout });
+    let lora = LoraConfig { rank, alpha, dropout };
+    lora.check(base_model.config.narrowest_adapted_width())
+        .map_err(|e| anyhow::anyhow!("--{e} of model '{}'", base_model.config.name))?;
+    let kind = AdapterKind::Lora(lora);
     let model = base_model.with_adapters(&kind, schedule.seed).with_scope(TrainScope::AdaptersAndHead);
     let started = Instant::now();
     let (model, opt, logs) = run_training(model, &demos, (&schedule).into(), "lora")?;

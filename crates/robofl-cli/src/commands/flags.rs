@@ -1,0 +1,67 @@
+//! Parsers for flags whose meaningful range is narrower than their type's: clap refuses
+//! a bad value before any work starts, naming the flag and the range.
+
+/// A count of at least 1 (steps, episodes, batch sizes, rounds, ranks, experts).
+pub fn at_least_one(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+/// A finite number greater than 0 (learning rates).
+pub fn positive_f64(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e: std::num::ParseFloatError| e.to_string())?;
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err("must be finite and greater than 0".into())
+    }
+}
+
+/// A finite number greater than 0 (LoRA α).
+pub fn positive_f32(s: &str) -> Result<f32, String> {
+    positive_f64(s).map(|v| v as f32).and_then(|v| if v > 0.0 { Ok(v) } else { Err("too small".into()) })
+}
+
+/// A finite number of at least 0 (action noise).
+pub fn non_negative_f32(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e: std::num::ParseFloatError| e.to_string())?;
+    if v.is_finite() && v >= 0.0 {
+        Ok(v)
+    } else {
+        Err("must be finite and at least 0".into())
+    }
+}
+
+/// A probability in `[0, 1)` (dropout).
+pub fn dropout(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e: std::num::ParseFloatError| e.to_string())?;
+    if (0.0..1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err("must be in [0, 1)".into())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_parser_refuses_what_makes_no_sense() {
+        assert_eq!(at_least_one("3"), Ok(3));
+        assert!(at_least_one("0").is_err() && at_least_one("-1").is_err() && at_least_one("x").is_err());
+        for bad in ["0", "-1e-3", "nan", "inf", "-inf", "lr"] {
+            assert!(positive_f64(bad).is_err(), "{bad}");
+            assert!(positive_f32(bad).is_err(), "{bad}");
+        }
+        assert!(positive_f32("1e-60").is_err(), "underflows to 0 as f32");
+        assert_eq!(positive_f64("1e-4"), Ok(1e-4));
+        assert!(non_negative_f32("-0.1").is_err() && non_negative_f32("nan").is_err());
+        assert_eq!(non_negative_f32("0"), Ok(0.0));
+        assert!(dropout("1").is_err() && dropout("-0.01").is_err() && dropout("nan").is_err());
+        assert_eq!(dropout("0.05"), Ok(0.05));
+    }
+}

@@ -1,0 +1,173 @@
+//! Bad values refused before any work starts: every config key and command-line flag
+//! outside its range gets one line that names the file or flag, exit code 1 (clap's own
+//! 2 for flags), no panic, and nothing written. Two identical runs write identical
+//! bytes.
+
+use std::path::{Path, PathBuf};
+
+mod common;
+use common::{robofl, tiny_federation};
+
+/// `key = value` set in `section` (`""`: the top level) of the smoke-scale config.
+fn mutated(section: &str, key: &str, value: &str) -> String {
+    let mut current = String::new();
+    let mut found = false;
+    let lines: Vec<String> = tiny_federation(0, &["fedavg", "fedmoe", "mosaic-fard-pcea"], 1, "")
+        .lines()
+        .map(|l| {
+            if l.starts_with('[') {
+                current = l.trim_matches(|c| c == '[' || c == ']').to_string();
+            }
+            if current == section && l.split(" = ").next() == Some(key) {
+                found = true;
+                format!("{key} = {value}")
+            } else {
+                l.to_string()
+            }
+        })
+        .collect();
+    let mut text = lines.join("\n");
+    if !found {
+        // Keys the smoke config leaves at their defaults are appended to their section.
+        let header = format!("[{section}]\n");
+        text = text.replacen(&header, &format!("{header}{key} = {value}\n"), 1);
+    }
+    text
+}
+
+fn refused(args: &[&str], names: &[&str]) {
+    let o = robofl().args(args).output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{args:?} was accepted");
+    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
+    let first = stderr.lines().find(|l| !l.trim().is_empty()).unwrap_or_default();
+    for n in names {
+        assert!(first.contains(n), "{args:?}: '{first}' does not name {n}");
+    }
+}
+
+#[test]
+fn every_bad_config_value_is_refused_by_key_and_nothing_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: &[(&str, &str, &str, &str)] = &[
+        ("", "rounds", "0", "rounds"),
+        ("", "local_steps", "0", "local_steps"),
+        ("", "client_batch_size", "0", "client_batch_size"),
+        ("", "episodes_per_task", "0", "episodes_per_task"),
+        ("", "eval_episodes", "0", "eval_episodes"),
+        ("", "eval_execute", "0", "eval_execute"),
+        ("", "eval_execute", "99", "eval_execute"),
+        ("", "min_participants", "0", "min_participants"),
+        ("", "min_participants", "5", "min_participants"),
+        ("", "lr", "nan", "lr"),
+        ("", "lr", "-1e-3", "lr"),
+        ("", "lr", "inf", "lr"),
+        ("", "final_lr", "1.0", "final_lr"),
+        ("", "warmup_fraction", "1.0", "warmup_fraction"),
+        ("", "warmup_fraction", "-0.1", "warmup_fraction"),
+        ("", "methods", "[]", "methods"),
+        ("", "methods", "[\"fedsgd\"]", "fedsgd"),
+        ("", "server_steps", "0", "server_steps"),
+        ("base", "pretrain_steps", "0", "pretrain_steps"),
+        ("base", "pretrain_lr", "nan", "pretrain_lr"),
+        ("base", "pretrain_noise", "-1.0", "pretrain_noise"),
+        ("base", "pretrain_batch_size", "0", "pretrain_batch_size"),
+        ("lora", "rank", "0", "lora.rank"),
+        ("lora", "rank", "5000", "lora.rank"),
+        ("lora", "alpha", "nan", "lora.alpha"),
+        ("lora", "alpha", "-1.0", "lora.alpha"),
+        ("lora", "dropout", "1.0", "lora.dropout"),
+        ("lora", "dropout", "-0.5", "lora.dropout"),
+        ("routing", "top_k", "0", "routing.top_k"),
+        ("routing", "top_k", "9", "routing.top_k"),
+        ("routing", "lambda_aux", "nan", "routing.lambda_aux"),
+        ("fedmoe", "client_experts", "9", "fedmoe.client_experts"),
+        ("", "model", "\"no-such-model\"", "no-such-model"),
+        ("", "manifest", "\"no-such-manifest\"", "no-such-manifest"),
+    ];
+    for (i, (section, key, value, named)) in cases.iter().enumerate() {
+        let config = dir.path().join(format!("case{i}.toml"));
+        std::fs::write(&config, mutated(section, key, value)).unwrap();
+        let out = dir.path().join(format!("run{i}"));
+        let config_arg = config.display().to_string();
+        let out_arg = out.display().to_string();
+        refused(&["simulate", "--config", &config_arg, "--out", &out_arg], &[&config_arg, named]);
+        assert!(!out.exists(), "{section}.{key} = {value}: the run directory was written");
+    }
+}
+
+#[test]
+fn every_bad_flag_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out").display().to_string();
+    let none = dir.path().join("none").display().to_string();
+    let cases: &[(&[&str], &str)] = &[
+        (&["simulate", "--rounds", "0"], "--rounds"),
+        (&["simulate", "--methods", "fedprox"], "--methods"),
+        (&["pretrain", "--out", &out, "--lr", "nan"], "--lr"),
+        (&["pretrain", "--out", &out, "--steps", "0"], "--steps"),
+        (&["pretrain", "--out", &out, "--batch-size", "0"], "--batch-size"),
+        (&["pretrain", "--out", &out, "--noise=-1"], "--noise"),
+        (&["pretrain", "--out", &out, "--episodes", "0"], "--episodes"),
+        (&["train", "--base", &none, "--out", &out, "--alpha", "nan"], "--alpha"),
+        (&["train", "--base", &none, "--out", &out, "--rank", "0"], "--rank"),
+        (&["train", "--base", &none, "--out", &out, "--dropout", "1"], "--dropout"),
+        (&["eval", "--base", &none, "--episodes", "0"], "--episodes"),
+        (&["eval", "--base", &none, "--execute", "0"], "--execute"),
+        (&["comm", "--rank", "0"], "--rank"),
+        (&["comm", "--rank", "5000"], "--rank"),
+        (&["comm", "--experts", "0"], "--experts"),
+        (&["comm", "--client-experts", "9"], "--client-experts"),
+        (&["comm", "--method", "fedprox"], "--method"),
+        (&["convert", "--moe", &none, "--out", &out, "--rank", "0"], "--rank"),
+        (&["server", "--method", "centralized", "--insecure"], "--method"),
+        (&["server", "--method", "robofl", "--insecure", "--deadline", "0"], "--deadline"),
+        (&["server", "--method", "robofl", "--insecure", "--min-participants", "0"], "--min-participants"),
+        (&["server", "--method", "robofl", "--insecure", "--min-participants", "9"], "--min-participants"),
+    ];
+    for (args, flag) in cases {
+        refused(args, &[flag]);
+    }
+    assert!(!Path::new(&out).exists(), "a refused command wrote its output");
+}
+
+/// Every file under `dir`, relative, sorted.
+fn files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().to_path_buf());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Same config and seed, same bytes: every checkpoint, adapter and state file of two
+/// runs (wall times aside, which only the JSON reports carry).
+#[test]
+fn two_identical_runs_write_identical_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("sim.toml");
+    std::fs::write(&config, tiny_federation(1, &["fedavg", "fedmoe", "mosaic-fard-pcea"], 2, "")).unwrap();
+    let runs: Vec<PathBuf> = ["a", "b"].iter().map(|n| dir.path().join(n)).collect();
+    for out in &runs {
+        let o = robofl().arg("simulate").arg("--config").arg(&config).arg("--out").arg(out).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let (a, b) = (files(&runs[0]), files(&runs[1]));
+    assert_eq!(a, b, "the runs wrote different files");
+    let binary: Vec<&PathBuf> =
+        a.iter().filter(|f| f.extension().is_some_and(|e| e == "safetensors")).collect();
+    assert!(binary.len() > 10, "{binary:?}");
+    for f in binary {
+        let (x, y) = (std::fs::read(runs[0].join(f)).unwrap(), std::fs::read(runs[1].join(f)).unwrap());
+        assert!(x == y, "{} differs between two identical runs", f.display());
+    }
+}
