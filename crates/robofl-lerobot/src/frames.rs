@@ -101,7 +101,7 @@ impl LeRobotDataset {
                             .ok_or_else(|| LeRobotError::field(&file, "timestamp", "not a number"))?,
                     );
                     for key in vectors {
-                        let expected: usize = self.info.features[*key].shape.iter().product();
+                        let expected = self.info.features[*key].numel();
                         let v = cell(&file, r, key)?
                             .as_f32_vec()
                             .ok_or_else(|| LeRobotError::field(&file, *key, "not a numeric vector"))?;

@@ -29,7 +29,15 @@ pub struct Feature {
     pub names: Option<serde_json::Value>,
 }
 
+/// More values per frame than any camera or robot records: a shape past it is damage.
+pub const MAX_FEATURE_VALUES: usize = 1 << 28;
+
 impl Feature {
+    /// Values per frame: the product of the shape (checked when the dataset is opened).
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+
     pub fn is_image(&self) -> bool {
         self.dtype == "image" || self.dtype == "video"
     }
@@ -161,6 +169,14 @@ impl LeRobotDataset {
                     dtype: f.dtype.clone(),
                     known: KNOWN_DTYPES,
                 });
+            }
+            let values = f.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+            if values.is_none_or(|n| n > MAX_FEATURE_VALUES) {
+                return Err(LeRobotError::field(
+                    &info_file,
+                    format!("features.{key}.shape"),
+                    format!("{:?} holds more than {MAX_FEATURE_VALUES} values per frame", f.shape),
+                ));
             }
             if f.is_image() && f.image_hwc().is_none() {
                 return Err(LeRobotError::field(

@@ -124,8 +124,8 @@ pub fn load_from(
     let views = view_slots(dataset, config, spec, &info_file)?;
     let state_feature = dataset.feature(&config.state)?;
     let action_feature = dataset.feature(&config.action)?;
-    let state_dim: usize = state_feature.shape.iter().product();
-    let action_dim: usize = action_feature.shape.iter().product();
+    let state_dim = state_feature.numel();
+    let action_dim = action_feature.numel();
     let delta_dims = match config.actions {
         ActionMode::Absolute => 0,
         ActionMode::Delta if config.delta_dims == 0 => action_dim.min(state_dim),

@@ -2,7 +2,7 @@
 //! v2.1 by lerobot 0.3.3; `tests/fixtures/lerobot/make_fixture.py`) read back field by
 //! field, and malformed copies of them each refused with one clear error.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use robofl_data::frames::EpisodeFrames;
 use robofl_data::io::{ActionMode, Normalization};
@@ -12,9 +12,8 @@ use robofl_lerobot::meta::Version;
 use robofl_lerobot::{load_demonstrations, DatasetConfig, LeRobotDataset};
 use serde_json::Value;
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/lerobot")
-}
+mod common;
+use common::{copy, fixtures};
 
 fn expected() -> Value {
     serde_json::from_str(&std::fs::read_to_string(fixtures().join("expected.json")).unwrap()).unwrap()
@@ -183,23 +182,6 @@ fn delta_min_max_actions_are_relative_to_the_state() {
 }
 
 /// A copy of a fixture to break.
-fn copy(dir: &str) -> tempfile::TempDir {
-    let tmp = tempfile::tempdir().unwrap();
-    fn walk(from: &Path, to: &Path) {
-        std::fs::create_dir_all(to).unwrap();
-        for e in std::fs::read_dir(from).unwrap().flatten() {
-            let target = to.join(e.file_name());
-            if e.path().is_dir() {
-                walk(&e.path(), &target);
-            } else {
-                std::fs::copy(e.path(), target).unwrap();
-            }
-        }
-    }
-    walk(&fixtures().join(dir), tmp.path());
-    tmp
-}
-
 fn edit_info(root: &Path, edit: impl FnOnce(&mut Value)) {
     let file = root.join("meta/info.json");
     let mut info: Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();

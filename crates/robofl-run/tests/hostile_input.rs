@@ -1,0 +1,59 @@
+//! Generated hostile run configs: every value of the embedded default replaced by
+//! another of any type, or its line removed. Each is parsed and, if it parses, checked
+//! against its model and manifest: refused with a message naming the file, or accepted
+//! with values in range, never a panic.
+
+use proptest::prelude::*;
+use proptest::test_runner::RngSeed;
+use robofl_run::parts::check_config;
+use robofl_run::RunConfig;
+
+const DEFAULT: &str = include_str!("../../../configs/simulate/builtin.toml");
+
+fn value() -> impl Strategy<Value = String> {
+    prop_oneof![
+        any::<i64>().prop_map(|v| v.to_string()),
+        any::<f64>().prop_map(|v| format!("{v:?}")),
+        Just("nan".to_string()),
+        Just("-inf".to_string()),
+        Just("0".to_string()),
+        Just("0.0".to_string()),
+        Just("1e300".to_string()),
+        "\"[a-z0-9-]{0,12}\"",
+        Just("[]".to_string()),
+        Just("[\"robofl\", \"fedavg\"]".to_string()),
+        Just("true".to_string()),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { rng_seed: RngSeed::Fixed(256), failure_persistence: None, ..ProptestConfig::with_cases(256) })]
+
+    #[test]
+    fn damaged_configs_are_refused_by_file_or_accepted_in_range(
+        edits in proptest::collection::vec((any::<prop::sample::Index>(), value()), 1..4),
+        drop in prop::option::of(any::<prop::sample::Index>()),
+    ) {
+        let mut lines: Vec<String> = DEFAULT.lines().map(str::to_string).collect();
+        let assignments: Vec<usize> = (0..lines.len()).filter(|&i| lines[i].contains(" = ")).collect();
+        for (at, v) in edits {
+            let i = assignments[at.index(assignments.len())];
+            let key = lines[i].split(" = ").next().unwrap_or_default().to_string();
+            lines[i] = format!("{key} = {v}");
+        }
+        if let Some(d) = drop {
+            let i = assignments[d.index(assignments.len())];
+            lines.remove(i);
+        }
+        match RunConfig::parse(&lines.join("\n"), "fuzz.toml") {
+            Err(e) => prop_assert!(e.to_string().starts_with("fuzz.toml: "), "{}", e),
+            Ok(c) => {
+                prop_assert!(c.rounds >= 1 && c.local_steps >= 1 && c.lr.is_finite() && c.lr > 0.0);
+                prop_assert!(c.lora.rank >= 1 && c.lora.alpha > 0.0 && (0.0..1.0).contains(&c.lora.dropout));
+                if let Err(e) = check_config(&c) {
+                    prop_assert!(e.to_string().starts_with("fuzz.toml: "), "{}", e);
+                }
+            }
+        }
+    }
+}
