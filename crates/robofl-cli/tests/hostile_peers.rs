@@ -225,8 +225,16 @@ fn hostile_uploads_are_refused_and_leave_the_slot_as_it_was() {
             assert!(text.contains(line), "metrics lack '{line}':\n{text}");
         }
 
+        // A stream cut short before any UploadStatus: the offset its reply announces is
+        // the one UploadStatus then reports, and resuming from it is accepted.
         let good2 = object(&honest_upload(2));
-        assert!(send(&mut rpc, chunks_of(2, &good2, 0, 4096)).await.accepted);
+        let all2 = chunks_of(2, &good2, 0, 1024);
+        let reply = send(&mut rpc, all2[..all2.len() / 2].to_vec()).await;
+        refused(&reply, "resume from byte");
+        let status2 = UploadStatusRequest { round: 2, total: good2.len() as u64, sha256: digest(&good2) };
+        let s = rpc.upload_status(status2).await.unwrap().into_inner();
+        assert_eq!(s.offset, reply.received, "UploadStatus agrees with the short stream's reply");
+        assert!(send(&mut rpc, chunks_of(2, &good2, s.offset as usize, 1024)).await.accepted);
         let mut t;
         loop {
             t = rpc.await_round(AwaitRequest { after_round: 2 }).await.unwrap().into_inner();

@@ -204,9 +204,22 @@ impl Assembler {
         Assembler { bytes: Vec::new(), total: Some(total), limit, round: Some(round), digest: Some(sha256) }
     }
 
-    /// Whether this assembler is collecting the object `(round, total, sha256)`.
-    pub fn is_collecting(&self, round: u32, total: u64, sha256: &[u8]) -> bool {
-        self.round == Some(round) && self.total == Some(total) && self.digest.as_deref() == Some(sha256)
+    /// Whether this assembler is collecting the object `(round, total, sha256)`. A stream
+    /// that broke before its last chunk has not told its digest yet: it is the same object
+    /// if round and size agree, and it takes the announced digest, which its last chunk
+    /// must then carry (so the offset a short stream's reply announced is the one
+    /// `UploadStatus` reports).
+    pub fn is_collecting(&mut self, round: u32, total: u64, sha256: &[u8]) -> bool {
+        if self.round != Some(round) || self.total != Some(total) {
+            return false;
+        }
+        match &self.digest {
+            Some(d) => d.as_slice() == sha256,
+            None => {
+                self.digest = Some(sha256.to_vec());
+                true
+            }
+        }
     }
 
     /// The object, if complete and its digest matches.

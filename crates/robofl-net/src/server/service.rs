@@ -186,9 +186,10 @@ impl Federation for Service {
             return Err(Status::failed_precondition(refusal.to_string()));
         }
         let limit = Self::upload_limit(&board, id);
-        let offset = match board.partials.get(&id) {
-            Some(a) if a.is_collecting(round, total, &sha256) => a.received() as u64,
-            _ => {
+        let held = board.partials.get_mut(&id).and_then(|a| a.is_collecting(round, total, &sha256).then_some(a));
+        let offset = match held {
+            Some(a) => a.received() as u64,
+            None => {
                 board.partials.insert(id, Assembler::announced(limit, round, total, sha256));
                 0
             }
