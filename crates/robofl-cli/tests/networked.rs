@@ -181,3 +181,42 @@ fn a_round_closes_at_its_deadline_and_a_silent_slot_keeps_its_expert() {
     );
     assert!(log.contains("round done round=1 participants=3 failed=1"), "{log}");
 }
+
+/// Failures no retry can mend end the client at once instead of after `--patience`: a
+/// server certificate from a CA that is not the federation's, and a certificate that
+/// holds another slot than `--id`.
+#[test]
+fn a_permanent_failure_ends_the_client_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, base) = tiny_setup(dir.path(), METHOD, 1);
+    let (ours, theirs) = (dir.path().join("certs"), dir.path().join("foreign"));
+    for d in [&ours, &theirs] {
+        let o = robofl().args(["certs", "--clients", "4", "--out"]).arg(d).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let port = free_port();
+    let mut srv = server(&cfg, &ours, &dir.path().join("net"), &format!("127.0.0.1:{port}"));
+    srv.wait_for(&["round open"], LIMIT);
+    let url = format!("https://127.0.0.1:{port}");
+    let cases = [
+        ("an unknown CA", theirs.join("ca.crt"), ours.join("client_0.crt"), ours.join("client_0.key"), "TLS"),
+        (
+            "another slot's certificate",
+            ours.join("ca.crt"),
+            ours.join("client_3.crt"),
+            ours.join("client_3.key"),
+            "slot 3",
+        ),
+    ];
+    for (what, ca, cert, key, reason) in cases {
+        let started = std::time::Instant::now();
+        let mut c =
+            federation_client(METHOD, &url, 0, &cfg, &base, &dir.path().join(format!("state {what}")));
+        c.args(["--patience", "30"]).arg("--ca").arg(ca).arg("--cert").arg(cert).arg("--key").arg(key);
+        let o = c.output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{what}: the client succeeded: {err}");
+        assert!(err.lines().last().unwrap_or_default().contains(reason), "{what}: {err}");
+        assert!(started.elapsed() < Duration::from_secs(20), "{what}: retried for {:?}", started.elapsed());
+    }
+}

@@ -173,8 +173,51 @@ struct Session<'a> {
     uploads_started: usize,
 }
 
-/// Failures worth retrying: the server is away or restarting, or the stream broke.
+/// A certificate the other side does not trust, anywhere in `e`'s chain: no retry can
+/// mend it (a CA that is not the federation's, the server refusing this client's
+/// certificate, a name the server's certificate does not carry).
+fn certificate_refused(e: &(dyn std::error::Error + 'static)) -> Option<String> {
+    use rustls::{AlertDescription as A, Error as E};
+    let mut next = Some(e);
+    while let Some(err) = next {
+        // tokio-rustls wraps rustls's error in an io::Error, whose `source` skips it.
+        let inner = err
+            .downcast_ref::<std::io::Error>()
+            .and_then(|io| io.get_ref())
+            .map(|i| i as &dyn std::error::Error);
+        for candidate in [Some(err), inner].into_iter().flatten() {
+            if let Some(tls) = candidate.downcast_ref::<E>() {
+                let permanent = match tls {
+                    E::InvalidCertificate(_) | E::NoCertificatesPresented => true,
+                    E::AlertReceived(a) => matches!(
+                        a,
+                        A::BadCertificate
+                            | A::UnsupportedCertificate
+                            | A::CertificateRevoked
+                            | A::CertificateExpired
+                            | A::CertificateUnknown
+                            | A::UnknownCA
+                            | A::AccessDenied
+                            | A::CertificateRequired
+                    ),
+                    _ => false,
+                };
+                if permanent {
+                    return Some(tls.to_string());
+                }
+            }
+        }
+        next = err.source();
+    }
+    None
+}
+
+/// Failures worth retrying: the server is away or restarting, or the stream broke — but
+/// never a refused certificate.
 fn transient(status: &Status) -> bool {
+    if certificate_refused(status).is_some() {
+        return false;
+    }
     matches!(
         status.code(),
         Code::Unavailable
@@ -221,7 +264,12 @@ impl Session<'_> {
                     );
                     backoff.wait().await;
                 }
-                Err(s) => return Err(self.fail(format!("{what}: {}", s.message()))),
+                Err(s) => {
+                    let why = certificate_refused(&s)
+                        .map(|r| format!("TLS: {r}"))
+                        .unwrap_or_else(|| s.message().to_string());
+                    return Err(self.fail(format!("{what}: {why}")));
+                }
             }
         }
     }
@@ -347,11 +395,18 @@ async fn connect(url: &str, options: &ClientOptions) -> Result<Channel, NetClien
     loop {
         match endpoint.connect().await {
             Ok(channel) => return Ok(channel),
-            Err(e) if backoff.patient() => {
+            Err(e) => {
+                if let Some(reason) = certificate_refused(&e) {
+                    return Err(fail(format!(
+                        "TLS: {reason} (is this the federation's ca.crt, and this client's certificate?)"
+                    )));
+                }
+                if !backoff.patient() {
+                    return Err(fail(format!("not reachable for {} s: {e}", options.patience.as_secs())));
+                }
                 warn!(server = url, error = %e, retry_ms = backoff.pause.as_millis() as u64, "server not reachable; retrying");
                 backoff.wait().await;
             }
-            Err(e) => return Err(fail(format!("not reachable for {} s: {e}", options.patience.as_secs()))),
         }
     }
 }
@@ -429,6 +484,12 @@ pub async fn run_client(
             .await?
             .into_inner();
         if ticket.finished {
+            if accepted == 0 && last == 0 && pending.is_none() {
+                return Err(session.fail(format!(
+                    "the federation is already over (it ran {} rounds); this client took no part",
+                    reg.rounds
+                )));
+            }
             info!(client = id, "the federation is over");
             return Ok(accepted);
         }

@@ -24,10 +24,33 @@ pub struct ServeArgs {
     /// Seed of each connection's flow-matching noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Websocket sessions served at once (more are answered 503).
+    #[arg(long, default_value_t = 32, value_parser = super::flags::at_least_one)]
+    max_connections: usize,
+    /// Seconds a peer has to finish its websocket upgrade (or health check).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
+    handshake_timeout: u64,
+    /// Seconds a session may go without a request before it is closed (0: never).
+    #[arg(long, default_value_t = 600)]
+    idle_timeout: u64,
+    /// Largest frame a client may send, in MiB (a larger one is answered with the reason
+    /// and close code 1009).
+    #[arg(long, default_value_t = 16, value_parser = super::flags::at_least_one)]
+    max_frame_mib: usize,
 }
 
 pub fn serve(args: ServeArgs) -> Result<()> {
-    let ServeArgs { base, adapter, host, port, seed } = args;
+    let ServeArgs {
+        base,
+        adapter,
+        host,
+        port,
+        seed,
+        max_connections,
+        handshake_timeout,
+        idle_timeout,
+        max_frame_mib,
+    } = args;
     let device = robofl_model::default_device();
     let policy = robofl_serve::ServedPolicy::load(&base, adapter.as_deref(), &device)?;
     let listener = std::net::TcpListener::bind((host.as_str(), port))
@@ -47,7 +70,14 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         io.action_dim
     );
     std::io::stdout().flush()?;
-    let config = robofl_serve::ServerConfig { seed, ..Default::default() };
+    let config = robofl_serve::ServerConfig {
+        seed,
+        max_connections,
+        max_handshakes: 2 * max_connections,
+        handshake_timeout: std::time::Duration::from_secs(handshake_timeout),
+        idle_timeout: (idle_timeout > 0).then(|| std::time::Duration::from_secs(idle_timeout)),
+        max_frame_bytes: max_frame_mib << 20,
+    };
     robofl_serve::serve(listener, policy, config, |line| eprintln!("{line}"))?;
     Ok(())
 }

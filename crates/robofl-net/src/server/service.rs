@@ -186,7 +186,8 @@ impl Federation for Service {
             return Err(Status::failed_precondition(refusal.to_string()));
         }
         let limit = Self::upload_limit(&board, id);
-        let held = board.partials.get_mut(&id).and_then(|a| a.is_collecting(round, total, &sha256).then_some(a));
+        let held =
+            board.partials.get_mut(&id).and_then(|a| a.is_collecting(round, total, &sha256).then_some(a));
         let offset = match held {
             Some(a) => a.received() as u64,
             None => {
