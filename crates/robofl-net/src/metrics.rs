@@ -45,6 +45,9 @@ pub struct Metrics {
     pub wire_bytes: Family<DirectionLabel, Counter>,
     pub uploads_accepted: Family<ClientLabel, Counter>,
     pub rejections: Family<ReasonLabel, Counter>,
+    /// Connections dropped before they became a TLS session, by reason (`timeout`,
+    /// `refused`, `capacity`).
+    pub handshake_failures: Family<ReasonLabel, Counter>,
     pub round_seconds: Histogram,
     pub aggregate_seconds: Gauge<f64, AtomicU64>,
     pub server_step_seconds: Gauge<f64, AtomicU64>,
@@ -62,6 +65,7 @@ impl Metrics {
             wire_bytes: Family::default(),
             uploads_accepted: Family::default(),
             rejections: Family::default(),
+            handshake_failures: Family::default(),
             round_seconds: Histogram::new(exponential_buckets(0.05, 2.0, 16)),
             aggregate_seconds: Gauge::default(),
             server_step_seconds: Gauge::default(),
@@ -79,6 +83,11 @@ impl Metrics {
         registry.register("wire_bytes", "Bytes on the server's TCP connections", m.wire_bytes.clone());
         registry.register("uploads_accepted", "Uploads accepted per client", m.uploads_accepted.clone());
         registry.register("upload_rejections", "Uploads refused, by reason", m.rejections.clone());
+        registry.register(
+            "tls_handshake_failures",
+            "Connections dropped before a TLS session, by reason",
+            m.handshake_failures.clone(),
+        );
         registry.register("round_seconds", "Wall time per round", m.round_seconds.clone());
         registry.register(
             "aggregate_seconds",
@@ -108,6 +117,10 @@ impl Metrics {
 
     pub fn client(id: usize) -> ClientLabel {
         ClientLabel { client: id.to_string() }
+    }
+
+    pub fn handshake_failed(&self, reason: &str) {
+        self.handshake_failures.get_or_create(&ReasonLabel { reason: reason.into() }).inc();
     }
 
     pub fn reject(&self, reason: &str) {

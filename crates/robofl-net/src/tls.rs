@@ -4,6 +4,7 @@
 //! needs no list of clients, and a client cannot claim any slot but its own.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use rcgen::{
     BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer,
@@ -136,6 +137,39 @@ pub fn server_tls(ca: &Path, cert: &Path, key: &Path) -> Result<ServerTlsConfig,
     Ok(ServerTlsConfig::new()
         .identity(Identity::from_pem(read(cert)?, read(key)?))
         .client_ca_root(Certificate::from_pem(read(ca)?)))
+}
+
+/// The server's TLS acceptor, for accepting connections itself (see
+/// [`crate::server::counted::tls_incoming`]): its certificate, and client certificates
+/// required and verified against the federation's CA; HTTP/2 by ALPN, as gRPC needs.
+pub fn server_acceptor(ca: &Path, cert: &Path, key: &Path) -> Result<tokio_rustls::TlsAcceptor, CertError> {
+    use rustls::pki_types::pem::PemObject;
+    use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+    let pem_error = |file: &Path, e: &dyn std::fmt::Display| file_error(file, e);
+    let chain: Vec<CertificateDer<'static>> = CertificateDer::pem_slice_iter(read(cert)?.as_bytes())
+        .collect::<Result<_, _>>()
+        .map_err(|e| pem_error(cert, &e))?;
+    let private = PrivateKeyDer::from_pem_slice(read(key)?.as_bytes()).map_err(|e| pem_error(key, &e))?;
+    let mut roots = rustls::RootCertStore::empty();
+    for c in CertificateDer::pem_slice_iter(read(ca)?.as_bytes()) {
+        roots.add(c.map_err(|e| pem_error(ca, &e))?).map_err(|e| pem_error(ca, &e))?;
+    }
+    // The provider tonic itself uses (ring); aws-lc-rs would bring post-quantum key
+    // exchange and a C build.
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let verifier =
+        rustls::server::WebPkiClientVerifier::builder_with_provider(Arc::new(roots), provider.clone())
+            .build()
+            .map_err(|e| pem_error(ca, &e))?;
+    let mut config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .map_err(|e| pem_error(cert, &e))?
+        .with_client_cert_verifier(verifier)
+        .with_single_cert(chain, private)
+        .map_err(|e| pem_error(cert, &e))?;
+    config.alpn_protocols = vec![b"h2".to_vec()];
+    Ok(tokio_rustls::TlsAcceptor::from(Arc::new(config)))
 }
 
 /// A client's TLS: the CA it trusts, the name the server's certificate must carry, and the

@@ -8,7 +8,9 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use robofl_federation::engine::RoundRecord;
-use robofl_net::server::{counted_incoming, Auth, NetTransport, ServerSettings, Service, Shared};
+use robofl_net::server::{
+    counted_incoming, tls_incoming, Auth, HandshakeLimits, NetTransport, ServerSettings, Service, Shared,
+};
 use robofl_net::tls;
 use robofl_run::run_dir::{claim_run_dir, RoundLog};
 use robofl_run::{run_federation, FederationParts, Progress, RunConfig};
@@ -45,6 +47,12 @@ pub struct ServerArgs {
     /// Serve Prometheus metrics on this address (`GET /metrics`, plain HTTP).
     #[arg(long)]
     metrics: Option<String>,
+    /// Seconds a connection has to complete its TLS handshake before it is dropped.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    handshake_timeout: u64,
+    /// TLS handshakes in progress at once; a connection past it is closed at once.
+    #[arg(long, default_value_t = 64, value_parser = super::flags::at_least_one)]
+    max_handshakes: usize,
     #[command(flatten)]
     tls: TlsArgs,
 }
@@ -58,7 +66,7 @@ pub fn server(args: ServerArgs) -> Result<()> {
     } else {
         let (ca, cert, key) =
             args.tls.files(args.tls.certs.join(tls::SERVER_CERT), args.tls.certs.join(tls::SERVER_KEY));
-        Some(tls::server_tls(&ca, &cert, &key).context(
+        Some(tls::server_acceptor(&ca, &cert, &key).context(
             "TLS credentials (make them with `robofl certs`, or pass --insecure for a local plain-text test)",
         )?)
     };
@@ -108,14 +116,25 @@ pub fn server(args: ServerArgs) -> Result<()> {
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let service = robofl_net::proto::federation_server::FederationServer::new(Service(shared.clone()))
         .max_decoding_message_size(64 << 20);
-    let mut builder = tonic::transport::Server::builder();
-    if let Some(tls) = tls_config {
-        builder = builder.tls_config(tls)?;
-    }
-    let incoming = counted_incoming(listener, shared.metrics.clone());
-    let server = runtime.spawn(builder.add_service(service).serve_with_incoming_shutdown(incoming, async {
+    let routes = tonic::transport::Server::builder().add_service(service);
+    let stopped = async {
         stopped.await.ok();
-    }));
+    };
+    let metrics = shared.metrics.clone();
+    let server = match tls_config {
+        Some(acceptor) => {
+            let limits = HandshakeLimits {
+                timeout: Duration::from_secs(args.handshake_timeout),
+                max_pending: args.max_handshakes,
+            };
+            let _entered = runtime.enter();
+            let incoming = tls_incoming(listener, acceptor, metrics, limits);
+            runtime.spawn(routes.serve_with_incoming_shutdown(incoming, stopped))
+        }
+        None => {
+            runtime.spawn(routes.serve_with_incoming_shutdown(counted_incoming(listener, metrics), stopped))
+        }
+    };
     let mut transport = NetTransport::new(shared.clone());
     // `wire.jsonl`: wire bytes against logical payload per round (of this server process).
     let mut wire_log = RoundLog::continuing(&method_dir.join("wire.jsonl"));

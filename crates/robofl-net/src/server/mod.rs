@@ -17,6 +17,6 @@ pub mod service;
 pub mod transport;
 
 pub use board::{Auth, ServerSettings, Shared};
-pub use counted::{counted_incoming, CountedStream};
+pub use counted::{counted_incoming, tls_incoming, CountedStream, HandshakeLimits};
 pub use service::Service;
 pub use transport::{NetTransport, WireRound};
