@@ -37,6 +37,37 @@ pub enum AdapterKind {
     },
 }
 
+/// An adapter kind that cannot be built (from a file or a peer, never trusted).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AdapterKindError {
+    #[error("{0}")]
+    Lora(#[from] crate::lora::LoraConfigError),
+    #[error("experts: {0} must be at least 1")]
+    Experts(usize),
+    #[error("top_k: {top_k} must be in 1..={experts}")]
+    TopK { top_k: usize, experts: usize },
+}
+
+impl AdapterKind {
+    /// Whether this kind can be attached to modules no narrower than `narrowest`.
+    pub fn check(&self, narrowest: usize) -> Result<(), AdapterKindError> {
+        match self {
+            AdapterKind::None => Ok(()),
+            AdapterKind::Lora(lora) => Ok(lora.check(narrowest)?),
+            AdapterKind::Experts { lora, experts, top_k, .. } => {
+                lora.check(narrowest)?;
+                if *experts == 0 {
+                    return Err(AdapterKindError::Experts(*experts));
+                }
+                if *top_k == 0 || top_k > experts {
+                    return Err(AdapterKindError::TopK { top_k: *top_k, experts: *experts });
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
 #[derive(Module, Debug)]
 pub struct AdaptedLinear {
     pub base: Dense,

@@ -26,7 +26,7 @@ pub mod pcea;
 pub mod router;
 pub mod tensor_store;
 
-pub use adapted_linear::{AdaptedLinear, AdapterKind};
+pub use adapted_linear::{AdaptedLinear, AdapterKind, AdapterKindError};
 pub use context::{ForwardContext, RouteRecord};
 pub use dense::Dense;
 pub use expert_bank::ExpertBank;

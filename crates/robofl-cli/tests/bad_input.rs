@@ -171,3 +171,49 @@ fn two_identical_runs_write_identical_files() {
         assert!(x == y, "{} differs between two identical runs", f.display());
     }
 }
+
+/// An adapter file whose metadata asks for an adapter that cannot be built (top-k 0 of
+/// its experts, rank 0, NaN α) is refused naming the file and the field; a tensor of the
+/// wrong shape is refused naming the file and the tensor.
+#[test]
+fn a_damaged_adapter_file_is_refused_by_file_and_field() {
+    use robofl_adapters::{tensor_store, HostTensor};
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("base");
+    common::pretrain_tiny_base(&base);
+    let trained = dir.path().join("lora");
+    let o = robofl()
+        .args(["train", "--steps", "1", "--batch-size", "2", "--episodes", "1", "--rank", "2", "--base"])
+        .arg(&base)
+        .arg("--out")
+        .arg(&trained)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (tensors, meta) = tensor_store::load(&trained.join("adapter.safetensors")).unwrap();
+    let kinds = [
+        (r#"{"kind":"experts","rank":2,"alpha":4.0,"dropout":0.0,"experts":2,"top_k":0}"#, "top_k"),
+        (r#"{"kind":"lora","rank":0,"alpha":4.0,"dropout":0.0}"#, "rank"),
+        (r#"{"kind":"lora","rank":2,"alpha":-4.0,"dropout":0.0}"#, "alpha"),
+    ];
+    for (i, (kind, field)) in kinds.iter().enumerate() {
+        let mut meta = meta.clone();
+        meta.insert("adapter".into(), kind.to_string());
+        let file = dir.path().join(format!("bad{i}.safetensors"));
+        tensor_store::save(&file, &tensors, &meta).unwrap();
+        let file_arg = file.display().to_string();
+        let base_arg = base.display().to_string();
+        refused(
+            &["eval", "--base", &base_arg, "--adapter", &file_arg, "--episodes", "1"],
+            &[&file_arg, field],
+        );
+    }
+    let mut reshaped = tensors.clone();
+    let (key, t) =
+        reshaped.iter_mut().find(|(k, _)| k.ends_with("lora.lora_a")).map(|(k, t)| (k.clone(), t)).unwrap();
+    *t = HostTensor::new(vec![t.data.len()], t.data.clone());
+    let file = dir.path().join("reshaped.safetensors");
+    tensor_store::save(&file, &reshaped, &meta).unwrap();
+    let (file_arg, base_arg) = (file.display().to_string(), base.display().to_string());
+    refused(&["eval", "--base", &base_arg, "--adapter", &file_arg, "--episodes", "1"], &[&file_arg, &key]);
+}

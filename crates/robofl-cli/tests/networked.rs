@@ -108,6 +108,9 @@ fn a_networked_federation_survives_crashes_and_ends_where_simulate_ends() {
         let a = tensor_store::load(&sim.join(METHOD).join("deployment").join(file)).unwrap().0;
         let b = tensor_store::load(&net.join(METHOD).join("deployment").join(file)).unwrap().0;
         assert_eq!(a, b, "{file}: the networked federation deploys different weights");
+        // Same config and seed, same bytes, whichever transport carried the rounds.
+        let bytes = |dir: &Path| std::fs::read(dir.join(METHOD).join("deployment").join(file)).unwrap();
+        assert!(bytes(&sim) == bytes(&net), "{file}: the same weights in different bytes");
     }
     let rounds = std::fs::read_to_string(net.join(METHOD).join("rounds.jsonl")).unwrap();
     assert_eq!(rounds.lines().count(), 2);

@@ -19,6 +19,8 @@ pub enum ClientError {
     Misaddressed { client: ClientId, addressed: ClientId },
     #[error("client {client}: round {round} download: {source}")]
     Download { client: ClientId, round: usize, source: TensorStoreError },
+    #[error("client {client}: round {round} download: adapter kind: {source}")]
+    AdapterKind { client: ClientId, round: usize, source: robofl_adapters::AdapterKindError },
     #[error("client {client}: round {round} local training: {source}")]
     Training { client: ClientId, round: usize, source: robofl_model::trainer::NonFinite },
 }
@@ -71,6 +73,11 @@ impl Client {
             return Err(ClientError::Misaddressed { client: self.id, addressed: download.client });
         }
         let started = Instant::now();
+        // The server's word for what to train is checked like any other input.
+        download
+            .adapter_kind
+            .check(self.learner.config().narrowest_adapted_width())
+            .map_err(|source| ClientError::AdapterKind { client: self.id, round: download.round, source })?;
         let round_seed = derive_seed(self.seed, &format!("client{}/round{}", self.id, download.round));
         self.learner.set_kind(&download.adapter_kind, round_seed);
         self.learner.load(&download.adapter, &download.head).map_err(|source| ClientError::Download {

@@ -84,6 +84,9 @@ impl MoeCheckpoint {
         }
         let model_config = ModelConfig::parse(field("model_config")?, &name)
             .map_err(|e| bad("model_config", e.to_string()))?;
+        adapter_kind
+            .check(model_config.narrowest_adapted_width())
+            .map_err(|e| bad("adapter", e.to_string()))?;
         Ok(MoeCheckpoint {
             method: field("method")?.clone(),
             round: field("round")?.parse().map_err(|_| bad("round", "is not a number".into()))?,

@@ -117,6 +117,8 @@ pub fn load_adapter(
         .get("adapter")
         .and_then(|s| serde_json::from_str(s).ok())
         .ok_or_else(|| invalid(file, "metadata 'adapter' is missing or unreadable"))?;
+    kind.check(config.narrowest_adapted_width())
+        .map_err(|e| invalid(file, format!("metadata 'adapter': {e}")))?;
     let model = model.with_adapters(&kind, 0);
     let model = tensor_store::apply(model, &tensors, |p| is_adapter_path(p) || is_action_head_path(p))
         .map_err(|e| invalid(file, e.to_string()))?;
