@@ -217,3 +217,51 @@ fn a_damaged_adapter_file_is_refused_by_file_and_field() {
     let (file_arg, base_arg) = (file.display().to_string(), base.display().to_string());
     refused(&["eval", "--base", &base_arg, "--adapter", &file_arg, "--episodes", "1"], &[&file_arg, &key]);
 }
+
+/// A model config (TOML) with a size that would build an empty tensor or divide by zero,
+/// or a non-positive norm ε, is refused naming the file and the field.
+#[test]
+fn every_bad_model_size_is_refused_by_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = include_str!("../../../configs/models/tiny.toml");
+    let cases = [
+        "num_layers",
+        "num_heads",
+        "head_dim",
+        "num_kv_heads",
+        "image_size",
+        "patch_size",
+        "latent_grid",
+        "latent_dim",
+        "state_dim",
+        "action_dim",
+        "chunk_size",
+        "history_stride",
+        "max_instruction_tokens",
+        "inference_steps",
+        "hidden",
+        "mlp",
+        "rms_eps",
+    ];
+    for key in cases {
+        let mut done = false;
+        let text: Vec<String> = tiny
+            .lines()
+            .map(|l| {
+                if !done && l.split(" = ").next() == Some(key) {
+                    done = true;
+                    format!("{key} = 0")
+                } else {
+                    l.to_string()
+                }
+            })
+            .collect();
+        assert!(done, "tiny.toml has no '{key}'");
+        let file = dir.path().join(format!("{key}.toml"));
+        std::fs::write(&file, text.join("\n")).unwrap();
+        let out = dir.path().join(format!("out-{key}"));
+        let (file_arg, out_arg) = (file.display().to_string(), out.display().to_string());
+        refused(&["pretrain", "--model", &file_arg, "--out", &out_arg, "--steps", "1"], &[&file_arg, key]);
+        assert!(!out.exists(), "{key} = 0: a checkpoint was written");
+    }
+}

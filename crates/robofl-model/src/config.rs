@@ -111,8 +111,29 @@ impl ModelConfig {
     fn validate(&self, file: &str) -> Result<(), ConfigError> {
         let bad =
             |field, message: String| Err(ConfigError::Invalid { file: file.to_string(), field, message });
-        if self.num_layers == 0 {
-            return bad("num_layers", "must be at least 1".into());
+        let sizes: [(&'static str, usize); 16] = [
+            ("num_layers", self.num_layers),
+            ("num_heads", self.num_heads),
+            ("head_dim", self.head_dim),
+            ("und.hidden", self.und.hidden),
+            ("und.mlp", self.und.mlp),
+            ("gen.hidden", self.gen.hidden),
+            ("gen.mlp", self.gen.mlp),
+            ("act.hidden", self.act.hidden),
+            ("act.mlp", self.act.mlp),
+            ("max_instruction_tokens", self.max_instruction_tokens),
+            ("image_size", self.image_size),
+            ("patch_size", self.patch_size),
+            ("latent_dim", self.latent_dim),
+            ("state_dim", self.state_dim),
+            ("action_dim", self.action_dim),
+            ("history_stride", self.history_stride),
+        ];
+        if let Some((field, _)) = sizes.iter().find(|(_, v)| *v == 0) {
+            return bad(field, "must be at least 1".into());
+        }
+        if !(self.rms_eps.is_finite() && self.rms_eps > 0.0) {
+            return bad("rms_eps", format!("{} must be finite and greater than 0", self.rms_eps));
         }
         if self.num_kv_heads == 0 || !self.num_heads.is_multiple_of(self.num_kv_heads) {
             return bad("num_kv_heads", format!("must divide num_heads = {}", self.num_heads));
