@@ -265,3 +265,18 @@ fn every_bad_model_size_is_refused_by_file_and_field() {
         assert!(!out.exists(), "{key} = 0: a checkpoint was written");
     }
 }
+
+/// A manifest that names a task the benchmark does not have is refused naming the
+/// manifest file and the task, before the run directory exists.
+#[test]
+fn a_manifest_with_an_unknown_task_is_refused_by_file_and_task() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("silos.toml");
+    let text =
+        include_str!("../../../configs/manifests/builtin.toml").replace("\"reach_red\"", "\"reach_purple\"");
+    std::fs::write(&manifest, text).unwrap();
+    let out = dir.path().join("run");
+    let (m, o) = (manifest.display().to_string(), out.display().to_string());
+    refused(&["simulate", "--manifest", &m, "--out", &o], &[&m, "reach_purple"]);
+    assert!(!out.exists(), "the run directory was written");
+}

@@ -49,6 +49,9 @@ pub struct Manifest {
     pub task_count: usize,
     pub clients: Vec<ClientSilo>,
     pub server: ServerGroup,
+    /// Where the manifest was read from (a file, or `NAME (embedded)`), for errors.
+    #[serde(skip)]
+    pub source: String,
 }
 
 /// Who owns a task.
@@ -107,9 +110,10 @@ impl Manifest {
     }
 
     pub fn parse(text: &str, file: &str) -> Result<Self, ManifestError> {
-        let m: Manifest = crate::toml_file::from_str(text)
+        let mut m: Manifest = crate::toml_file::from_str(text)
             .map_err(|message| ManifestError::Parse { file: file.to_string(), message })?;
         m.validate(file)?;
+        m.source = file.to_string();
         Ok(m)
     }
 
@@ -163,14 +167,19 @@ impl Manifest {
     pub fn check_against<'a>(&self, tasks: impl IntoIterator<Item = &'a str>) -> Result<(), ManifestError> {
         let owners = self.owners();
         let known: Vec<&str> = tasks.into_iter().collect();
-        for t in &known {
-            if !owners.contains_key(*t) {
-                return Err(ManifestError::Missing { file: self.name.clone(), task: t.to_string() });
+        // A misspelt task is named as such before the task it stands for goes missing.
+        for (t, owner) in &owners {
+            if !known.contains(&t.as_str()) {
+                return Err(ManifestError::Unknown {
+                    file: self.source.clone(),
+                    task: t.clone(),
+                    owner: *owner,
+                });
             }
         }
-        for (t, owner) in owners {
-            if !known.contains(&t.as_str()) {
-                return Err(ManifestError::Unknown { file: self.name.clone(), task: t, owner });
+        for t in &known {
+            if !owners.contains_key(*t) {
+                return Err(ManifestError::Missing { file: self.source.clone(), task: t.to_string() });
             }
         }
         Ok(())

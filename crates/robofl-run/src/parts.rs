@@ -180,8 +180,13 @@ pub fn check_config(config: &RunConfig) -> Result<(), RunError> {
         message: format!("{key}: {e}"),
     };
     let model = ModelConfig::load(&config.model).map_err(|e| named("model", &e))?;
-    let clients = Manifest::load(&config.manifest).map_err(|e| named("manifest", &e))?.num_clients();
-    check_against(config, &model, clients)
+    let manifest = Manifest::load(&config.manifest).map_err(|e| named("manifest", &e))?;
+    if config.dataset.is_none() {
+        // The built-in suite's task names cost nothing to know; a dataset's are read later.
+        let suite = robofl_data::TaskSuite::builtin();
+        manifest.check_against(suite.tasks.iter().map(|t| t.name.as_str()))?;
+    }
+    check_against(config, &model, manifest.num_clients())
 }
 
 /// What the config may only ask of this model and manifest: a rank no wider than the
