@@ -3,7 +3,6 @@
 //! handshakes past `--max-handshakes` are closed at once, silent ones after
 //! `--handshake-timeout` — and both kinds are counted on `/metrics`.
 
-use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -14,16 +13,7 @@ use robofl_net::tls;
 use tonic::transport::Channel;
 
 mod common;
-use common::{free_port, robofl, tiny_setup, Watched};
-
-fn metrics(port: u16) -> String {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    write!(s, "GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").unwrap();
-    let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
-    text
-}
+use common::{free_port, metrics, robofl, tiny_setup, Watched};
 
 /// Whether slot 0's credentials get a `Register` answered.
 async fn registers(url: &str, certs: &std::path::Path) -> bool {

@@ -4,7 +4,6 @@
 //! still accepted afterwards, both rounds close with all four participants, and the
 //! metrics endpoint counts each refusal by reason.
 
-use std::io::{Read, Write};
 use std::path::Path;
 use std::time::Duration;
 
@@ -18,7 +17,7 @@ use robofl_net::wire::{chunks_of, decode_download, digest, encode_upload, Assemb
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 
 mod common;
-use common::{federation_client, free_port, robofl, tiny_setup, Watched};
+use common::{federation_client, free_port, metrics, robofl, tiny_setup, Watched};
 
 const METHOD: &str = "mosaic";
 const LIMIT: Duration = Duration::from_secs(240);
@@ -55,15 +54,6 @@ async fn round_after(rpc: &mut FederationClient<Channel>, after: u32) -> u32 {
         }
     }
     panic!("no round after {after}");
-}
-
-fn metrics(port: u16) -> String {
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    write!(s, "GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").unwrap();
-    let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
-    text
 }
 
 fn refused(reply: &UploadReply, because: &str) {

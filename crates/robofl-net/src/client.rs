@@ -8,7 +8,7 @@
 //! unreachable is retried with backoff.
 
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use robofl_federation::client::Client;
 use robofl_federation::state::StateBlob;
@@ -20,6 +20,7 @@ use tracing::{info, warn};
 
 use crate::proto::federation_client::FederationClient;
 use crate::proto::{AwaitRequest, Chunk, DownloadRequest, RegisterRequest, UploadStatusRequest};
+use crate::retry::{certificate_refused, transient, Backoff, FIRST_BACKOFF};
 use crate::wire::{chunks_of, decode_download, digest, encode_upload, Assembler, CHUNK_BYTES};
 use crate::CLIENT_HEADER;
 
@@ -60,32 +61,6 @@ impl Default for ClientOptions {
             patience: Duration::from_secs(120),
             exit_after_upload_chunks: None,
         }
-    }
-}
-
-const FIRST_BACKOFF: Duration = Duration::from_millis(100);
-const MAX_BACKOFF: Duration = Duration::from_secs(5);
-
-/// Exponential backoff (100 ms doubling to 5 s) while the server has been away for less
-/// than the client's patience.
-struct Backoff {
-    since: Instant,
-    pause: Duration,
-    patience: Duration,
-}
-
-impl Backoff {
-    fn new(patience: Duration) -> Self {
-        Backoff { since: Instant::now(), pause: FIRST_BACKOFF, patience }
-    }
-
-    fn patient(&self) -> bool {
-        self.since.elapsed() < self.patience
-    }
-
-    async fn wait(&mut self) {
-        tokio::time::sleep(self.pause).await;
-        self.pause = (self.pause * 2).min(MAX_BACKOFF);
     }
 }
 
@@ -171,62 +146,6 @@ struct Session<'a> {
     rpc: FederationClient<Channel>,
     options: &'a ClientOptions,
     uploads_started: usize,
-}
-
-/// A certificate the other side does not trust, anywhere in `e`'s chain: no retry can
-/// mend it (a CA that is not the federation's, the server refusing this client's
-/// certificate, a name the server's certificate does not carry).
-fn certificate_refused(e: &(dyn std::error::Error + 'static)) -> Option<String> {
-    use rustls::{AlertDescription as A, Error as E};
-    let mut next = Some(e);
-    while let Some(err) = next {
-        // tokio-rustls wraps rustls's error in an io::Error, whose `source` skips it.
-        let inner = err
-            .downcast_ref::<std::io::Error>()
-            .and_then(|io| io.get_ref())
-            .map(|i| i as &dyn std::error::Error);
-        for candidate in [Some(err), inner].into_iter().flatten() {
-            if let Some(tls) = candidate.downcast_ref::<E>() {
-                let permanent = match tls {
-                    E::InvalidCertificate(_) | E::NoCertificatesPresented => true,
-                    E::AlertReceived(a) => matches!(
-                        a,
-                        A::BadCertificate
-                            | A::UnsupportedCertificate
-                            | A::CertificateRevoked
-                            | A::CertificateExpired
-                            | A::CertificateUnknown
-                            | A::UnknownCA
-                            | A::AccessDenied
-                            | A::CertificateRequired
-                    ),
-                    _ => false,
-                };
-                if permanent {
-                    return Some(tls.to_string());
-                }
-            }
-        }
-        next = err.source();
-    }
-    None
-}
-
-/// Failures worth retrying: the server is away or restarting, or the stream broke — but
-/// never a refused certificate.
-fn transient(status: &Status) -> bool {
-    if certificate_refused(status).is_some() {
-        return false;
-    }
-    matches!(
-        status.code(),
-        Code::Unavailable
-            | Code::Unknown
-            | Code::Cancelled
-            | Code::DeadlineExceeded
-            | Code::Aborted
-            | Code::Internal
-    )
 }
 
 impl Session<'_> {

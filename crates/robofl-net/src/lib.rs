@@ -14,6 +14,7 @@
 
 pub mod client;
 pub mod metrics;
+mod retry;
 pub mod server;
 pub mod tls;
 pub mod wire;
