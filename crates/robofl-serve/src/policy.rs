@@ -2,7 +2,7 @@
 //! checkpoint's [`PolicyIo`] (keys, image size, normalization, delta actions).
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use rand_chacha::ChaCha8Rng;
@@ -27,6 +27,8 @@ pub enum PolicyError {
     PolicyIo(#[from] robofl_data::io::PolicyIoError),
     #[error("model config: {0}")]
     Config(#[from] robofl_model::config::ConfigError),
+    #[error("{file}: {message}")]
+    Contract { file: PathBuf, message: String },
 }
 
 /// Why one request could not be answered (sent back to the client).
@@ -48,6 +50,29 @@ pub struct ServedPolicy {
 /// when the client sends none).
 pub type ViewHistory = Vec<Option<Vec<u8>>>;
 
+/// A contract read from a file must fit the model it is served with: one image key per
+/// view slot, the model's image size, widths no wider than the model's (a mismatch would
+/// otherwise reach the batcher's shape checks while the serving lock is held).
+fn check_contract(io: &PolicyIo, model: &robofl_model::ModelConfig) -> Result<(), String> {
+    if io.image_keys.len() != model.num_views() {
+        return Err(format!(
+            "{} image keys for the model's {} view slots",
+            io.image_keys.len(),
+            model.num_views()
+        ));
+    }
+    if io.image_size != model.image_size {
+        return Err(format!("image_size {} for a model of {}", io.image_size, model.image_size));
+    }
+    if io.state_dim > model.state_dim || io.action_dim > model.action_dim {
+        return Err(format!(
+            "state width {} / action width {} exceed the model's {} / {}",
+            io.state_dim, io.action_dim, model.state_dim, model.action_dim
+        ));
+    }
+    Ok(())
+}
+
 impl ServedPolicy {
     /// The base in `base_dir`, with the adapter at `adapter` (a file, or a directory
     /// holding `adapter.safetensors`) if given. The I/O contract is the adapter's
@@ -59,18 +84,23 @@ impl ServedPolicy {
         if let Some(a) = adapter {
             let file = if a.is_dir() { a.join(ADAPTER_FILE) } else { a.to_path_buf() };
             model = checkpoint::load_adapter(&file, model)?.0;
-            io = PolicyIo::load(file.parent().unwrap_or(Path::new(".")))?;
+            let dir = file.parent().unwrap_or(Path::new(".")).to_path_buf();
+            io = PolicyIo::load(&dir)?.map(|io| (io, dir));
             source = file.display().to_string();
         }
+        if io.is_none() {
+            io = PolicyIo::load(base_dir)?.map(|io| (io, base_dir.to_path_buf()));
+        }
         let io = match io {
-            Some(io) => io,
-            None => match PolicyIo::load(base_dir)? {
-                Some(io) => io,
-                None => {
-                    let suite = model.config.frame_spec()?;
-                    PolicyIo::builtin(suite.image_size, &suite.views)
-                }
-            },
+            Some((io, dir)) => {
+                check_contract(&io, &model.config)
+                    .map_err(|message| PolicyError::Contract { file: dir.join(POLICY_IO_FILE), message })?;
+                io
+            }
+            None => {
+                let suite = model.config.frame_spec()?;
+                PolicyIo::builtin(suite.image_size, &suite.views)
+            }
         };
         // Only the widths and the image size are read from the layout when serving.
         let spec = model.config.frame_spec_for_dataset();

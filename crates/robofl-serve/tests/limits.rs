@@ -101,3 +101,21 @@ fn strangers_cannot_lock_the_policy_server_out() {
     assert_eq!(close_code(&mut idle), Some(CloseCode::Away));
     assert!(started.elapsed() >= Duration::from_millis(1500), "closed before the idle timeout");
 }
+
+/// A `policy_io.json` that does not fit the model (fewer image keys than view slots) is
+/// refused when the policy loads, naming the file, instead of reaching the batcher's
+/// shape check under the serving lock on the first request.
+#[test]
+fn a_contract_that_does_not_fit_the_model_is_refused_at_load() {
+    let device = robofl_model::default_device();
+    let dir = tempfile::tempdir().unwrap();
+    let config = ModelConfig::preset("tiny").unwrap();
+    let model = WorldActionModel::new(&config, &AdapterKind::None, 0, &device);
+    checkpoint::save_base(&dir.path().join(checkpoint::BASE_FILE), &model).unwrap();
+    let spec = config.frame_spec().unwrap();
+    let mut io = robofl_data::io::PolicyIo::builtin(spec.image_size, &spec.views);
+    io.image_keys.pop();
+    io.save(dir.path()).unwrap();
+    let err = ServedPolicy::load(dir.path(), None, &device).err().expect("refused").to_string();
+    assert!(err.contains("policy_io.json") && err.contains("view slots"), "{err}");
+}
