@@ -51,6 +51,10 @@ pub struct ModelConfig {
     pub history_stride: usize,
     /// Explicit Euler steps of the flow-matching sampler.
     pub inference_steps: usize,
+    /// The real InternVLA-A1 architecture's own sizes (vision tower, M-RoPE, special
+    /// tokens, generation-path convolutions); absent for the stand-in presets.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone: Option<crate::internvla::BackboneConfig>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -155,6 +159,13 @@ impl ModelConfig {
         }
         if self.vocab_size < 2 {
             return bad("vocab_size", "needs padding plus one word".into());
+        }
+        if let Some(backbone) = &self.backbone {
+            backbone.validate(self).map_err(|(field, message)| ConfigError::Invalid {
+                file: file.to_string(),
+                field,
+                message,
+            })?;
         }
         Ok(())
     }

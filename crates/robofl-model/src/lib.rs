@@ -16,6 +16,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod flow_matching;
+pub mod internvla;
 pub mod model;
 pub mod mot;
 pub mod norm;

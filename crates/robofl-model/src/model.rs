@@ -250,7 +250,7 @@ impl WorldActionModel {
         let device = obs.state.device();
         let bias = attention_bias(&blocks, &blocks, &valid, &device);
         for layer in &self.layers {
-            segments = layer.forward(segments, None, bias.clone(), ctx).0;
+            segments = layer.forward(segments, None, bias.clone(), None, ctx).0;
         }
         // Segments: U, G, A (state, actions).
         let gen = segments[1].1.clone();
@@ -289,7 +289,7 @@ impl WorldActionModel {
         let bias = attention_bias(&blocks, &blocks, &valid, &device);
         let mut kv = Vec::with_capacity(self.layers.len());
         for layer in &self.layers {
-            let (next, layer_kv) = layer.forward(segments, None, bias.clone(), ctx);
+            let (next, layer_kv) = layer.forward(segments, None, bias.clone(), None, ctx);
             segments = next;
             kv.push(layer_kv);
         }
@@ -321,7 +321,7 @@ impl WorldActionModel {
         let bias = attention_bias(&vec![Block::Actions; h], &keys, &valid, &device);
         let mut segments = vec![(PathKind::Act, self.embed_actions(x_t, t))];
         for (layer, kv) in self.layers.iter().zip(&prefix.kv) {
-            segments = layer.forward(segments, Some(kv), bias.clone(), ctx).0;
+            segments = layer.forward(segments, Some(kv), bias.clone(), None, ctx).0;
         }
         self.velocity_head(segments.remove(0).1)
     }

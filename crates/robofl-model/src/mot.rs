@@ -28,7 +28,14 @@ pub struct SelfAttention {
     pub k_proj: AdaptedLinear,
     pub v_proj: AdaptedLinear,
     pub o_proj: AdaptedLinear,
+    /// Qwen3's QK-norm (RMSNorm of each head's query and key); the real backbone has
+    /// it, the stand-in presets do not.
+    pub q_norm: Option<RmsNorm>,
+    pub k_norm: Option<RmsNorm>,
 }
+
+/// Rotary tables `(cos, sin)` of the tokens a layer call adds, each `(B, 1, T, head_dim)`.
+pub type Rotary<'a> = (&'a Tensor<4>, &'a Tensor<4>);
 
 #[derive(Module, Debug)]
 pub struct Mlp {
@@ -70,6 +77,8 @@ impl PathBlock {
             let module = ModulePath::layer(layer, path, projection);
             AdaptedLinear::new(module, d_in, d_out, false, kind, seed, device)
         };
+        let qk_norm =
+            || config.backbone.is_some().then(|| RmsNorm::new(config.head_dim, config.rms_eps, device));
         PathBlock {
             input_norm: RmsNorm::new(d.hidden, config.rms_eps, device),
             self_attn: SelfAttention {
@@ -77,6 +86,8 @@ impl PathBlock {
                 k_proj: lin(Projection::K),
                 v_proj: lin(Projection::V),
                 o_proj: lin(Projection::O),
+                q_norm: qk_norm(),
+                k_norm: qk_norm(),
             },
             post_attention_norm: RmsNorm::new(d.hidden, config.rms_eps, device),
             mlp: Mlp {
@@ -158,13 +169,15 @@ impl MotLayer {
 
     /// One layer over token segments, each `(path, (B, T_i, d_path))`, in mask order.
     /// `past` holds the keys/values of earlier tokens (the cached prefix); `bias` is the
-    /// additive attention mask `(B, 1, ΣT_i, T_past + ΣT_i)`. Returns the updated
+    /// additive attention mask `(B, 1, ΣT_i, T_past + ΣT_i)`; `rotary`, when given, rotates
+    /// the segments' queries and keys (keys are cached rotated). Returns the updated
     /// segments and this layer's keys/values of `past` plus the segments.
     pub fn forward(
         &self,
         segments: Vec<(PathKind, Tensor<3>)>,
         past: Option<&LayerKv>,
         bias: Tensor<4>,
+        rotary: Option<Rotary<'_>>,
         ctx: &mut ForwardContext,
     ) -> (Vec<(PathKind, Tensor<3>)>, LayerKv) {
         let (h, hkv, dh) = (self.num_heads, self.num_kv_heads, self.head_dim);
@@ -173,22 +186,32 @@ impl MotLayer {
         let mut ks = Vec::new();
         let mut vs = Vec::new();
         let mut lengths = Vec::new();
+        // (B, T, H·D) -> (B, T, H, D), QK-normed per head where the block has it
+        let heads = |t: Tensor<3>, n: usize, norm: &Option<RmsNorm>| {
+            let [bsz, tok, _] = t.dims();
+            let t = t.reshape([bsz, tok, n, dh]);
+            match norm {
+                Some(norm) => norm.forward(t),
+                None => t,
+            }
+        };
         for (path, x) in &segments {
             let b = self.block(*path);
+            let a = &b.self_attn;
             let n = b.input_norm.forward(x.clone());
-            qs.push(b.self_attn.q_proj.forward(n.clone(), ctx));
-            ks.push(b.self_attn.k_proj.forward(n.clone(), ctx));
-            vs.push(b.self_attn.v_proj.forward(n, ctx));
+            qs.push(heads(a.q_proj.forward(n.clone(), ctx), h, &a.q_norm));
+            ks.push(heads(a.k_proj.forward(n.clone(), ctx), hkv, &a.k_norm));
+            vs.push(heads(a.v_proj.forward(n, ctx), hkv, &None));
             lengths.push(x.dims()[1]);
         }
-        // 2. concatenate along tokens and split heads: (B, T, H·D) -> (B, H, T, D)
-        let heads = |t: Tensor<3>, n: usize| {
-            let [bsz, tok, _] = t.dims();
-            t.reshape([bsz, tok, n, dh]).swap_dims(1, 2)
-        };
-        let q = heads(Tensor::cat(qs, 1), h);
-        let mut k = heads(Tensor::cat(ks, 1), hkv);
-        let mut v = heads(Tensor::cat(vs, 1), hkv);
+        // 2. concatenate along tokens: (B, H, T, D)
+        let mut q = Tensor::cat(qs, 1).swap_dims(1, 2);
+        let mut k = Tensor::cat(ks, 1).swap_dims(1, 2);
+        let mut v = Tensor::cat(vs, 1).swap_dims(1, 2);
+        if let Some((cos, sin)) = rotary {
+            q = crate::internvla::rope::rotate(q, cos.clone(), sin.clone());
+            k = crate::internvla::rope::rotate(k, cos.clone(), sin.clone());
+        }
         if let Some(p) = past {
             k = Tensor::cat(vec![p.k.clone(), k], 2);
             v = Tensor::cat(vec![p.v.clone(), v], 2);

@@ -1,0 +1,432 @@
+//! Upstream checkpoint directories, and the one mapping between upstream's parameter
+//! names and ours.
+//!
+//! A directory holds `model.safetensors`, or shards listed by
+//! `model.safetensors.index.json` (`weight_map`: name → shard file). Tensors may be F32,
+//! BF16 or F16; they are widened to f32. Upstream names are the state dict of its
+//! `QwenA1Policy` (`model.qwen3_vl_with_expert.und_expert.model.visual.…`); the table is
+//! documented in `docs/internvla.md`. The Cosmos tokenizer's tensors (`model.cosmos.…`)
+//! are read past: its encoder is not ported yet.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use robofl_adapters::tensor_store::{self, HostTensor, TensorMap};
+use robofl_adapters::{ModulePath, Part, PathKind, Projection};
+use safetensors::tensor::{Dtype, SafeTensors};
+
+use super::InternVlaA1;
+
+pub const SINGLE_FILE: &str = "model.safetensors";
+pub const INDEX_FILE: &str = "model.safetensors.index.json";
+const UPSTREAM_PREFIX: &str = "model.";
+const IGNORED_PREFIX: &str = "model.cosmos.";
+const TIED_EMBEDDING: [&str; 2] = [
+    "model.qwen3_vl_with_expert.und_expert.model.language_model.embed_tokens.weight",
+    "model.qwen3_vl_with_expert.und_expert.lm_head.weight",
+];
+/// Parameters of ours with the same name upstream (after `model.`).
+const SAME_NAME: [&str; 9] = [
+    "cosmos_in_proj",
+    "downsample_conv",
+    "upsample_conv",
+    "cosmos_out_layer_norm",
+    "cosmos_out_proj",
+    "action_in_proj",
+    "action_out_proj",
+    "action_time_mlp_in",
+    "action_time_mlp_out",
+];
+const VISION: &str = "model.qwen3_vl_with_expert.und_expert.model.visual.";
+const UND_TEXT: &str = "model.qwen3_vl_with_expert.und_expert.model.language_model.";
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{file}: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    #[error("{dir}: neither {SINGLE_FILE} nor {INDEX_FILE} is there")]
+    NotACheckpoint { dir: PathBuf },
+    #[error("{file}: {reason}")]
+    Format { file: PathBuf, reason: String },
+    #[error("{file}: tensor '{key}' has dtype {dtype}; F32, BF16 and F16 are read")]
+    Dtype { file: PathBuf, key: String, dtype: String },
+    #[error("{file}: tensor '{key}' holds a non-finite value")]
+    NonFinite { file: PathBuf, key: String },
+    #[error("{dir}: the checkpoint does not fit the model: {}", describe_mismatch(.missing, .unexpected, .misshaped))]
+    Mismatch {
+        dir: PathBuf,
+        /// Upstream names the model needs and the checkpoint lacks.
+        missing: Vec<String>,
+        /// Checkpoint names that are no parameter of the model.
+        unexpected: Vec<String>,
+        /// `(upstream name, checkpoint shape, shape the model expects)`.
+        misshaped: Vec<(String, Vec<usize>, Vec<usize>)>,
+    },
+}
+
+fn describe_mismatch(
+    missing: &[String],
+    unexpected: &[String],
+    misshaped: &[(String, Vec<usize>, Vec<usize>)],
+) -> String {
+    let mut parts = Vec::new();
+    if !missing.is_empty() {
+        parts.push(format!("{} missing ({})", missing.len(), missing.join(", ")));
+    }
+    if !unexpected.is_empty() {
+        parts.push(format!("{} unexpected ({})", unexpected.len(), unexpected.join(", ")));
+    }
+    if !misshaped.is_empty() {
+        let list: Vec<String> = misshaped
+            .iter()
+            .map(|(k, found, want)| format!("{k}: {found:?}, the model expects {want:?}"))
+            .collect();
+        parts.push(format!("{} mis-shaped ({})", misshaped.len(), list.join("; ")));
+    }
+    parts.join("; ")
+}
+
+/// Where an upstream tensor goes in our model.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Destination {
+    /// Our parameter path; convolution kernels are flattened to the linear map they are.
+    Parameter(String),
+    /// Read past on purpose (the Cosmos tokenizer).
+    Ignored,
+    /// Not a parameter of InternVLA-A1.
+    Unknown,
+}
+
+/// Our name for upstream's `name`.
+pub fn destination(name: &str) -> Destination {
+    if name.starts_with(IGNORED_PREFIX) {
+        return Destination::Ignored;
+    }
+    let ours = if TIED_EMBEDDING.contains(&name) {
+        Some("embed_tokens".to_string())
+    } else if let Some(rest) = name.strip_prefix(VISION) {
+        vision_name(rest)
+    } else if let Some(rest) = name.strip_prefix(UND_TEXT) {
+        text_name(rest, PathKind::Und)
+    } else if let Some(rest) = name.strip_prefix("model.qwen3_vl_with_expert.gen_expert.") {
+        text_name(rest, PathKind::Gen)
+    } else if let Some(rest) = name.strip_prefix("model.qwen3_vl_with_expert.act_expert.") {
+        text_name(rest, PathKind::Act)
+    } else if let Some(rest) = name.strip_prefix(UPSTREAM_PREFIX) {
+        head_name(rest)
+    } else {
+        None
+    };
+    ours.map_or(Destination::Unknown, Destination::Parameter)
+}
+
+/// Upstream's name for our parameter `ours` (the inverse of [`destination`]; the tied
+/// embedding is named as upstream's files store it, `lm_head`).
+pub fn upstream_name(ours: &str) -> Option<String> {
+    if ours == "embed_tokens" {
+        return Some(TIED_EMBEDDING[1].to_string());
+    }
+    let candidates = upstream_candidates(ours)?;
+    candidates.into_iter().find(|c| destination(c) == Destination::Parameter(ours.to_string()))
+}
+
+fn upstream_candidates(ours: &str) -> Option<Vec<String>> {
+    if let Some(rest) = ours.strip_prefix("vision.") {
+        let rest = rest
+            .replace("patch_embed.", "patch_embed.proj.")
+            .replace("deepstack_mergers.", "deepstack_merger_list.")
+            .replace(".fc1.", ".linear_fc1.")
+            .replace(".fc2.", ".linear_fc2.");
+        let in_block = |r: &str| {
+            r.replace(".qkv.", ".attn.qkv.")
+                .replace(".proj.", ".attn.proj.")
+                .replace(".linear_fc", ".mlp.linear_fc")
+        };
+        let rest = if rest.starts_with("blocks.") { in_block(&rest) } else { rest };
+        let rest = if rest == "pos_embed" { "pos_embed.weight".to_string() } else { rest };
+        return Some(vec![format!("{VISION}{rest}")]);
+    }
+    for (norm, path) in [("und_norm.", "und"), ("gen_norm.", "gen"), ("act_norm.", "act")] {
+        if let Some(rest) = ours.strip_prefix(norm) {
+            return Some(vec![format!("{}norm.{rest}", text_root(path))]);
+        }
+    }
+    if let Some(rest) = ours.strip_prefix("layers.") {
+        let (layer, rest) = rest.split_once('.')?;
+        let (path, rest) = rest.split_once('.')?;
+        let sub = rest
+            .replace("input_norm.", "input_layernorm.")
+            .replace("post_attention_norm.", "post_attention_layernorm.")
+            .replace(".base.", ".");
+        return Some(vec![format!("{}layers.{layer}.{sub}", text_root(path))]);
+    }
+    if let Some(rest) = ours.strip_prefix("state_proj.base.") {
+        return Some(vec![format!("{UPSTREAM_PREFIX}state_proj.{rest}")]);
+    }
+    Some(vec![format!("{UPSTREAM_PREFIX}{ours}")])
+}
+
+fn text_root(path: &str) -> String {
+    match path {
+        "und" => UND_TEXT.to_string(),
+        other => format!("model.qwen3_vl_with_expert.{other}_expert."),
+    }
+}
+
+fn vision_name(rest: &str) -> Option<String> {
+    let linear = |r: &str| match r {
+        "linear_fc1.weight" => Some("fc1.weight"),
+        "linear_fc1.bias" => Some("fc1.bias"),
+        "linear_fc2.weight" => Some("fc2.weight"),
+        "linear_fc2.bias" => Some("fc2.bias"),
+        "norm.weight" => Some("norm.weight"),
+        "norm.bias" => Some("norm.bias"),
+        _ => None,
+    };
+    let mapped = match rest {
+        "patch_embed.proj.weight" => "patch_embed.weight".to_string(),
+        "patch_embed.proj.bias" => "patch_embed.bias".to_string(),
+        "pos_embed.weight" => "pos_embed".to_string(),
+        _ => {
+            if let Some(r) = rest.strip_prefix("merger.") {
+                format!("merger.{}", linear(r)?)
+            } else if let Some(r) = rest.strip_prefix("deepstack_merger_list.") {
+                let (k, r) = r.split_once('.')?;
+                format!("deepstack_mergers.{}.{}", k.parse::<usize>().ok()?, linear(r)?)
+            } else if let Some(r) = rest.strip_prefix("blocks.") {
+                let (i, r) = r.split_once('.')?;
+                let sub = match r {
+                    "norm1.weight" | "norm1.bias" | "norm2.weight" | "norm2.bias" => r.to_string(),
+                    "attn.qkv.weight" | "attn.qkv.bias" | "attn.proj.weight" | "attn.proj.bias" => {
+                        r.trim_start_matches("attn.").to_string()
+                    }
+                    "mlp.linear_fc1.weight"
+                    | "mlp.linear_fc1.bias"
+                    | "mlp.linear_fc2.weight"
+                    | "mlp.linear_fc2.bias" => linear(r.trim_start_matches("mlp."))?.to_string(),
+                    _ => return None,
+                };
+                format!("blocks.{}.{sub}", i.parse::<usize>().ok()?)
+            } else {
+                return None;
+            }
+        }
+    };
+    Some(format!("vision.{mapped}"))
+}
+
+fn text_name(rest: &str, path: PathKind) -> Option<String> {
+    if rest == "norm.weight" {
+        return Some(format!("{}_norm.weight", path.segment()));
+    }
+    let rest = rest.strip_prefix("layers.")?;
+    let (layer, sub) = rest.split_once('.')?;
+    let layer: usize = layer.parse().ok()?;
+    let prefix = format!("layers.{layer}.{}", path.segment());
+    let mapped = match sub {
+        "input_layernorm.weight" => format!("{prefix}.input_norm.weight"),
+        "post_attention_layernorm.weight" => format!("{prefix}.post_attention_norm.weight"),
+        "self_attn.q_norm.weight" | "self_attn.k_norm.weight" => format!("{prefix}.{sub}"),
+        _ => {
+            let module = sub.strip_suffix(".weight")?;
+            let projection = Projection::ALL.into_iter().find(|p| p.name() == module)?;
+            ModulePath::layer(layer, path, projection).key(Part::BaseWeight)
+        }
+    };
+    Some(mapped)
+}
+
+fn head_name(rest: &str) -> Option<String> {
+    let (module, field) = rest.split_once('.')?;
+    if !matches!(field, "weight" | "bias") {
+        return None;
+    }
+    if module == "state_proj" {
+        let part = if field == "weight" { Part::BaseWeight } else { Part::BaseBias };
+        return Some(ModulePath::StateProj.key(part));
+    }
+    SAME_NAME.contains(&module).then(|| rest.to_string())
+}
+
+/// The shard files of a checkpoint directory.
+pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
+    let index = dir.join(INDEX_FILE);
+    if index.is_file() {
+        let text = std::fs::read_to_string(&index)
+            .map_err(|source| CheckpointError::Io { file: index.clone(), source })?;
+        #[derive(serde::Deserialize)]
+        struct Index {
+            weight_map: BTreeMap<String, String>,
+        }
+        let parsed: Index = serde_json::from_str(&text).map_err(|e| CheckpointError::Format {
+            file: index.clone(),
+            reason: format!("not a safetensors index: {e}"),
+        })?;
+        let files: BTreeSet<&String> = parsed.weight_map.values().collect();
+        let mut out = Vec::new();
+        for f in files {
+            let p = Path::new(f);
+            if p.is_absolute() || p.components().any(|c| !matches!(c, std::path::Component::Normal(_))) {
+                return Err(CheckpointError::Format {
+                    file: index.clone(),
+                    reason: format!("shard '{f}' is not a file name inside the checkpoint directory"),
+                });
+            }
+            out.push(dir.join(p));
+        }
+        return Ok(out);
+    }
+    let single = dir.join(SINGLE_FILE);
+    if single.is_file() {
+        return Ok(vec![single]);
+    }
+    Err(CheckpointError::NotACheckpoint { dir: dir.to_path_buf() })
+}
+
+/// Every tensor of one shard, widened to f32, under upstream names.
+pub fn read_shard(file: &Path) -> Result<TensorMap, CheckpointError> {
+    let bytes =
+        std::fs::read(file).map_err(|source| CheckpointError::Io { file: file.to_path_buf(), source })?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| CheckpointError::Format {
+        file: file.to_path_buf(),
+        reason: format!("not a safetensors file: {e}"),
+    })?;
+    let mut out = TensorMap::new();
+    for (key, view) in st.tensors() {
+        let data = view.data();
+        let values: Vec<f32> = match view.dtype() {
+            Dtype::F32 => {
+                data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+            }
+            Dtype::BF16 => {
+                data.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+            }
+            Dtype::F16 => {
+                data.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+            }
+            other => {
+                return Err(CheckpointError::Dtype {
+                    file: file.to_path_buf(),
+                    key,
+                    dtype: format!("{other:?}"),
+                })
+            }
+        };
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(CheckpointError::NonFinite { file: file.to_path_buf(), key });
+        }
+        out.insert(key, HostTensor::new(view.shape().to_vec(), values));
+    }
+    Ok(out)
+}
+
+/// The model's base parameters (adapters are not in upstream checkpoints).
+fn base_parameter_shapes(model: &InternVlaA1) -> BTreeMap<String, Vec<usize>> {
+    let adapter_suffixes: Vec<&str> =
+        Part::ALL.iter().filter(|p| p.is_adapter()).map(|p| p.suffix()).collect();
+    tensor_store::parameter_shapes(model)
+        .into_iter()
+        .filter(|(k, _)| !adapter_suffixes.iter().any(|s| k.ends_with(s)))
+        .collect()
+}
+
+/// Loads an upstream checkpoint directory into `model`, shard by shard. Every base
+/// parameter must be present exactly once with its shape (a flattened convolution counts
+/// as its kernel's shape); otherwise nothing is applied and one error lists all missing,
+/// unexpected and mis-shaped names.
+pub fn load(model: InternVlaA1, dir: &Path) -> Result<InternVlaA1, CheckpointError> {
+    let files = shard_files(dir)?;
+    let expected = base_parameter_shapes(&model);
+    // Pass 1: names and shapes only (headers), so a wrong checkpoint costs no tensor reads.
+    let mut seen: BTreeMap<String, String> = BTreeMap::new();
+    let mut unexpected = Vec::new();
+    let mut misshaped = Vec::new();
+    for file in &files {
+        for (name, shape) in header_shapes(file)? {
+            match destination(&name) {
+                Destination::Ignored => {}
+                Destination::Unknown => unexpected.push(name),
+                Destination::Parameter(ours) => {
+                    let Some(want) = expected.get(&ours) else {
+                        unexpected.push(name);
+                        continue;
+                    };
+                    if shape.iter().product::<usize>() != want.iter().product::<usize>()
+                        || !compatible(&shape, want)
+                    {
+                        misshaped.push((name.clone(), shape, want.clone()));
+                    }
+                    if let Some(previous) = seen.insert(ours, name.clone()) {
+                        if TIED_EMBEDDING.contains(&previous.as_str())
+                            && TIED_EMBEDDING.contains(&name.as_str())
+                        {
+                            continue;
+                        }
+                        unexpected.push(name);
+                    }
+                }
+            }
+        }
+    }
+    let missing: Vec<String> = expected
+        .keys()
+        .filter(|k| !seen.contains_key(*k))
+        .map(|k| upstream_name(k).unwrap_or_else(|| k.clone()))
+        .collect();
+    if !(missing.is_empty() && unexpected.is_empty() && misshaped.is_empty()) {
+        return Err(CheckpointError::Mismatch { dir: dir.to_path_buf(), missing, unexpected, misshaped });
+    }
+    // Pass 2: values, one shard at a time.
+    let mut model = model;
+    for file in &files {
+        let shard = read_shard(file)?;
+        let mut ours = TensorMap::new();
+        for (name, mut tensor) in shard {
+            if let Destination::Parameter(key) = destination(&name) {
+                tensor.shape = expected[&key].clone();
+                ours.insert(key, tensor);
+            }
+        }
+        model = tensor_store::apply(model, &ours, |_| false)
+            .map_err(|e| CheckpointError::Format { file: file.clone(), reason: e.to_string() })?;
+    }
+    Ok(model)
+}
+
+/// A checkpoint shape fits ours when equal, or when it is a convolution kernel whose
+/// flattening is our linear map (same leading dimension, or the 4-D transposed kernel).
+fn compatible(found: &[usize], want: &[usize]) -> bool {
+    found == want || (found.len() > want.len() && found.first() == want.first())
+}
+
+fn header_shapes(file: &Path) -> Result<Vec<(String, Vec<usize>)>, CheckpointError> {
+    use std::io::Read;
+    let format = |reason: String| CheckpointError::Format { file: file.to_path_buf(), reason };
+    let io = |source| CheckpointError::Io { file: file.to_path_buf(), source };
+    let mut f = std::fs::File::open(file).map_err(io)?;
+    let total = f.metadata().map_err(io)?.len();
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(|e| format(format!("not a safetensors file: {e}")))?;
+    let n = u64::from_le_bytes(len);
+    if n > total.saturating_sub(8) || n > 100 << 20 {
+        return Err(format(format!("not a safetensors file: header of {n} bytes in a {total}-byte file")));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).map_err(io)?;
+    let value: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| format(format!("not a safetensors header: {e}")))?;
+    let Some(entries) = value.as_object() else { return Err(format("not a safetensors header".into())) };
+    let mut out = Vec::new();
+    for (name, entry) in entries {
+        if name == "__metadata__" {
+            continue;
+        }
+        let shape = entry
+            .get("shape")
+            .and_then(|s| s.as_array())
+            .and_then(|dims| dims.iter().map(|d| d.as_u64().map(|d| d as usize)).collect::<Option<Vec<_>>>())
+            .ok_or_else(|| format(format!("tensor '{name}' has no shape")))?;
+        out.push((name.clone(), shape));
+    }
+    Ok(out)
+}

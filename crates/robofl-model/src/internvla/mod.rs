@@ -1,0 +1,25 @@
+//! The real InternVLA-A1-3B architecture (upstream `QwenA1`, built on Qwen3-VL), as
+//! opposed to the stand-in [`crate::model::WorldActionModel`]:
+//!
+//! - [`config`]: the `[backbone]` sizes upstream hard-codes (vision tower, M-RoPE, tokens);
+//! - [`vision`]: Qwen3-VL's vision tower and patch merger;
+//! - [`rope`]: 2-D vision rotary, interleaved M-RoPE and Qwen3-VL's position rule;
+//! - [`masks`]: upstream's block attention masks;
+//! - [`model`]: embeddings of the three paths, the training forward with both losses, and
+//!   prefix-cached sampling; the joint layers are [`crate::mot::MotLayer`] with QK-norm;
+//! - [`checkpoint`]: upstream checkpoint directories and the one parameter-name mapping;
+//! - [`parity`]: the named intermediates `robofl parity` writes.
+//!
+//! Not ported yet: the Cosmos image tokenizer's encoder (generation latents are an
+//! input), the Qwen3-VL image processor and the Qwen tokenizer.
+
+pub mod checkpoint;
+pub mod config;
+pub mod masks;
+pub mod model;
+pub mod parity;
+pub mod rope;
+pub mod vision;
+
+pub use config::{BackboneConfig, VisionConfig};
+pub use model::{InputError, InternVlaA1, Observation, Sampled, TrainingPass};

@@ -1,0 +1,540 @@
+//! The InternVLA-A1 policy (upstream `QwenA1`): embeddings of the three paths, the joint
+//! training forward with both losses, and prefix-cached flow-matching sampling.
+
+use burn::module::{Module, Param};
+use burn::tensor::{activation, Device, Int, Tensor, TensorData};
+use robofl_adapters::{AdaptedLinear, AdapterKind, Dense, ForwardContext, ModulePath, PathKind};
+
+use super::masks::{attention_bias, SegmentMask};
+use super::rope::{rope_index, MropePositions, VisionTokens};
+use super::vision::VisionTower;
+use super::BackboneConfig;
+use crate::config::ModelConfig;
+use crate::flow_matching;
+use crate::mot::{LayerKv, MotLayer};
+use crate::norm::{LayerNorm, RmsNorm};
+
+/// The token upstream numbers generation and action tokens as when it runs Qwen3-VL's
+/// position rule over the whole training sequence.
+const PLACEHOLDER_TOKEN: i64 = 777;
+/// `cosmos_out_layer_norm` is a default `nn.LayerNorm`.
+const COSMOS_NORM_EPS: f64 = 1e-5;
+
+/// A transposed convolution whose kernel equals its stride: each input pixel paints one
+/// `s × s` block of the output.
+#[derive(Module, Debug)]
+pub struct StridedUpsample {
+    /// `(in, out, s, s)`, upstream's `ConvTranspose2d` layout.
+    pub weight: Param<Tensor<4>>,
+    pub bias: Param<Tensor<1>>,
+}
+
+#[derive(Module, Debug)]
+pub struct InternVlaA1 {
+    pub vision: VisionTower,
+    /// `(vocab, und.hidden)`, tied with upstream's `lm_head`.
+    pub embed_tokens: Param<Tensor<2>>,
+    pub layers: Vec<MotLayer>,
+    pub und_norm: RmsNorm,
+    pub gen_norm: RmsNorm,
+    pub act_norm: RmsNorm,
+    /// 1 × 1 convolution from the Cosmos latent channels to the generation width.
+    pub cosmos_in_proj: Dense,
+    /// `s × s`, stride `s` convolution, flattened to `(gen, gen · s · s)`.
+    pub downsample_conv: Dense,
+    pub upsample_conv: StridedUpsample,
+    pub cosmos_out_layer_norm: LayerNorm,
+    pub cosmos_out_proj: Dense,
+    pub state_proj: AdaptedLinear,
+    pub action_in_proj: Dense,
+    pub action_time_mlp_in: Dense,
+    pub action_time_mlp_out: Dense,
+    pub action_out_proj: Dense,
+    #[module(skip)]
+    pub config: ModelConfig,
+    #[module(skip)]
+    pub backbone: BackboneConfig,
+}
+
+/// Inputs that do not fit the model.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InputError {
+    #[error("the model config has no [backbone] section: it describes the stand-in, not InternVLA-A1")]
+    NoBackbone,
+    #[error("{name}: {message}")]
+    Shape { name: &'static str, message: String },
+}
+
+fn shape_error(name: &'static str, message: String) -> InputError {
+    InputError::Shape { name, message }
+}
+
+/// One batch of observations in upstream's processed form.
+pub struct Observation {
+    /// `(Σ patches, 3·T·P·P)`: every view's patches (the processor's output), views in order.
+    pub pixel_values: Tensor<2>,
+    /// Each image's patch grid `(t, h, w)`, `B × views` of them.
+    pub image_grids: Vec<[usize; 3]>,
+    /// `(B, L)` prompt ids: per view `vision_start, image × n, vision_end`, then the text.
+    pub lang_tokens: Vec<Vec<i64>>,
+    pub lang_masks: Vec<Vec<bool>>,
+    /// `(B, views)`: the camera is present.
+    pub view_masks: Vec<Vec<bool>>,
+    /// `(B, views, frames, C, H, W)` Cosmos latents; frames 0 and 1 are observed, a third
+    /// (the future frame) is the generation target.
+    pub gen_latents: Tensor<6>,
+    /// `(B, state_dim)`, padded.
+    pub state: Tensor<2>,
+}
+
+/// Everything the training forward computes, for parity checks and the losses.
+pub struct TrainingPass {
+    pub vision_tokens: Tensor<2>,
+    pub deepstack: Vec<Tensor<2>>,
+    pub positions: MropePositions,
+    /// Input embeddings of the three paths.
+    pub embeds: [Tensor<3>; 3],
+    /// Each layer's outputs of the three paths (before the final norms).
+    pub layers: Vec<[Tensor<3>; 3]>,
+    /// The three paths after their final norms.
+    pub finals: [Tensor<3>; 3],
+    /// `v_θ(x_t, t)`, `(B, H, A)`.
+    pub velocity: Tensor<3>,
+    /// `(v − u)²` per element, `(B, H, A)`.
+    pub action_loss: Tensor<3>,
+    /// Predicted future-frame latents `(B, views, C, H, W)`.
+    pub predicted_latents: Tensor<5>,
+    /// MSE to the future frame's latents over present views.
+    pub gen_loss: Tensor<1>,
+}
+
+/// A sampled chunk and the velocity of every Euler step.
+pub struct Sampled {
+    pub actions: Tensor<3>,
+    pub velocities: Vec<Tensor<3>>,
+}
+
+impl InternVlaA1 {
+    /// A model of `config`'s shape with placeholder weights (a checkpoint overwrites them).
+    pub fn new(
+        config: &ModelConfig,
+        adapters: &AdapterKind,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, InputError> {
+        let backbone = config.backbone.clone().ok_or(InputError::NoBackbone)?;
+        let (du, dg, da) = (config.und.hidden, config.gen.hidden, config.act.hidden);
+        let s = backbone.scale_factor;
+        Ok(InternVlaA1 {
+            vision: VisionTower::new(&backbone.vision, du, device),
+            embed_tokens: Param::from_tensor(Tensor::zeros([config.vocab_size, du], device)),
+            layers: (0..config.num_layers)
+                .map(|l| MotLayer::new(config, l, adapters, seed, device))
+                .collect(),
+            und_norm: RmsNorm::new(du, config.rms_eps, device),
+            gen_norm: RmsNorm::new(dg, config.rms_eps, device),
+            act_norm: RmsNorm::new(da, config.rms_eps, device),
+            cosmos_in_proj: Dense::new(config.latent_dim, dg, true, seed ^ 11, device),
+            downsample_conv: Dense::new(dg * s * s, dg, true, seed ^ 12, device),
+            upsample_conv: StridedUpsample {
+                weight: Param::from_tensor(Tensor::zeros([dg, dg, s, s], device)),
+                bias: Param::from_tensor(Tensor::zeros([dg], device)),
+            },
+            cosmos_out_layer_norm: LayerNorm::new(dg, COSMOS_NORM_EPS, device),
+            cosmos_out_proj: Dense::new(dg, config.latent_dim, true, seed ^ 13, device),
+            state_proj: AdaptedLinear::new(
+                ModulePath::StateProj,
+                config.state_dim,
+                da,
+                true,
+                adapters,
+                seed,
+                device,
+            ),
+            action_in_proj: Dense::new(config.action_dim, da, true, seed ^ 14, device),
+            action_time_mlp_in: Dense::new(2 * da, da, true, seed ^ 15, device),
+            action_time_mlp_out: Dense::new(da, da, true, seed ^ 16, device),
+            action_out_proj: Dense::new(da, config.action_dim, true, seed ^ 17, device),
+            config: config.clone(),
+            backbone,
+        })
+    }
+
+    fn special_tokens(&self) -> VisionTokens {
+        VisionTokens {
+            image: self.backbone.image_token_id as i64,
+            video: self.backbone.video_token_id as i64,
+            vision_start: self.backbone.vision_start_token_id as i64,
+        }
+    }
+
+    /// Checks every shape of `obs` against the model before any work.
+    pub fn check_observation(&self, obs: &Observation) -> Result<(), InputError> {
+        let b = obs.lang_tokens.len();
+        let c = &self.config;
+        let v = &self.backbone.vision;
+        if b == 0 {
+            return Err(shape_error("lang_tokens", "the batch is empty".into()));
+        }
+        let len = obs.lang_tokens[0].len();
+        if obs.lang_tokens.iter().any(|row| row.len() != len)
+            || obs.lang_masks.len() != b
+            || obs.lang_masks.iter().any(|row| row.len() != len)
+        {
+            return Err(shape_error(
+                "lang_masks",
+                format!("lang_tokens and lang_masks must both be ({b}, {len})"),
+            ));
+        }
+        if let Some(bad) = obs.lang_tokens.iter().flatten().find(|&&t| t < 0 || t as usize >= c.vocab_size) {
+            return Err(shape_error(
+                "lang_tokens",
+                format!("token id {bad} is outside the vocabulary of {}", c.vocab_size),
+            ));
+        }
+        let views = obs.view_masks.first().map_or(0, Vec::len);
+        if obs.view_masks.len() != b || views == 0 || obs.view_masks.iter().any(|row| row.len() != views) {
+            return Err(shape_error("img_masks", format!("must be (B = {b}, views ≥ 1)")));
+        }
+        if obs.image_grids.len() != b * views {
+            return Err(shape_error(
+                "image_grid_thw",
+                format!("{} grids for {b} samples × {views} views", obs.image_grids.len()),
+            ));
+        }
+        let merge = v.spatial_merge_size;
+        if let Some(g) = obs
+            .image_grids
+            .iter()
+            .find(|g| g[0] == 0 || g[1] % merge != 0 || g[2] % merge != 0 || g[1] == 0 || g[2] == 0)
+        {
+            return Err(shape_error(
+                "image_grid_thw",
+                format!("grid {g:?}: h and w must be positive multiples of {merge}"),
+            ));
+        }
+        let patches: usize = obs.image_grids.iter().map(|g| g[0] * g[1] * g[2]).sum();
+        let [rows, width] = obs.pixel_values.dims();
+        if rows != patches || width != v.patch_values() {
+            return Err(shape_error(
+                "pixel_values",
+                format!("is ({rows}, {width}); the grids need ({patches}, {})", v.patch_values()),
+            ));
+        }
+        let image_tokens: usize = obs.image_grids.iter().map(|g| g[0] * g[1] * g[2] / (merge * merge)).sum();
+        let in_prompt =
+            obs.lang_tokens.iter().flatten().filter(|&&t| t == self.backbone.image_token_id as i64).count();
+        if image_tokens != in_prompt {
+            return Err(shape_error(
+                "lang_tokens",
+                format!("{in_prompt} image tokens, but the image grids give {image_tokens} merged patches"),
+            ));
+        }
+        let [lb, lv, frames, channels, h, w] = obs.gen_latents.dims();
+        let s = self.backbone.scale_factor;
+        if lb != b
+            || lv != views
+            || frames < 2
+            || channels != c.latent_dim
+            || h % s != 0
+            || w % s != 0
+            || h == 0
+            || w == 0
+        {
+            return Err(shape_error(
+                "gen_latents",
+                format!(
+                    "is ({lb}, {lv}, {frames}, {channels}, {h}, {w}); expected ({b}, {views}, 2 or 3, {}, H, W) with H, W multiples of {s}",
+                    c.latent_dim
+                ),
+            ));
+        }
+        let [sb, sd] = obs.state.dims();
+        if sb != b || sd != c.state_dim {
+            return Err(shape_error("state", format!("is ({sb}, {sd}); expected ({b}, {})", c.state_dim)));
+        }
+        Ok(())
+    }
+
+    fn check_chunk(&self, name: &'static str, x: &Tensor<3>, b: usize) -> Result<(), InputError> {
+        let expected = [b, self.config.chunk_size, self.config.action_dim];
+        if x.dims() != expected {
+            return Err(shape_error(name, format!("is {:?}; expected {expected:?}", x.dims())));
+        }
+        Ok(())
+    }
+
+    /// Understanding path: token embeddings with every image token replaced, in order, by
+    /// the vision tower's merged patches.
+    fn embed_prefix(&self, obs: &Observation) -> (Tensor<3>, SegmentMask, super::vision::VisionFeatures) {
+        let features = self.vision.forward(obs.pixel_values.clone(), &obs.image_grids);
+        let vocab = self.config.vocab_size as i64;
+        let image = self.backbone.image_token_id as i64;
+        let (b, len) = (obs.lang_tokens.len(), obs.lang_tokens[0].len());
+        let mut next_image = 0i64;
+        let index: Vec<i64> = obs
+            .lang_tokens
+            .iter()
+            .flatten()
+            .map(|&t| {
+                if t == image {
+                    next_image += 1;
+                    vocab + next_image - 1
+                } else {
+                    t
+                }
+            })
+            .collect();
+        let device = obs.pixel_values.device();
+        let table = Tensor::cat(vec![self.embed_tokens.val(), features.tokens.clone()], 0);
+        let ids = Tensor::<1, Int>::from_data(TensorData::new(index, [b * len]), &device);
+        let embeds = table.select(0, ids).reshape([b, len, self.config.und.hidden]);
+        let mask = SegmentMask::new(obs.lang_masks.clone(), vec![false; len]);
+        (embeds, mask, features)
+    }
+
+    /// Generation path: Cosmos latents of the observed frames through `cosmos_in_proj` and
+    /// the strided down-sampling convolution, tokens ordered (view, frame, row, column).
+    fn embed_middle(&self, obs: &Observation) -> (Tensor<3>, SegmentMask) {
+        let [b, views, _, channels, h, w] = obs.gen_latents.dims();
+        let s = self.backbone.scale_factor;
+        let dg = self.config.gen.hidden;
+        let (gh, gw) = (h / s, w / s);
+        let observed = obs.gen_latents.clone().narrow(2, 0, 2);
+        let n = b * views * 2;
+        let pixels = observed.reshape([n, channels, h, w]).permute([0, 2, 3, 1]);
+        let projected = self.cosmos_in_proj.forward(pixels);
+        let blocks = projected
+            .reshape([n, gh, s, gw, s, dg])
+            .permute([0, 1, 3, 5, 2, 4])
+            .reshape([n * gh * gw, dg * s * s]);
+        let tokens = self.downsample_conv.forward(blocks).reshape([b, views * 2 * gh * gw, dg]);
+        let per_view = 2 * gh * gw;
+        let pad = obs
+            .view_masks
+            .iter()
+            .map(|row| row.iter().flat_map(|&seen| std::iter::repeat_n(seen, per_view)).collect())
+            .collect();
+        let mut block_start = vec![false; views * per_view];
+        block_start[0] = true;
+        (tokens, SegmentMask::new(pad, block_start))
+    }
+
+    /// Action path: the state token, then the noisy chunk fused with the flow time.
+    fn embed_suffix(
+        &self,
+        state: Tensor<2>,
+        x_t: Tensor<3>,
+        time: &[f32],
+        ctx: &mut ForwardContext,
+    ) -> (Tensor<3>, SegmentMask) {
+        let [b, h, _] = x_t.dims();
+        let da = self.config.act.hidden;
+        let state_token = self.state_proj.forward(state.unsqueeze_dim::<3>(1), ctx);
+        let actions = self.action_in_proj.forward(x_t.clone());
+        let embedding =
+            flow_matching::time_embedding(time, da, &x_t.device()).unsqueeze_dim::<3>(1).repeat_dim(1, h);
+        let fused = self.action_time_mlp_in.forward(Tensor::cat(vec![actions, embedding], 2));
+        let fused = self.action_time_mlp_out.forward(activation::silu(fused));
+        let mut block_start = vec![true, true];
+        block_start.extend(std::iter::repeat_n(false, h - 1));
+        (Tensor::cat(vec![state_token, fused], 1), SegmentMask::new(vec![vec![true; h + 1]; b], block_start))
+    }
+
+    /// Generation head: the two observed frames' outputs averaged, up-sampled by the
+    /// strided transposed convolution, LayerNorm and a linear map to the latent channels.
+    fn decode_latents(&self, middle: Tensor<3>, views: usize, gh: usize, gw: usize) -> Tensor<5> {
+        let [b, _, dg] = middle.dims();
+        let s = self.backbone.scale_factor;
+        let mean = middle.reshape([b, views, 2, gh, gw, dg]).mean_dim(2).reshape([b * views * gh * gw, dg]);
+        let weight = self.upsample_conv.weight.val().reshape([dg, dg * s * s]);
+        let bias = self.upsample_conv.bias.val().reshape([1, 1, 1, dg, 1, 1]);
+        let painted = mean.matmul(weight).reshape([b * views, gh, gw, dg, s, s]) + bias;
+        let (hh, ww) = (gh * s, gw * s);
+        let pixels = painted.permute([0, 1, 4, 2, 5, 3]).reshape([b * views, hh * ww, dg]);
+        let latents = self.cosmos_out_proj.forward(self.cosmos_out_layer_norm.forward(pixels));
+        let c = self.config.latent_dim;
+        latents.reshape([b, views, hh, ww, c]).permute([0, 1, 4, 2, 3])
+    }
+
+    /// The joint training forward (upstream `QwenA1.forward`) for given noise and time.
+    pub fn training_pass(
+        &self,
+        obs: &Observation,
+        actions: Tensor<3>,
+        noise: Tensor<3>,
+        time: &[f32],
+        ctx: &mut ForwardContext,
+    ) -> Result<TrainingPass, InputError> {
+        self.check_observation(obs)?;
+        let b = obs.lang_tokens.len();
+        self.check_chunk("actions", &actions, b)?;
+        self.check_chunk("noise", &noise, b)?;
+        if time.len() != b || time.iter().any(|t| !t.is_finite()) {
+            return Err(shape_error("time", format!("needs {b} finite values, got {}", time.len())));
+        }
+        if obs.gen_latents.dims()[2] < 3 {
+            return Err(shape_error("gen_latents", "training needs the future frame (3 frames)".into()));
+        }
+        let device = actions.device();
+        let t = Tensor::<1>::from_data(TensorData::new(time.to_vec(), [b]), &device).reshape([b, 1, 1]);
+        let x_t = noise.clone() * t.clone() + actions.clone() * t.neg().add_scalar(1.0);
+        let target = noise - actions;
+
+        let (prefix, prefix_mask, features) = self.embed_prefix(obs);
+        let (middle, middle_mask) = self.embed_middle(obs);
+        let (suffix, suffix_mask) = self.embed_suffix(obs.state.clone(), x_t, time, ctx);
+        let mask = SegmentMask::concat(&[&prefix_mask, &middle_mask, &suffix_mask]);
+        let bias = attention_bias(&[], &mask, &device);
+        let tokens: Vec<Vec<i64>> = obs
+            .lang_tokens
+            .iter()
+            .map(|row| {
+                let mut row = row.clone();
+                row.resize(mask.len(), PLACEHOLDER_TOKEN);
+                row
+            })
+            .collect();
+        let positions = rope_index(
+            &tokens,
+            &mask.pad,
+            &obs.image_grids,
+            self.backbone.vision.spatial_merge_size,
+            self.special_tokens(),
+        )
+        .map_err(|m| shape_error("lang_tokens", m))?;
+        let (cos, sin) = positions.tables(
+            self.config.head_dim,
+            self.backbone.rope_theta,
+            self.backbone.mrope_section,
+            &device,
+        );
+
+        let embeds = [prefix.clone(), middle.clone(), suffix.clone()];
+        let mut segments = vec![(PathKind::Und, prefix), (PathKind::Gen, middle), (PathKind::Act, suffix)];
+        let mut layers = Vec::with_capacity(self.layers.len());
+        for layer in &self.layers {
+            segments = layer.forward(segments, None, bias.clone(), Some((&cos, &sin)), ctx).0;
+            layers.push(std::array::from_fn(|i| segments[i].1.clone()));
+        }
+        let finals = [
+            self.und_norm.forward(segments[0].1.clone()),
+            self.gen_norm.forward(segments[1].1.clone()),
+            self.act_norm.forward(segments[2].1.clone()),
+        ];
+        let h = self.config.chunk_size;
+        let act_len = finals[2].dims()[1];
+        let velocity = self.action_out_proj.forward(finals[2].clone().narrow(1, act_len - h, h));
+        let action_loss = (velocity.clone() - target).square();
+
+        let [_, views, _, _, lh, lw] = obs.gen_latents.dims();
+        let s = self.backbone.scale_factor;
+        let predicted_latents = self.decode_latents(finals[1].clone(), views, lh / s, lw / s);
+        let future =
+            obs.gen_latents.clone().narrow(2, 2, 1).reshape([b, views, self.config.latent_dim, lh, lw]);
+        let present: Vec<f32> = obs.view_masks.iter().flatten().map(|&m| m as u8 as f32).collect();
+        let count = present.iter().sum::<f32>().max(1.0) * (self.config.latent_dim * lh * lw) as f32;
+        let weights = Tensor::<1>::from_data(TensorData::new(present, [b * views]), &device)
+            .reshape([b, views, 1, 1, 1]);
+        let gen_loss = ((predicted_latents.clone() - future).square() * weights).sum().div_scalar(count);
+
+        Ok(TrainingPass {
+            vision_tokens: features.tokens,
+            deepstack: features.deepstack,
+            positions,
+            embeds,
+            layers,
+            finals,
+            velocity,
+            action_loss,
+            predicted_latents,
+            gen_loss,
+        })
+    }
+
+    /// Upstream `sample_actions`: the prefix and the generation tokens are encoded once
+    /// and cached; each Euler step runs the action path alone against the cache. Time
+    /// starts at 1 and accumulates `dt = −1/steps` in f32 while `t ≥ −dt/2`.
+    pub fn sample_actions(
+        &self,
+        obs: &Observation,
+        noise: Tensor<3>,
+        steps: usize,
+        ctx: &mut ForwardContext,
+    ) -> Result<Sampled, InputError> {
+        self.check_observation(obs)?;
+        let b = obs.lang_tokens.len();
+        self.check_chunk("noise", &noise, b)?;
+        if steps == 0 {
+            return Err(shape_error("steps", "needs at least one Euler step".into()));
+        }
+        let device = noise.device();
+        let head_dim = self.config.head_dim;
+        let (theta, section) = (self.backbone.rope_theta, self.backbone.mrope_section);
+
+        let (prefix, prefix_mask, _) = self.embed_prefix(obs);
+        let positions = rope_index(
+            &obs.lang_tokens,
+            &obs.lang_masks,
+            &obs.image_grids,
+            self.backbone.vision.spatial_merge_size,
+            self.special_tokens(),
+        )
+        .map_err(|m| shape_error("lang_tokens", m))?;
+        let (cos, sin) = positions.tables(head_dim, theta, section, &device);
+        let bias = attention_bias(&[], &prefix_mask, &device);
+        let mut kv: Vec<LayerKv> = Vec::with_capacity(self.layers.len());
+        let mut x = prefix;
+        for layer in &self.layers {
+            let (out, layer_kv) =
+                layer.forward(vec![(PathKind::Und, x)], None, bias.clone(), Some((&cos, &sin)), ctx);
+            x = out.into_iter().next().expect("one segment").1;
+            kv.push(layer_kv);
+        }
+
+        let (middle, middle_mask) = self.embed_middle(obs);
+        let middle_positions = MropePositions::following(&positions.max_per_axis(), middle_mask.len());
+        let (cos, sin) = middle_positions.tables(head_dim, theta, section, &device);
+        let bias = attention_bias(&prefix_mask.pad, &middle_mask, &device);
+        let mut x = middle;
+        for (layer, cache) in self.layers.iter().zip(kv.iter_mut()) {
+            let (out, layer_kv) =
+                layer.forward(vec![(PathKind::Gen, x)], Some(cache), bias.clone(), Some((&cos, &sin)), ctx);
+            x = out.into_iter().next().expect("one segment").1;
+            *cache = layer_kv;
+        }
+        let cached_pad = SegmentMask::concat(&[&prefix_mask, &middle_mask]).pad;
+        let after_middle = middle_positions.max_per_axis();
+
+        let h = self.config.chunk_size;
+        let dt = -1.0f32 / steps as f32;
+        let mut time = 1.0f32;
+        let mut x_t = noise;
+        let mut velocities = Vec::with_capacity(steps);
+        while time >= -dt / 2.0 {
+            let (suffix, suffix_mask) =
+                self.embed_suffix(obs.state.clone(), x_t.clone(), &vec![time; b], ctx);
+            let suffix_positions = MropePositions::following(&after_middle, suffix_mask.len());
+            let (cos, sin) = suffix_positions.tables(head_dim, theta, section, &device);
+            let bias = attention_bias(&cached_pad, &suffix_mask, &device);
+            let mut y = suffix;
+            for (layer, cache) in self.layers.iter().zip(&kv) {
+                let (out, _) = layer.forward(
+                    vec![(PathKind::Act, y)],
+                    Some(cache),
+                    bias.clone(),
+                    Some((&cos, &sin)),
+                    ctx,
+                );
+                y = out.into_iter().next().expect("one segment").1;
+            }
+            let y = self.act_norm.forward(y);
+            let len = y.dims()[1];
+            let v = self.action_out_proj.forward(y.narrow(1, len - h, h));
+            x_t = x_t + v.clone().mul_scalar(dt);
+            velocities.push(v);
+            time += dt;
+        }
+        Ok(Sampled { actions: x_t, velocities })
+    }
+}
