@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod commands;
 
-use commands::{certs, client, comm, convert, evaluate, serve, server, simulation, training};
+use commands::{certs, client, comm, convert, evaluate, parity, serve, server, simulation, training};
 
 #[derive(Parser)]
 #[command(name = "robofl", version, about = "Federated expert assembly of world-action models")]
@@ -45,6 +45,9 @@ enum Command {
     /// numpy arrays): `openpi_client.websocket_client_policy.WebsocketClientPolicy`
     /// connects to it unmodified.
     Serve(serve::ServeArgs),
+    /// Run an upstream InternVLA-A1 checkpoint through robofl's port on given inputs and
+    /// write every named intermediate; with --expected, compare them with upstream's.
+    Parity(parity::ParityArgs),
 }
 
 fn main() {
@@ -79,5 +82,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Server(args) => server::server(args),
         Command::Client(args) => client::client(args),
         Command::Serve(args) => serve::serve(args),
+        Command::Parity(args) => parity::parity(args),
     }
 }

@@ -21,12 +21,6 @@ fn model() -> InternVlaA1 {
     InternVlaA1::new(&config, &AdapterKind::None, 0, &device).unwrap()
 }
 
-fn relative_error(ours: &[f32], upstream: &[f32]) -> f32 {
-    let scale = upstream.iter().fold(0f32, |m, v| m.max(v.abs())).max(f32::MIN_POSITIVE);
-    let diff = ours.iter().zip(upstream).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    diff / scale
-}
-
 #[test]
 fn every_intermediate_matches_upstream() {
     let device = robofl_model::default_device();
@@ -40,7 +34,7 @@ fn every_intermediate_matches_upstream() {
         assert_eq!(got.shape(), expected.shape(), "{name}: shape");
         match (got, expected) {
             (Output::Float { values: a, .. }, Output::Float { values: b, .. }) => {
-                let err = relative_error(a, b);
+                let err = parity::relative_error(a, b);
                 report.push(format!("{name}: {err:.2e}"));
                 assert!(
                     err <= TOLERANCE,
@@ -55,4 +49,42 @@ fn every_intermediate_matches_upstream() {
     // Upstream ran ten Euler steps; so must we.
     assert_eq!(ours.keys().filter(|k| k.starts_with("sample.velocity.")).count(), 10);
     println!("{}", report.join("\n"));
+}
+
+#[test]
+fn observations_that_do_not_fit_are_refused_by_input_name() {
+    let device = robofl_model::default_device();
+    let model = model();
+    let file = fixture().join("inputs.safetensors");
+    let refused = |mutate: &dyn Fn(&mut parity::ParityInputs), name: &str| {
+        let mut inputs = parity::read_inputs(&file, &device).unwrap();
+        mutate(&mut inputs);
+        let mut ctx = robofl_adapters::ForwardContext::eval();
+        let parity::ParityInputs { observation, actions, noise, time, sample_noise } = inputs;
+        let train =
+            model.training_pass(&observation, actions, noise, &time, &mut ctx).map(|_| ()).unwrap_err();
+        assert!(train.to_string().starts_with(name), "{name}: {train}");
+        let sample = model.sample_actions(&observation, sample_noise, 10, &mut ctx).map(|_| ());
+        if name != "actions" && name != "noise" && name != "time" {
+            assert!(sample.unwrap_err().to_string().starts_with(name), "{name}");
+        }
+    };
+    refused(&|i| i.observation.lang_tokens[0][20] = 512, "lang_tokens");
+    refused(&|i| i.observation.lang_tokens[1][1] = 7, "lang_tokens");
+    refused(&|i| i.observation.lang_masks[1].pop().map_or((), |_| ()), "lang_masks");
+    refused(&|i| i.observation.view_masks[0].push(true), "img_masks");
+    refused(&|i| i.observation.image_grids[0] = [1, 3, 4], "image_grid_thw");
+    refused(&|i| i.observation.image_grids.pop().map_or((), |_| ()), "image_grid_thw");
+    refused(
+        &|i| i.observation.pixel_values = i.observation.pixel_values.clone().narrow(0, 0, 10),
+        "pixel_values",
+    );
+    refused(&|i| i.observation.state = i.observation.state.clone().narrow(1, 0, 7), "state");
+    refused(
+        &|i| i.observation.gen_latents = i.observation.gen_latents.clone().narrow(4, 0, 7),
+        "gen_latents",
+    );
+    refused(&|i| i.actions = i.actions.clone().narrow(1, 0, 3), "actions");
+    refused(&|i| i.time = vec![0.5], "time");
+    refused(&|i| i.time[0] = f32::NAN, "time");
 }

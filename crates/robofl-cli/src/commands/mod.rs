@@ -6,6 +6,7 @@ pub mod comm;
 pub mod convert;
 pub mod evaluate;
 pub mod flags;
+pub mod parity;
 pub mod peer;
 pub mod serve;
 pub mod server;

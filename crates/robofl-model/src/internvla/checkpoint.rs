@@ -16,6 +16,7 @@ use robofl_adapters::{ModulePath, Part, PathKind, Projection};
 use safetensors::tensor::{Dtype, SafeTensors};
 
 use super::InternVlaA1;
+use crate::config::ModelConfig;
 
 pub const SINGLE_FILE: &str = "model.safetensors";
 pub const INDEX_FILE: &str = "model.safetensors.index.json";
@@ -321,7 +322,7 @@ pub fn read_shard(file: &Path) -> Result<TensorMap, CheckpointError> {
 }
 
 /// The model's base parameters (adapters are not in upstream checkpoints).
-fn base_parameter_shapes(model: &InternVlaA1) -> BTreeMap<String, Vec<usize>> {
+pub fn base_parameter_shapes(model: &InternVlaA1) -> BTreeMap<String, Vec<usize>> {
     let adapter_suffixes: Vec<&str> =
         Part::ALL.iter().filter(|p| p.is_adapter()).map(|p| p.suffix()).collect();
     tensor_store::parameter_shapes(model)
@@ -330,18 +331,117 @@ fn base_parameter_shapes(model: &InternVlaA1) -> BTreeMap<String, Vec<usize>> {
         .collect()
 }
 
-/// Loads an upstream checkpoint directory into `model`, shard by shard. Every base
-/// parameter must be present exactly once with its shape (a flattened convolution counts
-/// as its kernel's shape); otherwise nothing is applied and one error lists all missing,
-/// unexpected and mis-shaped names.
+/// The base parameters of an InternVLA-A1 of `config`, from the sizes alone (so a 3B
+/// checkpoint is checked before 13 GB are allocated). A test keeps this equal to
+/// [`base_parameter_shapes`] of a built model.
+pub fn expected_shapes(config: &ModelConfig) -> BTreeMap<String, Vec<usize>> {
+    let mut out = BTreeMap::new();
+    let Some(backbone) = &config.backbone else { return out };
+    let v = &backbone.vision;
+    let mut put = |k: String, shape: Vec<usize>| {
+        out.insert(k, shape);
+    };
+    let linear = |put: &mut dyn FnMut(String, Vec<usize>), name: &str, d_in: usize, d_out: usize| {
+        put(format!("{name}.weight"), vec![d_out, d_in]);
+        put(format!("{name}.bias"), vec![d_out]);
+    };
+    let norm = |put: &mut dyn FnMut(String, Vec<usize>), name: &str, width: usize| {
+        put(format!("{name}.weight"), vec![width]);
+        put(format!("{name}.bias"), vec![width]);
+    };
+    let (d, merged) = (v.hidden, v.hidden * v.spatial_merge_size.pow(2));
+    linear(&mut put, "vision.patch_embed", v.patch_values(), d);
+    put("vision.pos_embed".into(), vec![v.num_position_embeddings, d]);
+    for i in 0..v.depth {
+        let b = format!("vision.blocks.{i}");
+        norm(&mut put, &format!("{b}.norm1"), d);
+        norm(&mut put, &format!("{b}.norm2"), d);
+        linear(&mut put, &format!("{b}.qkv"), d, 3 * d);
+        linear(&mut put, &format!("{b}.proj"), d, d);
+        linear(&mut put, &format!("{b}.fc1"), d, v.mlp);
+        linear(&mut put, &format!("{b}.fc2"), v.mlp, d);
+    }
+    let mergers = std::iter::once(("vision.merger".to_string(), d))
+        .chain((0..v.deepstack_layers.len()).map(|k| (format!("vision.deepstack_mergers.{k}"), merged)));
+    for (m, width) in mergers {
+        norm(&mut put, &format!("{m}.norm"), width);
+        linear(&mut put, &format!("{m}.fc1"), merged, merged);
+        linear(&mut put, &format!("{m}.fc2"), merged, config.und.hidden);
+    }
+    put("embed_tokens".into(), vec![config.vocab_size, config.und.hidden]);
+    for l in 0..config.num_layers {
+        for path in PathKind::ALL {
+            let hidden = config.path_dims(path).hidden;
+            let p = format!("layers.{l}.{}", path.segment());
+            put(format!("{p}.input_norm.weight"), vec![hidden]);
+            put(format!("{p}.post_attention_norm.weight"), vec![hidden]);
+            put(format!("{p}.self_attn.q_norm.weight"), vec![config.head_dim]);
+            put(format!("{p}.self_attn.k_norm.weight"), vec![config.head_dim]);
+            for projection in Projection::ALL {
+                let (d_in, d_out) = config.projection_shape(path, projection);
+                put(ModulePath::layer(l, path, projection).key(Part::BaseWeight), vec![d_out, d_in]);
+            }
+        }
+    }
+    let (dg, da, c, s) = (config.gen.hidden, config.act.hidden, config.latent_dim, backbone.scale_factor);
+    put("und_norm.weight".into(), vec![config.und.hidden]);
+    put("gen_norm.weight".into(), vec![dg]);
+    put("act_norm.weight".into(), vec![da]);
+    linear(&mut put, "cosmos_in_proj", c, dg);
+    linear(&mut put, "downsample_conv", dg * s * s, dg);
+    put("upsample_conv.weight".into(), vec![dg, dg, s, s]);
+    put("upsample_conv.bias".into(), vec![dg]);
+    norm(&mut put, "cosmos_out_layer_norm", dg);
+    linear(&mut put, "cosmos_out_proj", dg, c);
+    put(ModulePath::StateProj.key(Part::BaseWeight), vec![da, config.state_dim]);
+    put(ModulePath::StateProj.key(Part::BaseBias), vec![da]);
+    linear(&mut put, "action_in_proj", config.action_dim, da);
+    linear(&mut put, "action_time_mlp_in", 2 * da, da);
+    linear(&mut put, "action_time_mlp_out", da, da);
+    linear(&mut put, "action_out_proj", da, config.action_dim);
+    out
+}
+
+/// Checks an upstream checkpoint directory against `config` from the file headers
+/// alone: every base parameter present once with its shape (a flattened convolution
+/// counts as its kernel's shape). One error lists all missing, unexpected and
+/// mis-shaped names.
+pub fn check(config: &ModelConfig, dir: &Path) -> Result<(), CheckpointError> {
+    check_files(&expected_shapes(config), dir, &shard_files(dir)?)
+}
+
+/// [`check`], then loads the directory into `model`, shard by shard (peak memory: the
+/// model plus one shard's bytes and their f32 copy).
 pub fn load(model: InternVlaA1, dir: &Path) -> Result<InternVlaA1, CheckpointError> {
     let files = shard_files(dir)?;
     let expected = base_parameter_shapes(&model);
-    // Pass 1: names and shapes only (headers), so a wrong checkpoint costs no tensor reads.
+    check_files(&expected, dir, &files)?;
+    let mut model = model;
+    for file in &files {
+        let shard = read_shard(file)?;
+        let mut ours = TensorMap::new();
+        for (name, mut tensor) in shard {
+            if let Destination::Parameter(key) = destination(&name) {
+                tensor.shape = expected[&key].clone();
+                ours.insert(key, tensor);
+            }
+        }
+        model = tensor_store::apply(model, &ours, |_| false)
+            .map_err(|e| CheckpointError::Format { file: file.clone(), reason: e.to_string() })?;
+    }
+    Ok(model)
+}
+
+fn check_files(
+    expected: &BTreeMap<String, Vec<usize>>,
+    dir: &Path,
+    files: &[PathBuf],
+) -> Result<(), CheckpointError> {
+    // Names and shapes only (headers), so a wrong checkpoint costs no tensor reads.
     let mut seen: BTreeMap<String, String> = BTreeMap::new();
     let mut unexpected = Vec::new();
     let mut misshaped = Vec::new();
-    for file in &files {
+    for file in files {
         for (name, shape) in header_shapes(file)? {
             match destination(&name) {
                 Destination::Ignored => {}
@@ -376,21 +476,7 @@ pub fn load(model: InternVlaA1, dir: &Path) -> Result<InternVlaA1, CheckpointErr
     if !(missing.is_empty() && unexpected.is_empty() && misshaped.is_empty()) {
         return Err(CheckpointError::Mismatch { dir: dir.to_path_buf(), missing, unexpected, misshaped });
     }
-    // Pass 2: values, one shard at a time.
-    let mut model = model;
-    for file in &files {
-        let shard = read_shard(file)?;
-        let mut ours = TensorMap::new();
-        for (name, mut tensor) in shard {
-            if let Destination::Parameter(key) = destination(&name) {
-                tensor.shape = expected[&key].clone();
-                ours.insert(key, tensor);
-            }
-        }
-        model = tensor_store::apply(model, &ours, |_| false)
-            .map_err(|e| CheckpointError::Format { file: file.clone(), reason: e.to_string() })?;
-    }
-    Ok(model)
+    Ok(())
 }
 
 /// A checkpoint shape fits ours when equal, or when it is a convolution kernel whose

@@ -111,12 +111,18 @@ impl Inputs<'_> {
     }
 }
 
-/// Runs the harness on `inputs_file` and returns the named intermediates.
-pub fn run(
-    model: &InternVlaA1,
-    inputs_file: &Path,
-    device: &Device,
-) -> Result<BTreeMap<String, Output>, ParityError> {
+/// The harness's inputs: one observation batch, the training chunk with its noise and
+/// time, and the noise sampling starts from.
+pub struct ParityInputs {
+    pub observation: Observation,
+    pub actions: Tensor<3>,
+    pub noise: Tensor<3>,
+    pub time: Vec<f32>,
+    pub sample_noise: Tensor<3>,
+}
+
+/// Reads the documented inputs from a safetensors file.
+pub fn read_inputs(inputs_file: &Path, device: &Device) -> Result<ParityInputs, ParityError> {
     let bytes = std::fs::read(inputs_file)
         .map_err(|source| ParityError::Io { file: inputs_file.to_path_buf(), source })?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| ParityError::Format {
@@ -131,8 +137,7 @@ pub fn run(
     let image_grids = grid_values.chunks(3).map(|g| [g[0] as usize, g[1] as usize, g[2] as usize]).collect();
     let (token_shape, token_values) = inputs.ints("lang_tokens", 2)?;
     let time_tensor: Tensor<1> = inputs.float("time", device)?;
-    let time = time_tensor.to_data().try_to_vec::<f32>().expect("f32");
-    let obs = Observation {
+    let observation = Observation {
         pixel_values: inputs.float("pixel_values", device)?,
         image_grids,
         lang_tokens: Inputs::rows(&token_shape, &token_values),
@@ -141,19 +146,28 @@ pub fn run(
         gen_latents: inputs.float("gen_latents", device)?,
         state: inputs.float("state", device)?,
     };
+    Ok(ParityInputs {
+        observation,
+        actions: inputs.float("actions", device)?,
+        noise: inputs.float("noise", device)?,
+        time: time_tensor.to_data().try_to_vec::<f32>().expect("f32"),
+        sample_noise: inputs.float("sample_noise", device)?,
+    })
+}
+
+/// Runs the harness on `inputs_file` and returns the named intermediates.
+pub fn run(
+    model: &InternVlaA1,
+    inputs_file: &Path,
+    device: &Device,
+) -> Result<BTreeMap<String, Output>, ParityError> {
+    let ParityInputs { observation: obs, actions, noise, time, sample_noise } =
+        read_inputs(inputs_file, device)?;
     let model_error = |source| ParityError::Model { file: inputs_file.to_path_buf(), source };
     let mut ctx = ForwardContext::eval();
-    let pass = model
-        .training_pass(
-            &obs,
-            inputs.float("actions", device)?,
-            inputs.float("noise", device)?,
-            &time,
-            &mut ctx,
-        )
-        .map_err(model_error)?;
+    let pass = model.training_pass(&obs, actions, noise, &time, &mut ctx).map_err(model_error)?;
     let sampled = model
-        .sample_actions(&obs, inputs.float("sample_noise", device)?, model.config.inference_steps, &mut ctx)
+        .sample_actions(&obs, sample_noise, model.config.inference_steps, &mut ctx)
         .map_err(model_error)?;
 
     let mut out = BTreeMap::new();
@@ -248,4 +262,11 @@ pub fn read_outputs(file: &Path) -> Result<BTreeMap<String, Output>, ParityError
         out.insert(name, output);
     }
     Ok(out)
+}
+
+/// `max |ours − upstream| / max |upstream|`: the parity measure, per tensor.
+pub fn relative_error(ours: &[f32], upstream: &[f32]) -> f32 {
+    let scale = upstream.iter().fold(0f32, |m, v| m.max(v.abs())).max(f32::MIN_POSITIVE);
+    let diff = ours.iter().zip(upstream).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    diff / scale
 }
