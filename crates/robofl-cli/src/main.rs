@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod commands;
 
-use commands::{certs, client, comm, convert, evaluate, parity, serve, server, simulation, training};
+use commands::{certs, client, comm, convert, evaluate, parity, peft, serve, server, simulation, training};
 
 #[derive(Parser)]
 #[command(name = "robofl", version, about = "Federated expert assembly of world-action models")]
@@ -48,6 +48,11 @@ enum Command {
     /// Run an upstream InternVLA-A1 checkpoint through robofl's port on given inputs and
     /// write every named intermediate; with --expected, compare them with upstream's.
     Parity(parity::ParityArgs),
+    /// Write a trained InternVLA-A1 adapter, or every expert of a MoSAIC checkpoint, as
+    /// PEFT adapter directories in upstream module names.
+    Export(peft::ExportArgs),
+    /// Read a PEFT LoRA adapter made for upstream InternVLA-A1 into a robofl adapter file.
+    Import(peft::ImportArgs),
 }
 
 fn main() {
@@ -83,5 +88,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Client(args) => client::client(args),
         Command::Serve(args) => serve::serve(args),
         Command::Parity(args) => parity::parity(args),
+        Command::Export(args) => peft::export(args),
+        Command::Import(args) => peft::import(args),
     }
 }

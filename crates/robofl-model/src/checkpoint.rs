@@ -102,23 +102,31 @@ pub fn save_adapter_tensors(
     Ok(())
 }
 
-/// Attach the adapter stored in `file` to `model` (replacing its action head too).
-pub fn load_adapter(
+/// An adapter file's tensors, its adapter kind and the model config it was trained for.
+pub fn read_adapter(
     file: &Path,
-    model: WorldActionModel,
-) -> Result<(WorldActionModel, AdapterKind), CheckpointError> {
+) -> Result<(tensor_store::TensorMap, AdapterKind, ModelConfig), CheckpointError> {
     let (tensors, meta) = tensor_store::load(file)?;
     check_format(file, &meta, "robofl-adapter-v1")?;
     let config = read_config(file, &meta)?;
-    if config != model.config {
-        return Err(invalid(file, format!("adapter was trained for model '{}', not this base", config.name)));
-    }
     let kind: AdapterKind = meta
         .get("adapter")
         .and_then(|s| serde_json::from_str(s).ok())
         .ok_or_else(|| invalid(file, "metadata 'adapter' is missing or unreadable"))?;
     kind.check(config.narrowest_adapted_width())
         .map_err(|e| invalid(file, format!("metadata 'adapter': {e}")))?;
+    Ok((tensors, kind, config))
+}
+
+/// Attach the adapter stored in `file` to `model` (replacing its action head too).
+pub fn load_adapter(
+    file: &Path,
+    model: WorldActionModel,
+) -> Result<(WorldActionModel, AdapterKind), CheckpointError> {
+    let (tensors, kind, config) = read_adapter(file)?;
+    if config != model.config {
+        return Err(invalid(file, format!("adapter was trained for model '{}', not this base", config.name)));
+    }
     let model = model.with_adapters(&kind, 0);
     let model = tensor_store::apply(model, &tensors, |p| is_adapter_path(p) || is_action_head_path(p))
         .map_err(|e| invalid(file, e.to_string()))?;

@@ -8,11 +8,14 @@ given noise, and writes:
     checkpoint/model.safetensors   weights in upstream's parameter names (f32)
     inputs.safetensors             the inputs, in `robofl parity`'s input names
     expected.safetensors           the intermediates, in `robofl parity`'s output names
+    peft_adapter/                  a PEFT LoRA (random factors) on every adapted module and
+                                   the action head as modules to save, made by `peft`
+    expected_peft.safetensors      the same intermediates with that adapter attached
 
 Run once, in a throwaway venv (never in CI):
 
     python3 -m venv /tmp/ref-venv
-    /tmp/ref-venv/bin/pip install torch==2.7.1 transformers==4.57.1 safetensors numpy einops
+    /tmp/ref-venv/bin/pip install torch==2.7.1 transformers==4.57.1 safetensors numpy einops peft==0.17.1
     /tmp/ref-venv/bin/python tests/reference/internvla/make_fixture.py UPSTREAM_CHECKOUT \
         > tests/reference/internvla/make_fixture.out
 
@@ -38,6 +41,7 @@ import numpy as np
 import torch
 import transformers
 import safetensors
+import peft
 from safetensors.torch import save_file
 
 UPSTREAM = os.path.abspath(sys.argv[1])
@@ -168,25 +172,8 @@ def build_inputs(generator):
     }
 
 
-def main():
-    install_patched_qwen3_vl()
-    mod = load_upstream()
-    config = types.SimpleNamespace(
-        qwen3_vl_variant=f"qwen3_vl_{TEXT['num_hidden_layers']}l",
-        action_expert_variant=f"qwen3_{TEXT['num_hidden_layers']}l",
-        dtype="float32", compile_model=False, scale_factor=SCALE, max_action_dim=ACTION_DIM,
-        max_state_dim=STATE_DIM, chunk_size=CHUNK, min_period=4e-3, max_period=4.0,
-        num_inference_steps=10, freeze_vision_encoder=False, train_expert_only=False,
-        train_vlm_only=False, time_sampling_beta_alpha=1.5, time_sampling_beta_beta=1.0,
-        time_sampling_scale=0.999, time_sampling_offset=0.001,
-    )
-    torch.manual_seed(0)
-    model = mod.QwenA1(config).eval()
-    generator = torch.Generator().manual_seed(1234)
-    randomize(model, generator)
-    model.get_cosmos_features = lambda latents: latents
-    inputs = build_inputs(generator)
-
+def run_all(mod, model, inputs):
+    """Every intermediate `robofl parity` names, from upstream's modules."""
     expected = {}
     vlm = model.qwen3_vl_with_expert.und_expert
     features, deepstack = vlm.visual(inputs["pixel_values"], inputs["image_grid_thw"])
@@ -243,6 +230,7 @@ def main():
     expected["train.loss_gen"] = loss_gen.reshape(1)
 
     mod.compute_layer_complete = original_layer
+    model.decode_cosmos = original_decode
     model.qwen3_vl_with_expert.forward = original_forward
     velocities = []
     original_denoise = model.denoise_step
@@ -266,6 +254,38 @@ def main():
         suffix_out = captured["final"][2][:, -CHUNK:]
         expected["train.velocity"] = model.action_out_proj(suffix_out)
 
+    model.denoise_step = original_denoise
+    return expected
+
+
+def policy_config():
+    return types.SimpleNamespace(
+        qwen3_vl_variant=f"qwen3_vl_{TEXT['num_hidden_layers']}l",
+        action_expert_variant=f"qwen3_{TEXT['num_hidden_layers']}l",
+        dtype="float32", compile_model=False, scale_factor=SCALE, max_action_dim=ACTION_DIM,
+        max_state_dim=STATE_DIM, chunk_size=CHUNK, min_period=4e-3, max_period=4.0,
+        num_inference_steps=10, freeze_vision_encoder=False, train_expert_only=False,
+        train_vlm_only=False, time_sampling_beta_alpha=1.5, time_sampling_beta_beta=1.0,
+        time_sampling_scale=0.999, time_sampling_offset=0.001,
+    )
+
+
+def QwenA1(mod, config):  # noqa: N802  (upstream's class, in eval mode)
+    return mod.QwenA1(config).eval()
+
+
+def main():
+    install_patched_qwen3_vl()
+    mod = load_upstream()
+    config = policy_config()
+    torch.manual_seed(0)
+    model = QwenA1(mod, config)
+    generator = torch.Generator().manual_seed(1234)
+    randomize(model, generator)
+    model.get_cosmos_features = lambda latents: latents
+    inputs = build_inputs(generator)
+
+    expected = run_all(mod, model, inputs)
     state = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
     tied = "model.qwen3_vl_with_expert.und_expert.model.language_model.embed_tokens.weight"
     del state[tied]  # upstream's files keep the tied lm_head and drop the embedding
@@ -274,14 +294,38 @@ def main():
     save_file({k: v.contiguous() for k, v in inputs.items()}, os.path.join(OUT, "inputs.safetensors"))
     save_file({k: v.contiguous() for k, v in expected.items()}, os.path.join(OUT, "expected.safetensors"))
 
+    # A PEFT LoRA on every module robofl adapts, and the action head as modules to save.
+    class Policy(torch.nn.Module):  # upstream's QwenA1Policy holds QwenA1 as `model`
+        def __init__(self, inner):
+            super().__init__()
+            self.model = inner
+
+    names = [n for n, _ in model.named_modules()]
+    projections = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+    targets = sorted(f"model.{n}" for n in names
+                     if n.split(".")[-1] in projections and ".layers." in n and "visual" not in n)
+    targets.append("model.state_proj")
+    head = [f"model.{n}" for n in ("action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out")]
+    peft_config = peft.LoraConfig(r=4, lora_alpha=8, lora_dropout=0.0, target_modules=targets,
+                                  modules_to_save=head, init_lora_weights=False)
+    wrapped = peft.get_peft_model(Policy(model), peft_config)
+    for name, p in wrapped.named_parameters():
+        if "lora_" in name or "modules_to_save" in name:
+            p.data = 0.3 * torch.randn(p.shape, generator=generator) / np.sqrt(p.shape[-1])
+    wrapped.save_pretrained(os.path.join(OUT, "peft_adapter"))
+    os.remove(os.path.join(OUT, "peft_adapter", "README.md"))  # peft's model-card template
+    expected_peft = run_all(mod, model, inputs)
+    save_file({k: v.contiguous() for k, v in expected_peft.items()}, os.path.join(OUT, "expected_peft.safetensors"))
+
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=UPSTREAM, capture_output=True, text=True).stdout
     print("upstream InternRobotics/InternVLA-A1 commit:", commit.strip() or "(not a git checkout)")
     print("torch", torch.__version__, "transformers", transformers.__version__,
-          "safetensors", safetensors.__version__, "numpy", np.__version__)
+          "safetensors", safetensors.__version__, "numpy", np.__version__, "peft", peft.__version__)
     print("weights:", len(state), "tensors,", sum(v.numel() for v in state.values()), "values")
-    for name in sorted(expected):
-        t = expected[name].double()
-        print(f"{name}: shape {tuple(t.shape)} sum {t.sum().item():.8e} abs-mean {t.abs().mean().item():.8e}")
+    for label, values in (("base", expected), ("peft", expected_peft)):
+        for name in sorted(values):
+            t = values[name].double()
+            print(f"{label} {name}: shape {tuple(t.shape)} sum {t.sum().item():.8e} abs-mean {t.abs().mean().item():.8e}")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ pub mod evaluate;
 pub mod flags;
 pub mod parity;
 pub mod peer;
+pub mod peft;
 pub mod serve;
 pub mod server;
 pub mod simulation;

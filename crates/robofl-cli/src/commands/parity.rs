@@ -7,6 +7,7 @@ use anyhow::{bail, Context, Result};
 use robofl_adapters::AdapterKind;
 use robofl_data::atomic_file::write_atomically;
 use robofl_model::internvla::parity::{self, Output};
+use robofl_model::internvla::peft;
 use robofl_model::internvla::{checkpoint, InternVlaA1};
 use robofl_model::ModelConfig;
 
@@ -26,6 +27,9 @@ pub struct ParityArgs {
     /// Where to write the intermediates (safetensors).
     #[arg(long)]
     out: PathBuf,
+    /// A PEFT LoRA adapter (upstream module names) to attach first.
+    #[arg(long)]
+    peft: Option<PathBuf>,
     /// Upstream's intermediates for the same inputs: print each tensor's relative error
     /// and fail when one exceeds --tolerance.
     #[arg(long)]
@@ -47,7 +51,11 @@ pub fn parity(args: ParityArgs) -> Result<()> {
     checkpoint::check(&config, &args.base)?;
     let device = robofl_model::default_device();
     let model = InternVlaA1::new(&config, &AdapterKind::None, 0, &device)?;
-    let model = checkpoint::load(model, &args.base)?;
+    let mut model = checkpoint::load(model, &args.base)?;
+    if let Some(dir) = &args.peft {
+        let adapter = peft::read(dir, &config)?;
+        model = peft::attach(model, &adapter, 0).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    }
     let outputs = parity::run(&model, &args.inputs, &device)?;
     let bytes = parity::to_bytes(&outputs).map_err(anyhow::Error::msg)?;
     write_atomically(&args.out, &bytes).with_context(|| format!("{}", args.out.display()))?;

@@ -18,6 +18,7 @@ pub mod config;
 pub mod masks;
 pub mod model;
 pub mod parity;
+pub mod peft;
 pub mod rope;
 pub mod vision;
 

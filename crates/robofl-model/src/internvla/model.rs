@@ -160,6 +160,24 @@ impl InternVlaA1 {
         })
     }
 
+    /// Every adapted projection: the joint layers' q/k/v/o and gate/up/down of each path,
+    /// then the state projection.
+    pub fn adapted_linears_mut(&mut self) -> Vec<&mut AdaptedLinear> {
+        let mut out: Vec<&mut AdaptedLinear> =
+            self.layers.iter_mut().flat_map(|l| l.blocks_mut()).flat_map(|b| b.projections_mut()).collect();
+        out.push(&mut self.state_proj);
+        out
+    }
+
+    /// Replace every adapter by a fresh one of `kind` (base weights untouched).
+    pub fn with_adapters(mut self, kind: &AdapterKind, seed: u64) -> Self {
+        let device = self.embed_tokens.val().device();
+        for linear in self.adapted_linears_mut() {
+            linear.attach(kind, seed, &device);
+        }
+        self
+    }
+
     fn special_tokens(&self) -> VisionTokens {
         VisionTokens {
             image: self.backbone.image_token_id as i64,

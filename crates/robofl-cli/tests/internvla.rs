@@ -1,5 +1,6 @@
-//! `robofl parity` on the committed upstream fixture: it writes every intermediate,
-//! agrees with upstream's, and names the tensor at fault when it does not.
+//! The InternVLA-A1 commands on the committed upstream fixture: `robofl parity` writes
+//! every intermediate, agrees with upstream's and names the tensor at fault when it does
+//! not; `robofl import/export --peft` round-trip peft's own adapter.
 
 use std::path::{Path, PathBuf};
 
@@ -87,4 +88,69 @@ fn an_unreadable_inputs_file_is_refused_by_name() {
     assert_eq!(o.status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("bad.safetensors") && stderr.contains("not a safetensors file"), "{stderr}");
     assert!(!out.exists(), "nothing is written for refused inputs");
+}
+
+#[test]
+fn peft_import_then_export_gives_back_the_same_tensors() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    let adapter = dir.path().join("adapter.safetensors");
+    let exported = dir.path().join("exported");
+    let o = robofl()
+        .args(["import", "--peft"])
+        .arg(f.join("peft_adapter"))
+        .arg("--model")
+        .arg(f.join("tiny.toml"))
+        .arg("--out")
+        .arg(&adapter)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o =
+        robofl().args(["export", "--peft"]).arg(&exported).arg("--adapter").arg(&adapter).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let load = |p: PathBuf| robofl_adapters::tensor_store::load(&p).unwrap().0;
+    assert_eq!(
+        load(exported.join("adapter_model.safetensors")),
+        load(f.join("peft_adapter/adapter_model.safetensors"))
+    );
+    // The exported adapter on our model gives upstream's outputs with peft's adapter.
+    let out = dir.path().join("ours.safetensors");
+    let expected = f.join("expected_peft.safetensors");
+    let o = parity(&out, &["--peft", exported.to_str().unwrap(), "--expected", expected.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn peft_commands_refuse_what_has_no_upstream_counterpart() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    // The stand-in model is not InternVLA-A1.
+    let o = robofl()
+        .args(["import", "--peft"])
+        .arg(f.join("peft_adapter"))
+        .args(["--model", "tiny", "--out"])
+        .arg(dir.path().join("a.safetensors"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("no [backbone] section"), "{stderr}");
+    // Exporting needs a source.
+    let o = robofl().args(["export", "--peft"]).arg(dir.path().join("x")).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    // A directory that is no PEFT adapter is named.
+    let o = robofl()
+        .args(["import", "--peft"])
+        .arg(dir.path())
+        .arg("--model")
+        .arg(f.join("tiny.toml"))
+        .arg("--out")
+        .arg(dir.path().join("a.safetensors"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("adapter_config.json"), "{stderr}");
+    assert!(!dir.path().join("a.safetensors").exists());
 }
