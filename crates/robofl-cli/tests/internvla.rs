@@ -39,7 +39,7 @@ fn parity_writes_intermediates_that_match_upstream() {
     let o = parity(&out, &["--expected", expected.to_str().unwrap()]);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{stdout}{}", String::from_utf8_lossy(&o.stderr));
-    assert!(stdout.contains("all 23 intermediates within 1e-4 of upstream"), "{stdout}");
+    assert!(stdout.contains("all 24 intermediates within 1e-4 of upstream"), "{stdout}");
     let written = robofl_model::internvla::parity::read_outputs(&out).unwrap();
     for name in
         ["vision.features", "train.layers.1.gen", "train.position_ids", "sample.actions", "sample.velocity.9"]

@@ -75,6 +75,27 @@ impl TrainScope {
             TrainScope::AdaptersAndHead => is_adapter_path(path) || is_action_head_path(path),
         }
     }
+
+    /// `module` with gradients required exactly on the parameters this scope trains.
+    pub fn apply<M: Module>(self, module: M) -> M {
+        struct Scoper {
+            path: Vec<String>,
+            scope: TrainScope,
+        }
+        impl ModuleMapper for Scoper {
+            fn enter_module(&mut self, name: &str, _: &str) {
+                self.path.push(name.to_string());
+            }
+            fn exit_module(&mut self, _: &str, _: &str) {
+                self.path.pop();
+            }
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let trains = self.scope.trains(&self.path.join("."));
+                param.set_require_grad(trains)
+            }
+        }
+        module.map(&mut Scoper { path: Vec::new(), scope: self })
+    }
 }
 
 /// LoRA factors, expert factors, routers and gates of an adapted module.
@@ -160,23 +181,7 @@ impl WorldActionModel {
 
     /// Set which parameters require gradients: those whose module path `scope` trains.
     pub fn with_scope(self, scope: TrainScope) -> Self {
-        struct Scoper {
-            path: Vec<String>,
-            scope: TrainScope,
-        }
-        impl ModuleMapper for Scoper {
-            fn enter_module(&mut self, name: &str, _: &str) {
-                self.path.push(name.to_string());
-            }
-            fn exit_module(&mut self, _: &str, _: &str) {
-                self.path.pop();
-            }
-            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-                let trains = self.scope.trains(&self.path.join("."));
-                param.set_require_grad(trains)
-            }
-        }
-        self.map(&mut Scoper { path: Vec::new(), scope })
+        scope.apply(self)
     }
 
     /// Token segments, blocks and key validity of the prefix `U | G | state`.

@@ -186,3 +186,18 @@ fn unreadable_checkpoints_are_refused_by_file() {
         "{err}"
     );
 }
+
+#[test]
+fn a_model_without_the_cosmos_encoder_reads_its_tensors_past() {
+    let text = std::fs::read_to_string(fixture().join("tiny.toml")).unwrap();
+    let without = text.split("[backbone.cosmos]").next().unwrap();
+    let config = ModelConfig::parse(without, "tiny.toml without cosmos").unwrap();
+    assert!(config.backbone.as_ref().unwrap().cosmos.is_none());
+    checkpoint::check(&config, &fixture().join("checkpoint")).unwrap();
+    let model = InternVlaA1::new(&config, &AdapterKind::None, 0, &robofl_model::default_device()).unwrap();
+    let model = checkpoint::load(model, &fixture().join("checkpoint")).unwrap();
+    assert!(model.cosmos.is_none());
+    // The Haar buffer's stored value is what a model with the encoder computes with.
+    let with = checkpoint::load(self::model(), &fixture().join("checkpoint")).unwrap();
+    assert_eq!(with.cosmos.unwrap().wavelet, 0.70703125);
+}

@@ -60,7 +60,7 @@ fn observations_that_do_not_fit_are_refused_by_input_name() {
         let mut inputs = parity::read_inputs(&file, &device).unwrap();
         mutate(&mut inputs);
         let mut ctx = robofl_adapters::ForwardContext::eval();
-        let parity::ParityInputs { observation, actions, noise, time, sample_noise } = inputs;
+        let parity::ParityInputs { observation, actions, noise, time, sample_noise, .. } = inputs;
         let train =
             model.training_pass(&observation, actions, noise, &time, &mut ctx).map(|_| ()).unwrap_err();
         assert!(train.to_string().starts_with(name), "{name}: {train}");

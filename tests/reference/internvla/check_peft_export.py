@@ -33,13 +33,13 @@ def main():
     config = fx.policy_config()
     torch.manual_seed(0)
     model = fx.QwenA1(mod, config)
+    model.cosmos.to(torch.float32)
     weights = load_file(os.path.join(fx.OUT, "checkpoint/model.safetensors"))
     weights = {k[len("model."):]: v for k, v in weights.items()}
     lm_head = weights["qwen3_vl_with_expert.und_expert.lm_head.weight"]
     weights["qwen3_vl_with_expert.und_expert.model.language_model.embed_tokens.weight"] = lm_head
     result = model.load_state_dict(weights, strict=True)
     print("base weights:", result)
-    model.get_cosmos_features = lambda latents: latents
 
     class Policy(torch.nn.Module):
         def __init__(self, inner):

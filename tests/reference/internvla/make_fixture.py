@@ -22,10 +22,12 @@ Run once, in a throwaway venv (never in CI):
 UPSTREAM_CHECKOUT is a checkout of InternRobotics/InternVLA-A1 at the commit printed
 below. Two stand-ins, both documented in docs/internvla.md:
 
-- The Cosmos image tokenizer is not built: upstream loads it from TorchScript files that
-  cannot be downloaded here. `images` is passed as the Cosmos latents themselves
-  (B, views, 3 frames, 16, h, w) and `get_cosmos_features` is the identity, so everything
-  from `cosmos_in_proj` on is upstream's code.
+- The Cosmos image tokenizer's TorchScript files cannot be downloaded here: a small random
+  tokenizer of upstream's own network code (`cosmos_tokenizer/networks`) is traced into
+  `encoder.jit` / `decoder.jit` and loaded by upstream's `ImageTokenizer` (on the CPU,
+  which upstream's default device "cuda" is not). Upstream casts it to bf16; the fixture
+  casts it back to f32 (the Haar buffer keeps its bf16 value 0.70703125) so that the
+  port is checked in f32.
 - `Qwen3VLForConditionalGeneration.from_pretrained` (a hub download) is replaced by the
   constructor on the same config, with the small sizes below written into it.
 """
@@ -58,8 +60,14 @@ MROPE_SECTION = [6, 5, 5]
 TOKENS = dict(image_token_id=500, video_token_id=501, vision_start_token_id=502,
               vision_end_token_id=503)
 EXPERT = dict(hidden_size=32, intermediate_size=64)
-CHUNK, STATE_DIM, ACTION_DIM, SCALE = 4, 8, 8, 2
-BATCH, VIEWS, GRID, TEXT_LEN, LATENT = 2, 3, 4, 8, 4
+CHUNK, STATE_DIM, ACTION_DIM, SCALE = 4, 8, 8, 8
+BATCH, VIEWS, GRID, TEXT_LEN, CAMERA = 2, 3, 4, 8, 64
+# A small Cosmos continuous image tokenizer of upstream's network (CI8x8 has channels 128,
+# channels_mult [2, 4, 4], num_res_blocks 2, resolution 1024).
+COSMOS = dict(attn_resolutions=[32], channels=32, channels_mult=[1, 2], dropout=0.0, in_channels=3,
+              spatial_compression=8, num_res_blocks=1, out_channels=3, resolution=256, patch_size=4,
+              patch_method="haar", latent_channels=16, z_channels=16, z_factor=1, name="CI",
+              formulation="AE", encoder="Default", decoder="Default")
 
 
 def install_patched_qwen3_vl():
@@ -79,16 +87,28 @@ def stub(name, **attrs):
 def load_upstream():
     hf_home = tempfile.mkdtemp()
     os.makedirs(f"{hf_home}/hub/Cosmos-Tokenizer-CI8x8")
-    open(f"{hf_home}/hub/Cosmos-Tokenizer-CI8x8/encoder.jit", "w").close()
 
-    class ImageTokenizer(torch.nn.Module):
-        def __init__(self, **_):
-            super().__init__()
-
-    for name in ["lerobot", "lerobot.policies", "lerobot.utils",
-                 "lerobot.policies.InternVLA_A1_3B", "lerobot.policies.InternVLA_A1_3B.cosmos_tokenizer"]:
+    for name in ["lerobot", "lerobot.policies", "lerobot.utils", "lerobot.policies.InternVLA_A1_3B"]:
         stub(name)
-    stub("lerobot.policies.InternVLA_A1_3B.cosmos_tokenizer.image_lib", ImageTokenizer=ImageTokenizer)
+    # The tokenizer package itself is upstream's, imported from its files.
+    stub("lerobot.policies.InternVLA_A1_3B.cosmos_tokenizer", __path__=[os.path.join(POLICY_DIR, "cosmos_tokenizer")])
+    from lerobot.policies.InternVLA_A1_3B.cosmos_tokenizer.image_lib import ImageTokenizer as UpstreamTokenizer
+    from lerobot.policies.InternVLA_A1_3B.cosmos_tokenizer.networks.continuous_image import ContinuousImageTokenizer
+
+    network = ContinuousImageTokenizer(**COSMOS).eval()
+    example = torch.zeros(1, 3, 256, 256)
+    folder = f"{hf_home}/hub/Cosmos-Tokenizer-CI8x8"
+    with torch.no_grad():
+        torch.jit.trace(network.encoder_jit(), example).save(f"{folder}/encoder.jit")
+        latent = network.encoder_jit()(example)[0]
+        torch.jit.trace(network.decoder_jit(), latent).save(f"{folder}/decoder.jit")
+
+    class ImageTokenizer(UpstreamTokenizer):
+        def __init__(self, **kwargs):
+            super().__init__(device="cpu", **kwargs)
+
+    image_lib = sys.modules["lerobot.policies.InternVLA_A1_3B.cosmos_tokenizer.image_lib"]
+    image_lib.ImageTokenizer = ImageTokenizer
     stub("lerobot.policies.InternVLA_A1_3B.configuration_internvla_a1", QwenA1Config=object)
     stub("lerobot.policies.pretrained", PreTrainedPolicy=torch.nn.Module)
     stub("lerobot.utils.utils", format_big_number=str)
@@ -163,7 +183,7 @@ def build_inputs(generator):
         "lang_tokens": torch.tensor(tokens, dtype=torch.int64),
         "lang_masks": torch.tensor(masks, dtype=torch.bool),
         "img_masks": img_masks,
-        "gen_latents": torch.randn(BATCH, VIEWS, 3, 16, LATENT * SCALE, LATENT * SCALE, generator=generator),
+        "images": torch.rand(BATCH, VIEWS, 3, 3, CAMERA, CAMERA, generator=generator),
         "state": torch.randn(BATCH, STATE_DIM, generator=generator),
         "actions": torch.randn(BATCH, CHUNK, ACTION_DIM, generator=generator),
         "noise": torch.randn(BATCH, CHUNK, ACTION_DIM, generator=generator),
@@ -175,6 +195,8 @@ def build_inputs(generator):
 def run_all(mod, model, inputs):
     """Every intermediate `robofl parity` names, from upstream's modules."""
     expected = {}
+    with torch.no_grad():
+        expected["cosmos.latents"] = model.get_cosmos_features(inputs["images"])
     vlm = model.qwen3_vl_with_expert.und_expert
     features, deepstack = vlm.visual(inputs["pixel_values"], inputs["image_grid_thw"])
     expected["vision.features"] = features
@@ -213,7 +235,7 @@ def run_all(mod, model, inputs):
     model.decode_cosmos = recording_decode
     with torch.no_grad():
         loss_action, loss_gen = model.forward(
-            inputs["gen_latents"], inputs["img_masks"], inputs["pixel_values"], inputs["image_grid_thw"],
+            inputs["images"], inputs["img_masks"], inputs["pixel_values"], inputs["image_grid_thw"],
             inputs["lang_tokens"], inputs["lang_masks"], inputs["state"], inputs["actions"],
             noise=inputs["noise"], time=inputs["time"])
     paths = ["und", "gen", "act"]
@@ -243,7 +265,7 @@ def run_all(mod, model, inputs):
     model.denoise_step = recording_denoise
     with torch.no_grad():
         actions, _ = model.sample_actions(
-            inputs["gen_latents"], inputs["img_masks"], inputs["pixel_values"], inputs["image_grid_thw"],
+            inputs["images"], inputs["img_masks"], inputs["pixel_values"], inputs["image_grid_thw"],
             inputs["lang_tokens"], inputs["lang_masks"], inputs["state"], noise=inputs["sample_noise"])
     expected["sample.actions"] = actions
     expected["sample.velocity.0"] = velocities[0]
@@ -280,10 +302,12 @@ def main():
     config = policy_config()
     torch.manual_seed(0)
     model = QwenA1(mod, config)
+    model.cosmos.to(torch.float32)
     generator = torch.Generator().manual_seed(1234)
     randomize(model, generator)
-    model.get_cosmos_features = lambda latents: latents
     inputs = build_inputs(generator)
+    with torch.no_grad():
+        inputs["gen_latents"] = model.get_cosmos_features(inputs["images"])
 
     expected = run_all(mod, model, inputs)
     state = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}

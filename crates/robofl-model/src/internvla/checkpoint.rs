@@ -5,8 +5,9 @@
 //! `model.safetensors.index.json` (`weight_map`: name → shard file). Tensors may be F32,
 //! BF16 or F16; they are widened to f32. Upstream names are the state dict of its
 //! `QwenA1Policy` (`model.qwen3_vl_with_expert.und_expert.model.visual.…`); the table is
-//! documented in `docs/internvla.md`. The Cosmos tokenizer's tensors (`model.cosmos.…`)
-//! are read past: its encoder is not ported yet.
+//! documented in `docs/internvla.md`. Of the Cosmos tokenizer, the encoder's tensors
+//! (`model.cosmos._enc_model.…`) are loaded when the config has `[backbone.cosmos]` and
+//! read past otherwise; the decoder's are always read past.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -22,6 +23,8 @@ pub const SINGLE_FILE: &str = "model.safetensors";
 pub const INDEX_FILE: &str = "model.safetensors.index.json";
 const UPSTREAM_PREFIX: &str = "model.";
 const IGNORED_PREFIX: &str = "model.cosmos.";
+const COSMOS_ENCODER: &str = "model.cosmos._enc_model.encoder.";
+const COSMOS_QUANT: &str = "model.cosmos._enc_model.quant_conv.";
 const TIED_EMBEDDING: [&str; 2] = [
     "model.qwen3_vl_with_expert.und_expert.model.language_model.embed_tokens.weight",
     "model.qwen3_vl_with_expert.und_expert.lm_head.weight",
@@ -100,6 +103,18 @@ pub enum Destination {
 
 /// Our name for upstream's `name`.
 pub fn destination(name: &str) -> Destination {
+    if let Some(rest) = name.strip_prefix(COSMOS_ENCODER) {
+        if rest.starts_with("patcher.") {
+            return Destination::Ignored;
+        }
+        return Destination::Parameter(format!(
+            "cosmos.{}",
+            rest.replace(".downsample.conv.", ".downsample.")
+        ));
+    }
+    if let Some(rest) = name.strip_prefix(COSMOS_QUANT) {
+        return Destination::Parameter(format!("cosmos.quant_conv.{rest}"));
+    }
     if name.starts_with(IGNORED_PREFIX) {
         return Destination::Ignored;
     }
@@ -132,6 +147,12 @@ pub fn upstream_name(ours: &str) -> Option<String> {
 }
 
 fn upstream_candidates(ours: &str) -> Option<Vec<String>> {
+    if let Some(rest) = ours.strip_prefix("cosmos.") {
+        if let Some(field) = rest.strip_prefix("quant_conv.") {
+            return Some(vec![format!("{COSMOS_QUANT}{field}")]);
+        }
+        return Some(vec![format!("{COSMOS_ENCODER}{}", rest.replace(".downsample.", ".downsample.conv."))]);
+    }
     if let Some(rest) = ours.strip_prefix("vision.") {
         let rest = rest
             .replace("patch_embed.", "patch_embed.proj.")
@@ -284,7 +305,13 @@ pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     Err(CheckpointError::NotACheckpoint { dir: dir.to_path_buf() })
 }
 
-/// Every tensor of one shard, widened to f32, under upstream names.
+/// The Haar filter buffer of upstream's Cosmos encoder (a TorchScript module keeps it in
+/// its state); its first value is the tap the encoder computes with.
+pub const COSMOS_WAVELETS: &str = "model.cosmos._enc_model.encoder.patcher.wavelets";
+
+/// Every tensor of one shard that robofl reads (parameters, and the Cosmos Haar buffer),
+/// widened to f32, under upstream names; others (the tokenizer's integer buffers, its
+/// decoder) are not decoded.
 pub fn read_shard(file: &Path) -> Result<TensorMap, CheckpointError> {
     let bytes =
         std::fs::read(file).map_err(|source| CheckpointError::Io { file: file.to_path_buf(), source })?;
@@ -294,6 +321,9 @@ pub fn read_shard(file: &Path) -> Result<TensorMap, CheckpointError> {
     })?;
     let mut out = TensorMap::new();
     for (key, view) in st.tensors() {
+        if !matches!(destination(&key), Destination::Parameter(_)) && key != COSMOS_WAVELETS {
+            continue;
+        }
         let data = view.data();
         let values: Vec<f32> = match view.dtype() {
             Dtype::F32 => {
@@ -399,6 +429,13 @@ pub fn expected_shapes(config: &ModelConfig) -> BTreeMap<String, Vec<usize>> {
     linear(&mut put, "action_time_mlp_in", 2 * da, da);
     linear(&mut put, "action_time_mlp_out", da, da);
     linear(&mut put, "action_out_proj", da, config.action_dim);
+    if let Some(cosmos) = &backbone.cosmos {
+        // The encoder is small (tens of MB at full size): its shapes come from building it.
+        let encoder = super::cosmos::CosmosEncoder::new(cosmos, &crate::default_device());
+        for (k, shape) in tensor_store::parameter_shapes(&encoder) {
+            out.insert(format!("cosmos.{k}"), shape);
+        }
+    }
     out
 }
 
@@ -418,16 +455,29 @@ pub fn load(model: InternVlaA1, dir: &Path) -> Result<InternVlaA1, CheckpointErr
     check_files(&expected, dir, &files)?;
     let mut model = model;
     for file in &files {
-        let shard = read_shard(file)?;
+        let mut shard = read_shard(file)?;
+        let mut wavelets = shard.remove(COSMOS_WAVELETS);
         let mut ours = TensorMap::new();
         for (name, mut tensor) in shard {
             if let Destination::Parameter(key) = destination(&name) {
-                tensor.shape = expected[&key].clone();
-                ours.insert(key, tensor);
+                if let Some(shape) = expected.get(&key) {
+                    tensor.shape = shape.clone();
+                    ours.insert(key, tensor);
+                }
             }
         }
         model = tensor_store::apply(model, &ours, |_| false)
             .map_err(|e| CheckpointError::Format { file: file.clone(), reason: e.to_string() })?;
+        if let (Some(wavelets), Some(cosmos)) = (wavelets.take(), model.cosmos.as_mut()) {
+            let tap = wavelets.data.first().copied().unwrap_or(f32::NAN);
+            if !(tap > 0.0 && tap <= 1.0) {
+                return Err(CheckpointError::Format {
+                    file: file.clone(),
+                    reason: format!("'{COSMOS_WAVELETS}' starts with {tap}, not a Haar tap in (0, 1]"),
+                });
+            }
+            cosmos.wavelet = tap;
+        }
     }
     Ok(model)
 }
@@ -448,7 +498,11 @@ fn check_files(
                 Destination::Unknown => unexpected.push(name),
                 Destination::Parameter(ours) => {
                     let Some(want) = expected.get(&ours) else {
-                        unexpected.push(name);
+                        // A model built without the Cosmos encoder reads its tensors past.
+                        let has_cosmos = expected.keys().any(|k| k.starts_with("cosmos."));
+                        if !ours.starts_with("cosmos.") || has_cosmos {
+                            unexpected.push(name);
+                        }
                         continue;
                     };
                     if shape.iter().product::<usize>() != want.iter().product::<usize>()

@@ -64,6 +64,9 @@ pub struct BackboneConfig {
     pub scale_factor: usize,
     /// Weight of the generation loss (`lambda_gen`, 0.01).
     pub gen_loss_weight: f64,
+    /// The Cosmos image tokenizer's encoder; without it, generation latents are an input.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cosmos: Option<super::cosmos::CosmosConfig>,
 }
 
 impl BackboneConfig {
@@ -123,6 +126,9 @@ impl BackboneConfig {
         }
         if !model.act.hidden.is_multiple_of(2) {
             return Err(("act.hidden", "must be even (sinusoidal time embedding)".into()));
+        }
+        if let Some(cosmos) = &self.cosmos {
+            cosmos.validate(model.latent_dim)?;
         }
         if model.gen.hidden != model.act.hidden {
             return Err(("gen.hidden", "the generation and action experts share one width upstream".into()));

@@ -3,6 +3,7 @@
 //!
 //! - [`config`]: the `[backbone]` sizes upstream hard-codes (vision tower, M-RoPE, tokens);
 //! - [`vision`]: Qwen3-VL's vision tower and patch merger;
+//! - [`cosmos`]: the frozen Cosmos image tokenizer's encoder (images → generation latents);
 //! - [`rope`]: 2-D vision rotary, interleaved M-RoPE and Qwen3-VL's position rule;
 //! - [`masks`]: upstream's block attention masks;
 //! - [`model`]: embeddings of the three paths, the training forward with both losses, and
@@ -10,11 +11,12 @@
 //! - [`checkpoint`]: upstream checkpoint directories and the one parameter-name mapping;
 //! - [`parity`]: the named intermediates `robofl parity` writes.
 //!
-//! Not ported yet: the Cosmos image tokenizer's encoder (generation latents are an
-//! input), the Qwen3-VL image processor and the Qwen tokenizer.
+//! Not ported yet: the Qwen3-VL image processor and the Qwen tokenizer (pixel patches and
+//! token ids are inputs).
 
 pub mod checkpoint;
 pub mod config;
+pub mod cosmos;
 pub mod masks;
 pub mod model;
 pub mod parity;

@@ -5,6 +5,7 @@ use burn::module::{Module, Param};
 use burn::tensor::{activation, Device, Int, Tensor, TensorData};
 use robofl_adapters::{AdaptedLinear, AdapterKind, Dense, ForwardContext, ModulePath, PathKind};
 
+use super::cosmos::CosmosEncoder;
 use super::masks::{attention_bias, SegmentMask};
 use super::rope::{rope_index, MropePositions, VisionTokens};
 use super::vision::VisionTower;
@@ -32,6 +33,8 @@ pub struct StridedUpsample {
 #[derive(Module, Debug)]
 pub struct InternVlaA1 {
     pub vision: VisionTower,
+    /// The frozen Cosmos encoder, when the config has `[backbone.cosmos]`.
+    pub cosmos: Option<CosmosEncoder>,
     /// `(vocab, und.hidden)`, tied with upstream's `lm_head`.
     pub embed_tokens: Param<Tensor<2>>,
     pub layers: Vec<MotLayer>,
@@ -127,6 +130,7 @@ impl InternVlaA1 {
         let s = backbone.scale_factor;
         Ok(InternVlaA1 {
             vision: VisionTower::new(&backbone.vision, du, device),
+            cosmos: backbone.cosmos.as_ref().map(|c| CosmosEncoder::new(c, device)),
             embed_tokens: Param::from_tensor(Tensor::zeros([config.vocab_size, du], device)),
             layers: (0..config.num_layers)
                 .map(|l| MotLayer::new(config, l, adapters, seed, device))
@@ -178,12 +182,49 @@ impl InternVlaA1 {
         self
     }
 
+    /// Gradients on exactly what `scope` trains (LoRA factors and the action head for
+    /// adaptation).
+    pub fn with_scope(self, scope: crate::model::TrainScope) -> Self {
+        scope.apply(self)
+    }
+
+    /// Upstream's training loss: the action loss averaged over the first `action_dims`
+    /// (unpadded) dimensions, plus `gen_loss_weight` times the generation loss.
+    pub fn loss(&self, pass: &TrainingPass, action_dims: usize) -> Tensor<1> {
+        let [b, h, a] = pass.action_loss.dims();
+        let dims = action_dims.clamp(1, a);
+        let action = pass.action_loss.clone().narrow(2, 0, dims).sum().div_scalar((b * h * dims) as f32);
+        action + pass.gen_loss.clone().mul_scalar(self.backbone.gen_loss_weight)
+    }
+
     fn special_tokens(&self) -> VisionTokens {
         VisionTokens {
             image: self.backbone.image_token_id as i64,
             video: self.backbone.video_token_id as i64,
             vision_start: self.backbone.vision_start_token_id as i64,
         }
+    }
+
+    /// Generation latents `(B, views, frames, C, s, s)` of camera frames
+    /// `(B, views, frames, 3, H, W)` with values in `[0, 1]`, through the Cosmos encoder
+    /// (upstream `get_cosmos_features`).
+    pub fn cosmos_latents(&self, images: Tensor<6>) -> Result<Tensor<6>, InputError> {
+        let Some(cosmos) = &self.cosmos else {
+            return Err(shape_error(
+                "images",
+                "the model config has no [backbone.cosmos]: give gen_latents".into(),
+            ));
+        };
+        let [b, v, t, c, h, w] = images.dims();
+        if c != 3 || h == 0 || w == 0 || b == 0 || v == 0 || t == 0 {
+            return Err(shape_error(
+                "images",
+                format!("is ({b}, {v}, {t}, {c}, {h}, {w}); expected (B, views, frames, 3, H, W)"),
+            ));
+        }
+        let latents = cosmos.encode(images.reshape([b * v * t, 3, h, w]));
+        let [_, z, s1, s2] = latents.dims();
+        Ok(latents.reshape([b, v, t, z, s1, s2]))
     }
 
     /// Checks every shape of `obs` against the model before any work.

@@ -4,7 +4,9 @@
 //!
 //! Inputs (documented in `docs/internvla.md`): `pixel_values` (F32), `image_grid_thw`
 //! (I64), `lang_tokens` (I64), `lang_masks` and `img_masks` (BOOL or integer 0/1),
-//! `gen_latents`, `state`, `actions`, `noise`, `time`, `sample_noise` (F32).
+//! `state`, `actions`, `noise`, `time`, `sample_noise` (F32), and either `images` (F32
+//! camera frames in `[0, 1]`, through the Cosmos encoder) or `gen_latents` (F32 Cosmos
+//! latents).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -114,7 +116,10 @@ impl Inputs<'_> {
 /// The harness's inputs: one observation batch, the training chunk with its noise and
 /// time, and the noise sampling starts from.
 pub struct ParityInputs {
+    /// `gen_latents` holds a placeholder when only `images` is given ([`run`] encodes them).
     pub observation: Observation,
+    /// Camera frames `(B, views, 3, 3, H, W)` in `[0, 1]`, for the Cosmos encoder.
+    pub images: Option<Tensor<6>>,
     pub actions: Tensor<3>,
     pub noise: Tensor<3>,
     pub time: Vec<f32>,
@@ -130,6 +135,8 @@ pub fn read_inputs(inputs_file: &Path, device: &Device) -> Result<ParityInputs, 
         reason: format!("not a safetensors file: {e}"),
     })?;
     let inputs = Inputs { st, file: inputs_file };
+    let names: Vec<String> = inputs.st.names().into_iter().map(str::to_string).collect();
+    let has = |name: &str| names.iter().any(|n| n == name);
     let (grid_shape, grid_values) = inputs.ints("image_grid_thw", 2)?;
     if grid_shape[1] != 3 || grid_values.iter().any(|&v| !(1..=1 << 16).contains(&v)) {
         return Err(inputs.error("image_grid_thw", "must be (images, 3) of positive (t, h, w)".into()));
@@ -143,11 +150,17 @@ pub fn read_inputs(inputs_file: &Path, device: &Device) -> Result<ParityInputs, 
         lang_tokens: Inputs::rows(&token_shape, &token_values),
         lang_masks: inputs.flags("lang_masks")?,
         view_masks: inputs.flags("img_masks")?,
-        gen_latents: inputs.float("gen_latents", device)?,
+        gen_latents: if !has("gen_latents") && has("images") {
+            Tensor::zeros([1, 1, 1, 1, 1, 1], device)
+        } else {
+            inputs.float("gen_latents", device)?
+        },
         state: inputs.float("state", device)?,
     };
+    let images = if has("images") { Some(inputs.float("images", device)?) } else { None };
     Ok(ParityInputs {
         observation,
+        images,
         actions: inputs.float("actions", device)?,
         noise: inputs.float("noise", device)?,
         time: time_tensor.to_data().try_to_vec::<f32>().expect("f32"),
@@ -161,9 +174,16 @@ pub fn run(
     inputs_file: &Path,
     device: &Device,
 ) -> Result<BTreeMap<String, Output>, ParityError> {
-    let ParityInputs { observation: obs, actions, noise, time, sample_noise } =
+    let ParityInputs { observation: mut obs, images, actions, noise, time, sample_noise } =
         read_inputs(inputs_file, device)?;
     let model_error = |source| ParityError::Model { file: inputs_file.to_path_buf(), source };
+    let mut latents = None;
+    // Images go through the Cosmos encoder when the model has it; given latents are used
+    // otherwise (or when the file has no images).
+    if let Some(images) = images.filter(|_| model.cosmos.is_some()) {
+        obs.gen_latents = model.cosmos_latents(images).map_err(model_error)?;
+        latents = Some(obs.gen_latents.clone());
+    }
     let mut ctx = ForwardContext::eval();
     let pass = model.training_pass(&obs, actions, noise, &time, &mut ctx).map_err(model_error)?;
     let sampled = model
@@ -171,6 +191,9 @@ pub fn run(
         .map_err(model_error)?;
 
     let mut out = BTreeMap::new();
+    if let Some(latents) = latents {
+        out.insert("cosmos.latents".to_string(), Output::float(&latents));
+    }
     out.insert("vision.features".to_string(), Output::float(&pass.vision_tokens));
     for (i, d) in pass.deepstack.iter().enumerate() {
         out.insert(format!("vision.deepstack.{i}"), Output::float(d));
