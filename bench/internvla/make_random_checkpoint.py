@@ -6,7 +6,8 @@ independently of robofl's mapping, so loading them also checks that mapping at f
     python3 -m venv /tmp/bench-venv && /tmp/bench-venv/bin/pip install numpy
     /tmp/bench-venv/bin/python bench/internvla/make_random_checkpoint.py /tmp/internvla-a1-3b-random
 
-The Cosmos tokenizer's tensors are not written (robofl reads past them).
+Of the Cosmos tokenizer, the encoder (CI8x8's network) and its Haar buffer are written;
+the decoder is not (robofl reads past it).
 """
 import json
 import os
@@ -20,6 +21,7 @@ EXPERT = dict(hidden=1024, mlp=3072)
 HEADS, KV_HEADS, HEAD_DIM = 16, 8, 128
 VISION = dict(depth=24, hidden=1024, mlp=4096, patch=16, temporal=2, merge=2, positions=2304, deepstack=3)
 STATE, ACTION, LATENT, SCALE = 32, 32, 16, 8
+COSMOS = dict(channels=128, mult=[2, 4, 4], res_blocks=2, attn=[32], resolution=1024, patch=4, downsamples=1)
 SHARD_BYTES = 2 << 30
 
 
@@ -88,10 +90,52 @@ def shapes():
     linear("model.action_out_proj", g, ACTION)
     linear("model.action_time_mlp_in", 2 * g, g)
     linear("model.action_time_mlp_out", g, g)
+
+    def conv(name, c_in, c_out, k):
+        out.append((f"{name}.weight", (c_out, c_in, k, k)))
+        out.append((f"{name}.bias", (c_out,)))
+
+    def resnet(name, c_in, c_out):
+        norm(f"{name}.norm1", c_in)
+        conv(f"{name}.conv1", c_in, c_out, 3)
+        norm(f"{name}.norm2", c_out)
+        conv(f"{name}.conv2", c_out, c_out, 3)
+        if c_in != c_out:
+            conv(f"{name}.nin_shortcut", c_in, c_out, 1)
+
+    def attention(name, c):
+        norm(f"{name}.norm", c)
+        for part in ("q", "k", "v", "proj_out"):
+            conv(f"{name}.{part}", c, c, 1)
+
+    c = COSMOS
+    enc = "model.cosmos._enc_model.encoder"
+    conv(f"{enc}.conv_in", 3 * c["patch"] ** 2, c["channels"], 3)
+    res, in_mult = c["resolution"] // c["patch"], 1
+    for level, mult in enumerate(c["mult"]):
+        block_in, block_out = c["channels"] * in_mult, c["channels"] * mult
+        for i in range(c["res_blocks"]):
+            resnet(f"{enc}.down.{level}.block.{i}", block_in, block_out)
+            block_in = block_out
+            if res in c["attn"]:
+                attention(f"{enc}.down.{level}.attn.{i}", block_in)
+        if level < c["downsamples"]:
+            conv(f"{enc}.down.{level}.downsample.conv", block_in, block_in, 3)
+            res //= 2
+        in_mult = mult
+    resnet(f"{enc}.mid.block_1", block_in, block_in)
+    attention(f"{enc}.mid.attn_1", block_in)
+    resnet(f"{enc}.mid.block_2", block_in, block_in)
+    norm(f"{enc}.norm_out", block_in)
+    conv(f"{enc}.conv_out", block_in, LATENT, 3)
+    conv("model.cosmos._enc_model.quant_conv", LATENT, LATENT, 1)
+    out.append(("model.cosmos._enc_model.encoder.patcher.wavelets", (2,)))
     return out
 
 
 def values(rng, name, shape):
+    if name.endswith("patcher.wavelets"):
+        return np.full(shape, 1 / np.sqrt(2), dtype=np.float32)
     if len(shape) == 1:
         base = 1.0 if "norm" in name else 0.0
         return (base + 0.02 * rng.standard_normal(shape, dtype=np.float32)).astype(np.float32)
@@ -139,7 +183,9 @@ def main():
     with open(os.path.join(out_dir, "model.safetensors.index.json"), "w") as f:
         json.dump({"metadata": {"total_size": total}, "weight_map": weight_map}, f)
     params = sum(int(np.prod(s)) for _, s in tensors)
-    print(f"{len(tensors)} tensors, {params:,} parameters, {total / 2**30:.2f} GiB in {len(shards)} shards")
+    cosmos = sum(int(np.prod(s)) for n, s in tensors if ".cosmos." in n)
+    print(f"{len(tensors)} tensors, {params:,} parameters ({cosmos:,} in the Cosmos encoder), "
+          f"{total / 2**30:.2f} GiB in {len(shards)} shards")
 
 
 if __name__ == "__main__":

@@ -96,6 +96,22 @@ impl AdaptedLinear {
         out
     }
 
+    /// A projection whose base a checkpoint will overwrite: zero base, adapter as [`Self::new`].
+    pub fn zeroed(
+        path: ModulePath,
+        d_in: usize,
+        d_out: usize,
+        bias: bool,
+        kind: &AdapterKind,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        let mut out =
+            AdaptedLinear { base: Dense::zeros(d_in, d_out, bias, device), lora: None, experts: None, path };
+        out.attach(kind, seed, device);
+        out
+    }
+
     /// Replace whatever adapter this projection carries by a fresh one of `kind`.
     pub fn attach(&mut self, kind: &AdapterKind, seed: u64, device: &Device) {
         let (d_in, d_out) = (self.base.d_in(), self.base.d_out());

@@ -25,6 +25,15 @@ impl Dense {
         Dense { weight: Param::from_tensor(weight), bias }
     }
 
+    /// Zero weights and bias: for layers a checkpoint overwrites (a 3B model skips
+    /// drawing 3·10⁹ values it then discards).
+    pub fn zeros(d_in: usize, d_out: usize, bias: bool, device: &Device) -> Self {
+        Dense {
+            weight: Param::from_tensor(Tensor::zeros([d_out, d_in], device)),
+            bias: bias.then(|| Param::from_tensor(Tensor::zeros([d_out], device))),
+        }
+    }
+
     pub fn d_in(&self) -> usize {
         self.weight.val().dims()[1]
     }

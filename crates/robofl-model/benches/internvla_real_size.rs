@@ -7,9 +7,11 @@
 //!     ROBOFL_INTERNVLA_CHECKPOINT=/tmp/internvla-a1-3b-random \
 //!         cargo bench -p robofl-model --bench internvla_real_size
 //!
-//! Inputs are one sample in upstream's layout: three 224 × 224 views (14 × 14 patches, 49
-//! merged tokens each), a 48-token prompt, Cosmos latents of 3 views × 3 frames at 32 × 32,
-//! a 50-step chunk of 32 action dims. Not a test; asserts nothing.
+//! Inputs are one sample in upstream's layout: three camera views whose 224 × 224 frames
+//! the Qwen3-VL processor resizes to 256 × 256 (16 × 16 patches, 64 merged tokens each), a
+//! 48-token prompt, Cosmos latents of 3 views × 2 frames (inference) or 3 frames
+//! (training, with the future frame) encoded from 224 × 224 frames, a 50-step chunk of 32
+//! action dims. Not a test; asserts nothing.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -37,7 +39,7 @@ fn peak_rss_gib() -> f64 {
 
 fn observation(config: &ModelConfig, rng: &mut ChaCha8Rng, device: &Device) -> Observation {
     let backbone = config.backbone.as_ref().unwrap();
-    let (views, grid, text) = (3, 14, config.max_instruction_tokens);
+    let (views, grid, text) = (3, 16, config.max_instruction_tokens);
     let merged = (grid / 2) * (grid / 2);
     let mut tokens = Vec::new();
     for _ in 0..views {
@@ -53,7 +55,7 @@ fn observation(config: &ModelConfig, rng: &mut ChaCha8Rng, device: &Device) -> O
         lang_masks: vec![vec![true; tokens.len()]],
         lang_tokens: vec![tokens],
         view_masks: vec![vec![true; views]],
-        gen_latents: sample_noise([1, views, 3, config.latent_dim, 32, 32], rng, device),
+        gen_latents: Tensor::zeros([1, views, 3, config.latent_dim, 32, 32], device),
         state: sample_noise([1, config.state_dim], rng, device),
     }
 }
@@ -74,7 +76,7 @@ fn main() {
         let device = robofl_model::default_device();
         let start = Instant::now();
         let model = InternVlaA1::new(&config, &AdapterKind::None, 0, &device).unwrap();
-        println!("build (3B placeholders)         {:>8.2} s", start.elapsed().as_secs_f64());
+        println!("build (zero placeholders)       {:>8.2} s", start.elapsed().as_secs_f64());
         let start = Instant::now();
         let model = checkpoint::load(model, &dir).unwrap();
         println!(
@@ -82,9 +84,14 @@ fn main() {
             start.elapsed().as_secs_f64(),
             peak_rss_gib()
         );
-        let obs = observation(&config, &mut rng, &device);
+        let mut obs = observation(&config, &mut rng, &device);
         let mut ctx = ForwardContext::eval();
         for call in 1..=2 {
+            let frames: Tensor<6> = sample_noise([1, 3, 2, 3, 224, 224], &mut rng, &device).clamp(0.0, 1.0);
+            let start = Instant::now();
+            obs.gen_latents = model.cosmos_latents(frames).unwrap();
+            let _ = obs.gen_latents.clone().into_data();
+            println!("Cosmos encode (3 views × 2 frames) {:>8.2} s", start.elapsed().as_secs_f64());
             let noise: Tensor<3> = sample_noise(chunk, &mut rng, &device);
             let start = Instant::now();
             let sampled = model.sample_actions(&obs, noise, config.inference_steps, &mut ctx).unwrap();
@@ -101,7 +108,9 @@ fn main() {
     let kind = AdapterKind::Lora(LoraConfig::default());
     let model = InternVlaA1::new(&config, &kind, 0, &device).unwrap();
     let model = checkpoint::load(model, &dir).unwrap().with_scope(TrainScope::AdaptersAndHead);
-    let obs = observation(&config, &mut rng, &device);
+    let mut obs = observation(&config, &mut rng, &device);
+    let frames: Tensor<6> = sample_noise([1, 3, 3, 3, 224, 224], &mut rng, &device).clamp(0.0, 1.0);
+    obs.gen_latents = model.cosmos_latents(frames).unwrap().detach();
     let mut optimizer = AdamW::new(OptimConfig::default());
     let mut model = model;
     for step in 1..=2 {

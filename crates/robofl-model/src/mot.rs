@@ -75,7 +75,12 @@ impl PathBlock {
         let lin = |projection| {
             let (d_in, d_out) = config.projection_shape(path, projection);
             let module = ModulePath::layer(layer, path, projection);
-            AdaptedLinear::new(module, d_in, d_out, false, kind, seed, device)
+            if config.backbone.is_some() {
+                // The real backbone's base always comes from a checkpoint.
+                AdaptedLinear::zeroed(module, d_in, d_out, false, kind, seed, device)
+            } else {
+                AdaptedLinear::new(module, d_in, d_out, false, kind, seed, device)
+            }
         };
         let qk_norm =
             || config.backbone.is_some().then(|| RmsNorm::new(config.head_dim, config.rms_eps, device));

@@ -88,3 +88,44 @@ fn observations_that_do_not_fit_are_refused_by_input_name() {
     refused(&|i| i.time = vec![0.5], "time");
     refused(&|i| i.time[0] = f32::NAN, "time");
 }
+
+#[test]
+fn the_loss_is_upstreams_and_a_lora_step_trains_only_adapters_and_head() {
+    use burn::optim::GradientsParams;
+    use robofl_adapters::{tensor_store, LoraConfig};
+    use robofl_model::optim::{AdamW, OptimConfig};
+    let device = robofl_model::default_device().autodiff();
+    let config = ModelConfig::load(fixture().join("tiny.toml").to_str().unwrap()).unwrap();
+    let kind = AdapterKind::Lora(LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 });
+    let model = InternVlaA1::new(&config, &kind, 3, &device).unwrap();
+    let model = checkpoint::load(model, &fixture().join("checkpoint")).unwrap();
+    let model = model.with_scope(robofl_model::TrainScope::AdaptersAndHead);
+    let inputs = parity::read_inputs(&fixture().join("inputs.safetensors"), &device).unwrap();
+    let mut ctx = robofl_adapters::ForwardContext::eval();
+    let parity::ParityInputs { observation, actions, noise, time, .. } = inputs;
+    let pass = model.training_pass(&observation, actions, noise, &time, &mut ctx).unwrap();
+    // Upstream: mean of (v − u)² over the first 5 action dims, plus 0.01 · loss_gen.
+    let upstream = parity::read_outputs(&fixture().join("expected.safetensors")).unwrap();
+    let (Output::Float { values: elementwise, .. }, Output::Float { values: gen, .. }) =
+        (&upstream["train.loss_action"], &upstream["train.loss_gen"])
+    else {
+        panic!("float outputs")
+    };
+    let kept: Vec<f32> = elementwise.chunks(8).flat_map(|row| row[..5].to_vec()).collect();
+    let expected = kept.iter().sum::<f32>() / kept.len() as f32 + 0.01 * gen[0];
+    let loss = model.loss(&pass, 5);
+    let got = loss.clone().into_scalar::<f32>();
+    assert!((got - expected).abs() <= 1e-4 * expected.abs(), "{got} vs {expected}");
+
+    let before = tensor_store::collect(&model, |_| true);
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    let (model, report) = AdamW::new(OptimConfig::default()).step(model, grads);
+    assert!(report.grad_norm.is_finite() && report.grad_norm > 0.0);
+    let after = tensor_store::collect(&model, |_| true);
+    let changed: Vec<&String> = after.keys().filter(|k| after[*k] != before[*k]).collect();
+    assert!(changed.iter().any(|k| k.ends_with("lora.lora_b")), "LoRA B trains");
+    assert!(changed.iter().any(|k| k.starts_with("action_out_proj")), "the action head trains");
+    for k in &changed {
+        assert!(robofl_model::TrainScope::AdaptersAndHead.trains(k), "{k} changed but is frozen");
+    }
+}

@@ -168,3 +168,34 @@ fn an_expert_bank_exports_one_peft_adapter_per_expert_and_the_routers() {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join(peft::BANK_FILE)).unwrap()).unwrap();
     assert_eq!((bank["experts"].as_u64(), bank["top_k"].as_u64()), (Some(3), Some(2)));
 }
+
+#[test]
+fn a_bf16_adapter_reads_as_its_rounded_values() {
+    use safetensors::tensor::{Dtype, TensorView};
+    let source = fixture().join("peft_adapter");
+    let (tensors, _) = robofl_adapters::tensor_store::load(&source.join(peft::WEIGHTS_FILE)).unwrap();
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                t.shape.clone(),
+                t.data.iter().flat_map(|v| half::bf16::from_f32(*v).to_le_bytes()).collect(),
+            )
+        })
+        .collect();
+    let views: Vec<(String, TensorView<'_>)> = bytes
+        .iter()
+        .map(|(k, s, d)| (k.clone(), TensorView::new(Dtype::BF16, s.clone(), d).unwrap()))
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join(peft::WEIGHTS_FILE), safetensors::serialize(views, None).unwrap())
+        .unwrap();
+    std::fs::copy(source.join(peft::CONFIG_FILE), dir.path().join(peft::CONFIG_FILE)).unwrap();
+    let f32_adapter = peft::read(&source, &config()).unwrap();
+    let bf16_adapter = peft::read(dir.path(), &config()).unwrap();
+    for (key, t) in &f32_adapter.tensors {
+        let rounded: Vec<f32> = t.data.iter().map(|v| half::bf16::from_f32(*v).to_f32()).collect();
+        assert_eq!(bf16_adapter.tensors[key].data, rounded, "{key}");
+    }
+}

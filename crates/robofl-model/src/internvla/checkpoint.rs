@@ -313,6 +313,12 @@ pub const COSMOS_WAVELETS: &str = "model.cosmos._enc_model.encoder.patcher.wavel
 /// widened to f32, under upstream names; others (the tokenizer's integer buffers, its
 /// decoder) are not decoded.
 pub fn read_shard(file: &Path) -> Result<TensorMap, CheckpointError> {
+    read_widened(file, |key| matches!(destination(key), Destination::Parameter(_)) || key == COSMOS_WAVELETS)
+}
+
+/// Every tensor of a safetensors file whose name `keep` accepts, F32, BF16 or F16 widened
+/// to f32 and checked finite (PyTorch saves adapters and checkpoints in the model's dtype).
+pub fn read_widened(file: &Path, keep: impl Fn(&str) -> bool) -> Result<TensorMap, CheckpointError> {
     let bytes =
         std::fs::read(file).map_err(|source| CheckpointError::Io { file: file.to_path_buf(), source })?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| CheckpointError::Format {
@@ -321,7 +327,7 @@ pub fn read_shard(file: &Path) -> Result<TensorMap, CheckpointError> {
     })?;
     let mut out = TensorMap::new();
     for (key, view) in st.tensors() {
-        if !matches!(destination(&key), Destination::Parameter(_)) && key != COSMOS_WAVELETS {
+        if !keep(&key) {
             continue;
         }
         let data = view.data();

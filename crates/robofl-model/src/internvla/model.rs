@@ -118,7 +118,8 @@ pub struct Sampled {
 }
 
 impl InternVlaA1 {
-    /// A model of `config`'s shape with placeholder weights (a checkpoint overwrites them).
+    /// A model of `config`'s shape with zero base weights (a checkpoint overwrites them)
+    /// and fresh adapters of `adapters` (seeded).
     pub fn new(
         config: &ModelConfig,
         adapters: &AdapterKind,
@@ -138,14 +139,14 @@ impl InternVlaA1 {
             und_norm: RmsNorm::new(du, config.rms_eps, device),
             gen_norm: RmsNorm::new(dg, config.rms_eps, device),
             act_norm: RmsNorm::new(da, config.rms_eps, device),
-            cosmos_in_proj: Dense::new(config.latent_dim, dg, true, seed ^ 11, device),
-            downsample_conv: Dense::new(dg * s * s, dg, true, seed ^ 12, device),
+            cosmos_in_proj: Dense::zeros(config.latent_dim, dg, true, device),
+            downsample_conv: Dense::zeros(dg * s * s, dg, true, device),
             upsample_conv: StridedUpsample {
                 weight: Param::from_tensor(Tensor::zeros([dg, dg, s, s], device)),
                 bias: Param::from_tensor(Tensor::zeros([dg], device)),
             },
             cosmos_out_layer_norm: LayerNorm::new(dg, COSMOS_NORM_EPS, device),
-            cosmos_out_proj: Dense::new(dg, config.latent_dim, true, seed ^ 13, device),
+            cosmos_out_proj: Dense::zeros(dg, config.latent_dim, true, device),
             state_proj: AdaptedLinear::new(
                 ModulePath::StateProj,
                 config.state_dim,
@@ -155,10 +156,10 @@ impl InternVlaA1 {
                 seed,
                 device,
             ),
-            action_in_proj: Dense::new(config.action_dim, da, true, seed ^ 14, device),
-            action_time_mlp_in: Dense::new(2 * da, da, true, seed ^ 15, device),
-            action_time_mlp_out: Dense::new(da, da, true, seed ^ 16, device),
-            action_out_proj: Dense::new(da, config.action_dim, true, seed ^ 17, device),
+            action_in_proj: Dense::zeros(config.action_dim, da, true, device),
+            action_time_mlp_in: Dense::zeros(2 * da, da, true, device),
+            action_time_mlp_out: Dense::zeros(da, da, true, device),
+            action_out_proj: Dense::zeros(da, config.action_dim, true, device),
             config: config.clone(),
             backbone,
         })

@@ -195,7 +195,8 @@ pub fn read(dir: &Path, config: &ModelConfig) -> Result<PeftAdapter, PeftError> 
         .map_err(|source| PeftError::Io { file: config_file.clone(), source })?;
     let lora = read_config(&config_file, &text, config)?;
     let weights = dir.join(WEIGHTS_FILE);
-    let (stored, _) = tensor_store::load(&weights)
+    // peft saves in the model's dtype: F32, BF16 or F16, widened and checked finite here.
+    let stored = checkpoint::read_widened(&weights, |_| true)
         .map_err(|e| PeftError::Format { file: weights.clone(), reason: e.to_string() })?;
     let shapes = adapter_shapes(config, lora.rank);
     let mut unexpected = Vec::new();
@@ -210,12 +211,6 @@ pub fn read(dir: &Path, config: &ModelConfig) -> Result<PeftAdapter, PeftError> 
         if want != &tensor.shape {
             misshaped.push((key, tensor.shape, want.clone()));
             continue;
-        }
-        if tensor.data.iter().any(|v| !v.is_finite()) {
-            return Err(PeftError::Format {
-                file: weights,
-                reason: format!("tensor '{key}' holds a non-finite value"),
-            });
         }
         tensors.insert(ours, tensor);
     }

@@ -61,8 +61,8 @@ impl PatchMerger {
         let norm_width = if norm_after_merge { merged } else { config.hidden };
         PatchMerger {
             norm: LayerNorm::new(norm_width, VISION_NORM_EPS, device),
-            fc1: Dense::new(merged, merged, true, 1, device),
-            fc2: Dense::new(merged, out, true, 2, device),
+            fc1: Dense::zeros(merged, merged, true, device),
+            fc2: Dense::zeros(merged, out, true, device),
             norm_after_merge,
         }
     }
@@ -80,24 +80,21 @@ impl PatchMerger {
 }
 
 impl VisionTower {
-    /// A tower of the configured shape (weights are overwritten by a checkpoint).
+    /// A tower of the configured shape with zero weights (a checkpoint overwrites them).
     pub fn new(config: &VisionConfig, out: usize, device: &Device) -> Self {
         let (d, m) = (config.hidden, config.mlp);
         let blocks = (0..config.depth)
-            .map(|i| {
-                let seed = 100 + 10 * i as u64;
-                VisionBlock {
-                    norm1: LayerNorm::new(d, VISION_NORM_EPS, device),
-                    qkv: Dense::new(d, 3 * d, true, seed, device),
-                    proj: Dense::new(d, d, true, seed + 1, device),
-                    norm2: LayerNorm::new(d, VISION_NORM_EPS, device),
-                    fc1: Dense::new(d, m, true, seed + 2, device),
-                    fc2: Dense::new(m, d, true, seed + 3, device),
-                }
+            .map(|_| VisionBlock {
+                norm1: LayerNorm::new(d, VISION_NORM_EPS, device),
+                qkv: Dense::zeros(d, 3 * d, true, device),
+                proj: Dense::zeros(d, d, true, device),
+                norm2: LayerNorm::new(d, VISION_NORM_EPS, device),
+                fc1: Dense::zeros(d, m, true, device),
+                fc2: Dense::zeros(m, d, true, device),
             })
             .collect();
         VisionTower {
-            patch_embed: Dense::new(config.patch_values(), d, true, 3, device),
+            patch_embed: Dense::zeros(config.patch_values(), d, true, device),
             pos_embed: Param::from_tensor(Tensor::zeros([config.num_position_embeddings, d], device)),
             blocks,
             merger: PatchMerger::new(config, out, false, device),
