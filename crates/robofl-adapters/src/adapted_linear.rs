@@ -91,9 +91,7 @@ impl AdaptedLinear {
         device: &Device,
     ) -> Self {
         let base = Dense::new(d_in, d_out, bias, init::derive_seed(seed, &path.to_string()), device);
-        let mut out = AdaptedLinear { base, lora: None, experts: None, path };
-        out.attach(kind, seed, device);
-        out
+        Self::with_base(path, base, kind, seed, device)
     }
 
     /// A projection whose base a checkpoint will overwrite: zero base, adapter as [`Self::new`].
@@ -106,8 +104,11 @@ impl AdaptedLinear {
         seed: u64,
         device: &Device,
     ) -> Self {
-        let mut out =
-            AdaptedLinear { base: Dense::zeros(d_in, d_out, bias, device), lora: None, experts: None, path };
+        Self::with_base(path, Dense::zeros(d_in, d_out, bias, device), kind, seed, device)
+    }
+
+    fn with_base(path: ModulePath, base: Dense, kind: &AdapterKind, seed: u64, device: &Device) -> Self {
+        let mut out = AdaptedLinear { base, lora: None, experts: None, path };
         out.attach(kind, seed, device);
         out
     }

@@ -68,7 +68,7 @@ pub enum CheckpointError {
     },
 }
 
-fn describe_mismatch(
+pub(crate) fn describe_mismatch(
     missing: &[String],
     unexpected: &[String],
     misshaped: &[(String, Vec<usize>, Vec<usize>)],

@@ -34,23 +34,10 @@ pub enum PeftError {
     Config { file: PathBuf, field: &'static str, message: String },
     #[error("{file}: {reason}")]
     Format { file: PathBuf, reason: String },
-    #[error("{file}: the adapter does not fit the model: {}", describe(.unexpected, .misshaped))]
+    #[error("{file}: the adapter does not fit the model: {}", checkpoint::describe_mismatch(&[], .unexpected, .misshaped))]
     Keys { file: PathBuf, unexpected: Vec<String>, misshaped: Vec<(String, Vec<usize>, Vec<usize>)> },
     #[error("model '{0}' has no [backbone] section: PEFT adapters are written for InternVLA-A1 only")]
     NotInternVla(String),
-}
-
-fn describe(unexpected: &[String], misshaped: &[(String, Vec<usize>, Vec<usize>)]) -> String {
-    let mut parts = Vec::new();
-    if !unexpected.is_empty() {
-        parts.push(format!("{} unexpected ({})", unexpected.len(), unexpected.join(", ")));
-    }
-    if !misshaped.is_empty() {
-        let list: Vec<String> =
-            misshaped.iter().map(|(k, f, w)| format!("{k}: {f:?}, the model expects {w:?}")).collect();
-        parts.push(format!("{} mis-shaped ({})", misshaped.len(), list.join("; ")));
-    }
-    parts.join("; ")
 }
 
 /// A LoRA adapter under our parameter names: factors of the modules it targets and,
