@@ -64,6 +64,9 @@ pub struct BackboneConfig {
     pub scale_factor: usize,
     /// Weight of the generation loss (`lambda_gen`, 0.01).
     pub gen_loss_weight: f64,
+    /// Upstream's image preprocessing (resize with pad, the Qwen3-VL processor).
+    #[serde(default)]
+    pub processor: super::processor::ProcessorConfig,
     /// The Cosmos image tokenizer's encoder; without it, generation latents are an input.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cosmos: Option<super::cosmos::CosmosConfig>,
@@ -127,6 +130,7 @@ impl BackboneConfig {
         if !model.act.hidden.is_multiple_of(2) {
             return Err(("act.hidden", "must be even (sinusoidal time embedding)".into()));
         }
+        self.processor.validate()?;
         if let Some(cosmos) = &self.cosmos {
             cosmos.validate(model.latent_dim)?;
         }

@@ -8,7 +8,7 @@
 use burn::module::{Module, Param};
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
-use burn::tensor::{activation, Device, Tensor, TensorData};
+use burn::tensor::{activation, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 const GROUP_NORM_EPS: f64 = 1e-6;
@@ -288,7 +288,7 @@ impl CosmosEncoder {
     /// Latents `(N, z, s, s)` of images `(N, 3, H, W)` with values in `[0, 1]`.
     pub fn encode(&self, images: Tensor<4>) -> Tensor<4> {
         let size = self.config.image_size;
-        let x = resize_bilinear(images, size, size).mul_scalar(2.0).sub_scalar(1.0);
+        let x = super::image::resize_bilinear(images, size, size).mul_scalar(2.0).sub_scalar(1.0);
         self.encode_prepared(x)
     }
 
@@ -352,34 +352,4 @@ fn pad_end(x: Tensor<4>) -> Tensor<4> {
     let device = x.device();
     let x = Tensor::cat(vec![x, Tensor::zeros([b, c, h, 1], &device)], 3);
     Tensor::cat(vec![x, Tensor::zeros([b, c, 1, w + 1], &device)], 2)
-}
-
-/// PyTorch's `F.interpolate(mode="bilinear", align_corners=False)` without antialiasing:
-/// source coordinate `(i + 0.5) · in / out − 0.5`, clamped at 0, two taps per axis.
-pub fn resize_bilinear(x: Tensor<4>, out_h: usize, out_w: usize) -> Tensor<4> {
-    let [_, _, h, w] = x.dims();
-    if (h, w) == (out_h, out_w) {
-        return x;
-    }
-    let device = x.device();
-    let along = |x: Tensor<4>, axis: usize, size_in: usize, size_out: usize| {
-        let mut weights = vec![0f32; size_out * size_in];
-        let ratio = size_in as f32 / size_out as f32;
-        for i in 0..size_out {
-            let src = ((i as f32 + 0.5) * ratio - 0.5).max(0.0);
-            let i0 = (src as usize).min(size_in - 1);
-            let i1 = (i0 + 1).min(size_in - 1);
-            let frac = src - i0 as f32;
-            weights[i * size_in + i0] += 1.0 - frac;
-            weights[i * size_in + i1] += frac;
-        }
-        let m = Tensor::<2>::from_data(TensorData::new(weights, [size_out, size_in]), &device);
-        if axis == 3 {
-            x.matmul(m.transpose().unsqueeze::<4>())
-        } else {
-            m.unsqueeze::<4>().matmul(x)
-        }
-    };
-    let x = along(x, 3, w, out_w);
-    along(x, 2, h, out_h)
 }

@@ -4,6 +4,8 @@
 //! - [`config`]: the `[backbone]` sizes upstream hard-codes (vision tower, M-RoPE, tokens);
 //! - [`vision`]: Qwen3-VL's vision tower and patch merger;
 //! - [`cosmos`]: the frozen Cosmos image tokenizer's encoder (images → generation latents);
+//! - [`processor`], [`image`]: upstream's image preprocessing (resize with pad, the
+//!   Qwen3-VL processor's smart resize, antialiased bicubic, normalisation, patch order);
 //! - [`rope`]: 2-D vision rotary, interleaved M-RoPE and Qwen3-VL's position rule;
 //! - [`masks`]: upstream's block attention masks;
 //! - [`model`]: embeddings of the three paths, the training forward with both losses, and
@@ -11,16 +13,17 @@
 //! - [`checkpoint`]: upstream checkpoint directories and the one parameter-name mapping;
 //! - [`parity`]: the named intermediates `robofl parity` writes.
 //!
-//! Not ported yet: the Qwen3-VL image processor and the Qwen tokenizer (pixel patches and
-//! token ids are inputs).
+//! Not ported yet: the Qwen tokenizer (token ids are an input).
 
 pub mod checkpoint;
 pub mod config;
 pub mod cosmos;
+pub mod image;
 pub mod masks;
 pub mod model;
 pub mod parity;
 pub mod peft;
+pub mod processor;
 pub mod rope;
 pub mod vision;
 
