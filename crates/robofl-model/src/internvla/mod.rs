@@ -11,9 +11,11 @@
 //! - [`model`]: embeddings of the three paths, the training forward with both losses, and
 //!   prefix-cached sampling; the joint layers are [`crate::mot::MotLayer`] with QK-norm;
 //! - [`checkpoint`]: upstream checkpoint directories and the one parameter-name mapping;
-//! - [`parity`]: the named intermediates `robofl parity` writes.
-//!
-//! Not ported yet: the Qwen tokenizer (token ids are an input).
+//! - [`parity`]: the named intermediates `robofl parity` writes;
+//! - [`peft`]: PEFT LoRA adapters both ways, in upstream module names;
+//! - [`prompt`]: the prefix prompt (image blocks per view, the task text through Qwen's
+//!   tokenizer.json);
+//! - [`observation`]: raw camera frames, task text and state into one [`Observation`].
 
 pub mod checkpoint;
 pub mod config;
@@ -21,9 +23,11 @@ pub mod cosmos;
 pub mod image;
 pub mod masks;
 pub mod model;
+pub mod observation;
 pub mod parity;
 pub mod peft;
 pub mod processor;
+pub mod prompt;
 pub mod rope;
 pub mod vision;
 
