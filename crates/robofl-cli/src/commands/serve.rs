@@ -3,19 +3,28 @@
 use std::io::Write;
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 
 /// Serve a checkpoint as an openpi-compatible policy server (websocket, msgpack with
 /// numpy arrays): `openpi_client.websocket_client_policy.WebsocketClientPolicy`
 /// connects to it unmodified.
 #[derive(clap::Args)]
 pub struct ServeArgs {
-    /// Base checkpoint directory.
+    /// Base checkpoint directory: a robofl base (base.safetensors), or an upstream
+    /// InternVLA-A1 checkpoint (model.safetensors or shards with their index).
     #[arg(long)]
     base: PathBuf,
-    /// Adapter checkpoint (directory or adapter.safetensors).
+    /// Adapter: a robofl adapter (directory or adapter.safetensors) for a robofl base, a
+    /// PEFT adapter directory for an InternVLA-A1 checkpoint.
     #[arg(long)]
     adapter: Option<PathBuf>,
+    /// Sizes of an InternVLA-A1 checkpoint: a preset or a TOML file with [backbone].
+    #[arg(long, default_value = "internvla-a1-3b")]
+    model: String,
+    /// Qwen's tokenizer.json, for an InternVLA-A1 checkpoint (upstream loads it from the
+    /// hub; here it is a file).
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
     #[arg(long, default_value = "127.0.0.1")]
     host: String,
     /// 0 picks a free port (printed on the first line).
@@ -43,6 +52,8 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     let ServeArgs {
         base,
         adapter,
+        model,
+        tokenizer,
         host,
         port,
         seed,
@@ -52,21 +63,34 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         max_frame_mib,
     } = args;
     let device = robofl_model::default_device();
-    let policy = robofl_serve::ServedPolicy::load(&base, adapter.as_deref(), &device)?;
+    let upstream = !base.join(robofl_model::checkpoint::BASE_FILE).exists()
+        && robofl_model::internvla::checkpoint::shard_files(&base).is_ok();
+    let policy = if upstream {
+        let Some(tokenizer) = tokenizer else {
+            bail!(
+                "--tokenizer: {} is an InternVLA-A1 checkpoint; give Qwen's tokenizer.json",
+                base.display()
+            );
+        };
+        let config = robofl_model::ModelConfig::load(&model)?;
+        robofl_serve::ServedPolicy::load_internvla(&base, &config, &tokenizer, adapter.as_deref(), &device)?
+    } else {
+        robofl_serve::ServedPolicy::load(&base, adapter.as_deref(), &device)?
+    };
     let listener = std::net::TcpListener::bind((host.as_str(), port))
         .with_context(|| format!("binding {host}:{port}"))?;
     let io = &policy.io;
     println!("listening on ws://{}", listener.local_addr()?);
     println!(
         "model '{}' from {}; images {:?} at {}x{}, state '{}' ({}), actions {} x {}",
-        policy.model.config.name,
+        policy.model_config().name,
         policy.checkpoint,
         io.image_keys.iter().flatten().collect::<Vec<_>>(),
         io.image_size,
         io.image_size,
         io.state_key,
         io.state_dim,
-        policy.model.config.chunk_size,
+        policy.model_config().chunk_size,
         io.action_dim
     );
     std::io::stdout().flush()?;
