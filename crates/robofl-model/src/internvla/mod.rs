@@ -10,7 +10,8 @@
 //! - [`masks`]: upstream's block attention masks;
 //! - [`model`]: embeddings of the three paths, the training forward with both losses, and
 //!   prefix-cached sampling; the joint layers are [`crate::mot::MotLayer`] with QK-norm;
-//! - [`checkpoint`]: upstream checkpoint directories and the one parameter-name mapping;
+//! - [`checkpoint`]: upstream checkpoint directories; [`names`]: the one parameter-name
+//!   mapping;
 //! - [`parity`]: the named intermediates `robofl parity` writes;
 //! - [`peft`]: PEFT LoRA adapters both ways, in upstream module names;
 //! - [`prompt`]: the prefix prompt (image blocks per view, the task text through Qwen's
@@ -23,6 +24,7 @@ pub mod cosmos;
 pub mod image;
 pub mod masks;
 pub mod model;
+pub mod names;
 pub mod observation;
 pub mod parity;
 pub mod peft;
