@@ -455,20 +455,8 @@ impl InternVlaA1 {
                 row
             })
             .collect();
-        let positions = rope_index(
-            &tokens,
-            &mask.pad,
-            &obs.image_grids,
-            self.backbone.vision.spatial_merge_size,
-            self.special_tokens(),
-        )
-        .map_err(|m| shape_error("lang_tokens", m))?;
-        let (cos, sin) = positions.tables(
-            self.config.head_dim,
-            self.backbone.rope_theta,
-            self.backbone.mrope_section,
-            &device,
-        );
+        let positions = self.positions(&tokens, &mask.pad, &obs.image_grids)?;
+        let (cos, sin) = self.rotary(&positions, &device);
 
         let embeds = [prefix.clone(), middle.clone(), suffix.clone()];
         let mut segments = vec![(PathKind::Und, prefix), (PathKind::Gen, middle), (PathKind::Act, suffix)];
@@ -512,6 +500,46 @@ impl InternVlaA1 {
         })
     }
 
+    /// Qwen3-VL's positions of `tokens` (masked tokens skipped).
+    fn positions(
+        &self,
+        tokens: &[Vec<i64>],
+        mask: &[Vec<bool>],
+        grids: &[[usize; 3]],
+    ) -> Result<MropePositions, InputError> {
+        rope_index(tokens, mask, grids, self.backbone.vision.spatial_merge_size, self.special_tokens())
+            .map_err(|m| shape_error("lang_tokens", m))
+    }
+
+    /// The text paths' rotary tables for `positions`.
+    fn rotary(&self, positions: &MropePositions, device: &Device) -> (Tensor<4>, Tensor<4>) {
+        positions.tables(self.config.head_dim, self.backbone.rope_theta, self.backbone.mrope_section, device)
+    }
+
+    /// One path's tokens through every layer after the cached keys/values `past` (one per
+    /// layer); returns the output and each layer's keys/values of `past` plus these tokens.
+    fn run_path(
+        &self,
+        path: PathKind,
+        x: Tensor<3>,
+        past: Option<&[LayerKv]>,
+        bias: Tensor<4>,
+        positions: &MropePositions,
+        ctx: &mut ForwardContext,
+    ) -> (Tensor<3>, Vec<LayerKv>) {
+        let (cos, sin) = self.rotary(positions, &x.device());
+        let mut x = x;
+        let mut kv = Vec::with_capacity(self.layers.len());
+        for (l, layer) in self.layers.iter().enumerate() {
+            let cache = past.map(|p| &p[l]);
+            let (out, layer_kv) =
+                layer.forward(vec![(path, x)], cache, bias.clone(), Some((&cos, &sin)), ctx);
+            x = out.into_iter().next().expect("one segment").1;
+            kv.push(layer_kv);
+        }
+        (x, kv)
+    }
+
     /// Upstream `sample_actions`: the prefix and the generation tokens are encoded once
     /// and cached; each Euler step runs the action path alone against the cache. Time
     /// starts at 1 and accumulates `dt = −1/steps` in f32 while `t ≥ −dt/2`.
@@ -529,40 +557,15 @@ impl InternVlaA1 {
             return Err(shape_error("steps", "needs at least one Euler step".into()));
         }
         let device = noise.device();
-        let head_dim = self.config.head_dim;
-        let (theta, section) = (self.backbone.rope_theta, self.backbone.mrope_section);
-
         let (prefix, prefix_mask, _) = self.embed_prefix(obs);
-        let positions = rope_index(
-            &obs.lang_tokens,
-            &obs.lang_masks,
-            &obs.image_grids,
-            self.backbone.vision.spatial_merge_size,
-            self.special_tokens(),
-        )
-        .map_err(|m| shape_error("lang_tokens", m))?;
-        let (cos, sin) = positions.tables(head_dim, theta, section, &device);
+        let positions = self.positions(&obs.lang_tokens, &obs.lang_masks, &obs.image_grids)?;
         let bias = attention_bias(&[], &prefix_mask, &device);
-        let mut kv: Vec<LayerKv> = Vec::with_capacity(self.layers.len());
-        let mut x = prefix;
-        for layer in &self.layers {
-            let (out, layer_kv) =
-                layer.forward(vec![(PathKind::Und, x)], None, bias.clone(), Some((&cos, &sin)), ctx);
-            x = out.into_iter().next().expect("one segment").1;
-            kv.push(layer_kv);
-        }
+        let (_, kv) = self.run_path(PathKind::Und, prefix, None, bias, &positions, ctx);
 
         let (middle, middle_mask) = self.embed_middle(obs);
         let middle_positions = MropePositions::following(&positions.max_per_axis(), middle_mask.len());
-        let (cos, sin) = middle_positions.tables(head_dim, theta, section, &device);
         let bias = attention_bias(&prefix_mask.pad, &middle_mask, &device);
-        let mut x = middle;
-        for (layer, cache) in self.layers.iter().zip(kv.iter_mut()) {
-            let (out, layer_kv) =
-                layer.forward(vec![(PathKind::Gen, x)], Some(cache), bias.clone(), Some((&cos, &sin)), ctx);
-            x = out.into_iter().next().expect("one segment").1;
-            *cache = layer_kv;
-        }
+        let (_, kv) = self.run_path(PathKind::Gen, middle, Some(&kv), bias, &middle_positions, ctx);
         let cached_pad = SegmentMask::concat(&[&prefix_mask, &middle_mask]).pad;
         let after_middle = middle_positions.max_per_axis();
 
@@ -575,19 +578,8 @@ impl InternVlaA1 {
             let (suffix, suffix_mask) =
                 self.embed_suffix(obs.state.clone(), x_t.clone(), &vec![time; b], ctx);
             let suffix_positions = MropePositions::following(&after_middle, suffix_mask.len());
-            let (cos, sin) = suffix_positions.tables(head_dim, theta, section, &device);
             let bias = attention_bias(&cached_pad, &suffix_mask, &device);
-            let mut y = suffix;
-            for (layer, cache) in self.layers.iter().zip(&kv) {
-                let (out, _) = layer.forward(
-                    vec![(PathKind::Act, y)],
-                    Some(cache),
-                    bias.clone(),
-                    Some((&cos, &sin)),
-                    ctx,
-                );
-                y = out.into_iter().next().expect("one segment").1;
-            }
+            let (y, _) = self.run_path(PathKind::Act, suffix, Some(&kv), bias, &suffix_positions, ctx);
             let y = self.act_norm.forward(y);
             let len = y.dims()[1];
             let v = self.action_out_proj.forward(y.narrow(1, len - h, h));
