@@ -8,6 +8,7 @@
 //!   Qwen3-VL processor's smart resize, antialiased bicubic, normalisation, patch order);
 //! - [`rope`]: 2-D vision rotary, interleaved M-RoPE and Qwen3-VL's position rule;
 //! - [`masks`]: upstream's block attention masks;
+//! - [`inputs`]: the model's inputs and the checks that refuse what does not fit;
 //! - [`model`]: embeddings of the three paths, the training forward with both losses, and
 //!   prefix-cached sampling; the joint layers are [`crate::mot::MotLayer`] with QK-norm;
 //! - [`checkpoint`]: upstream checkpoint directories; [`names`]: the one parameter-name
@@ -22,6 +23,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod cosmos;
 pub mod image;
+pub mod inputs;
 pub mod masks;
 pub mod model;
 pub mod names;
