@@ -238,19 +238,12 @@ fn read_config(file: &Path, text: &str, model: &ModelConfig) -> Result<LoraConfi
     }
     for flag in ["use_rslora", "use_dora", "fan_in_fan_out", "lora_bias"] {
         if field(flag).and_then(Value::as_bool).unwrap_or(false) {
-            let name: &'static str = match flag {
-                "use_rslora" => "use_rslora",
-                "use_dora" => "use_dora",
-                "fan_in_fan_out" => "fan_in_fan_out",
-                _ => "lora_bias",
-            };
-            return Err(bad(name, "true is not supported (plain LoRA, PyTorch layout)".into()));
+            return Err(bad(flag, "true is not supported (plain LoRA, PyTorch layout)".into()));
         }
     }
     for pattern in ["rank_pattern", "alpha_pattern"] {
         if field(pattern).and_then(Value::as_object).is_some_and(|m| !m.is_empty()) {
-            let name: &'static str = if pattern == "rank_pattern" { "rank_pattern" } else { "alpha_pattern" };
-            return Err(bad(name, "per-module ranks or alphas are not supported".into()));
+            return Err(bad(pattern, "per-module ranks or alphas are not supported".into()));
         }
     }
     if let Some(b) = field("bias").and_then(Value::as_str).filter(|b| *b != "none") {
