@@ -75,9 +75,11 @@ pub struct ViewImage {
 pub type ViewHistory = Vec<Option<ViewImage>>;
 
 /// A contract read from a file must fit the model it is served with: one image key per
-/// view slot, the model's image size, widths no wider than the model's (a mismatch would
-/// otherwise reach the batcher's shape checks while the serving lock is held).
-fn check_contract(io: &PolicyIo, model: &robofl_model::ModelConfig) -> Result<(), String> {
+/// view slot, widths no wider than the model's (a mismatch would otherwise reach the
+/// model's shape checks while the serving lock is held). The stand-in also needs the
+/// model's image size; InternVLA-A1 resizes any image but reuses the first view for
+/// missing ones, so that slot needs a key.
+fn check_contract(io: &PolicyIo, model: &ModelConfig, internvla: bool) -> Result<(), String> {
     if io.image_keys.len() != model.num_views() {
         return Err(format!(
             "{} image keys for the model's {} view slots",
@@ -85,8 +87,13 @@ fn check_contract(io: &PolicyIo, model: &robofl_model::ModelConfig) -> Result<()
             model.num_views()
         ));
     }
-    if io.image_size != model.image_size {
+    if !internvla && io.image_size != model.image_size {
         return Err(format!("image_size {} for a model of {}", io.image_size, model.image_size));
+    }
+    if internvla && io.image_keys.first().is_none_or(Option::is_none) {
+        return Err(
+            "the first view slot must have an image key (upstream reuses it for missing views)".into()
+        );
     }
     if io.state_dim > model.state_dim || io.action_dim > model.action_dim {
         return Err(format!(
@@ -117,7 +124,7 @@ impl ServedPolicy {
         }
         let io = match io {
             Some((io, dir)) => {
-                check_contract(&io, &model.config)
+                check_contract(&io, &model.config, false)
                     .map_err(|message| PolicyError::Contract { file: dir.join(POLICY_IO_FILE), message })?;
                 io
             }
@@ -163,7 +170,7 @@ impl ServedPolicy {
         }
         let io = match PolicyIo::load(dir)? {
             Some(io) => {
-                check_internvla_contract(&io, config)
+                check_contract(&io, config, true)
                     .map_err(|message| PolicyError::Contract { file: dir.join(POLICY_IO_FILE), message })?;
                 io
             }
@@ -387,28 +394,4 @@ fn frames_tensor(images: &[&ViewImage], device: &Device) -> burn::tensor::Tensor
         }
     }
     burn::tensor::Tensor::from_data(burn::tensor::TensorData::new(values, [images.len(), 3, h, w]), device)
-}
-
-/// A contract read from a file for InternVLA-A1: one key per view slot, widths no wider
-/// than the model's.
-fn check_internvla_contract(io: &PolicyIo, model: &ModelConfig) -> Result<(), String> {
-    if io.image_keys.len() != model.num_views() {
-        return Err(format!(
-            "{} image keys for the model's {} view slots",
-            io.image_keys.len(),
-            model.num_views()
-        ));
-    }
-    if io.image_keys.first().is_none_or(Option::is_none) {
-        return Err(
-            "the first view slot must have an image key (upstream reuses it for missing views)".into()
-        );
-    }
-    if io.state_dim > model.state_dim || io.action_dim > model.action_dim {
-        return Err(format!(
-            "state width {} / action width {} exceed the model's {} / {}",
-            io.state_dim, io.action_dim, model.state_dim, model.action_dim
-        ));
-    }
-    Ok(())
 }
