@@ -19,14 +19,16 @@ pub struct EpisodeFrames {
     pub index: Vec<usize>,
     /// Numeric features by key, one vector per frame.
     pub vectors: BTreeMap<String, Vec<Vec<f32>>>,
-    /// Image features by key, one encoded image (PNG/JPEG bytes) per frame.
+    /// Image features stored in parquet, by key: one encoded image (PNG/JPEG bytes) per
+    /// frame. Video features are not here: [`LeRobotDataset::decode_view`] decodes both.
     pub images: BTreeMap<String, Vec<Vec<u8>>>,
 }
 
 impl LeRobotDataset {
     /// Read the frames of every episode in `episodes` (indices into [`Self::episodes`]),
-    /// with the numeric features `vectors` and image features `images`. Each data file is
-    /// read once.
+    /// with the numeric features `vectors` and the encoded bytes of the parquet image
+    /// features among `images` (video features are checked here and decoded by
+    /// [`Self::decode_view`]). Each data file is read once.
     pub fn read_episodes(
         &self,
         episodes: &[usize],
@@ -36,10 +38,7 @@ impl LeRobotDataset {
         let info_file = self.root.join("meta/info.json");
         for key in images {
             let f = self.feature(key)?;
-            if f.dtype == "video" {
-                return Err(LeRobotError::Video { file: info_file, feature: key.to_string() });
-            }
-            if f.dtype != "image" {
+            if !f.is_image() {
                 return Err(LeRobotError::field(
                     &info_file,
                     format!("features.{key}"),
@@ -61,6 +60,9 @@ impl LeRobotDataset {
         for &e in episodes {
             by_file.entry(self.episodes[e].data_file.as_str()).or_default().push(e);
         }
+        let images: Vec<&str> =
+            images.iter().copied().filter(|k| self.info.features[*k].dtype == "image").collect();
+        let images = images.as_slice();
         let mut columns: Vec<&str> = vec!["episode_index", "frame_index", "task_index", "timestamp", "index"];
         columns.extend(vectors);
         columns.extend(images);

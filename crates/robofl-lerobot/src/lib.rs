@@ -12,14 +12,17 @@
 //!   absolute actions, task-silo selection — as [`robofl_data::Demonstration`]s plus the
 //!   [`robofl_data::io::PolicyIo`] a server needs to undo it.
 //!
-//! Video-backed image features are refused with an error naming the feature: decoding
-//! AV1/H.264 would need FFmpeg, which this build does not link.
+//! - [`video`]: MP4 camera streams (AV1 in-process, H.264 through the `ffmpeg` program);
+//! - [`views`]: an episode's camera frames as RGB, from parquet images or video files
+//!   (frames located by timestamp as lerobot does).
 
 pub mod frames;
 pub mod meta;
 pub mod sampler;
 pub mod stats;
 pub mod table;
+pub mod video;
+pub mod views;
 
 use std::path::PathBuf;
 
@@ -39,11 +42,8 @@ pub enum LeRobotError {
     Field { file: PathBuf, field: String, message: String },
     #[error("{file}: feature '{feature}' has dtype '{dtype}', which robofl does not read (known: {known})")]
     UnknownDtype { file: PathBuf, feature: String, dtype: String, known: &'static str },
-    #[error(
-        "{file}: feature '{feature}' is stored as video; robofl reads images stored in parquet only \
-         (re-record with use_videos=False, or decode the videos to images first)"
-    )]
-    Video { file: PathBuf, feature: String },
+    #[error("{file}: feature '{feature}': {message}")]
+    Video { file: PathBuf, feature: String, message: String },
     #[error("{file}: codebase_version '{found}' is not supported (robofl reads v2.1 and v3.0)")]
     Version { file: PathBuf, found: String },
     #[error("{file}: {message}")]

@@ -91,6 +91,17 @@ pub struct EpisodeMeta {
     pub length: usize,
     /// Data file holding the episode's frames, relative to the dataset root.
     pub data_file: String,
+    /// Per video feature, where the episode's frames are (empty without video features).
+    pub videos: BTreeMap<String, VideoSegment>,
+}
+
+/// Where one episode's frames of one camera lie: a file and the time its first frame is
+/// shown in it (v3.0 packs episodes one after another; v2.1 files hold one episode, 0).
+#[derive(Clone, Debug, PartialEq)]
+pub struct VideoSegment {
+    /// Relative to the dataset root.
+    pub file: String,
+    pub from_timestamp: f64,
 }
 
 pub struct LeRobotDataset {
@@ -124,26 +135,37 @@ fn read_jsonl(file: &Path) -> Result<Vec<serde_json::Value>, LeRobotError> {
         .collect()
 }
 
-/// Fill `{name:0Nd}` / `{name}` placeholders of a LeRobot path template.
-pub fn format_path(template: &str, values: &[(&str, u64)], file: &Path) -> Result<String, LeRobotError> {
+/// Fill `{name:0Nd}` / `{name}` placeholders of a LeRobot path template (`field` of
+/// `info.json`) with numbers and strings. A string that would leave the dataset
+/// (a separator-free path component is all a feature key may be) is refused.
+pub fn format_path(
+    template: &str,
+    values: &[(&str, u64)],
+    strings: &[(&str, &str)],
+    file: &Path,
+    field: &str,
+) -> Result<String, LeRobotError> {
     let mut out = String::new();
     let mut rest = template;
     while let Some(open) = rest.find('{') {
         out.push_str(&rest[..open]);
         let close = rest[open..].find('}').ok_or_else(|| {
-            LeRobotError::field(file, "data_path", format!("unterminated placeholder in '{template}'"))
+            LeRobotError::field(file, field, format!("unterminated placeholder in '{template}'"))
         })? + open;
         let spec = &rest[open + 1..close];
         let (name, format) = spec.split_once(':').unwrap_or((spec, ""));
-        let value = values.iter().find(|(n, _)| *n == name).map(|(_, v)| *v).ok_or_else(|| {
-            LeRobotError::field(
-                file,
-                "data_path",
-                format!("unknown placeholder '{{{name}}}' in '{template}'"),
-            )
-        })?;
-        let width: usize = format.trim_start_matches('0').trim_end_matches('d').parse().unwrap_or(0);
-        out.push_str(&format!("{value:0width$}"));
+        if let Some((_, text)) = strings.iter().find(|(n, _)| *n == name) {
+            if text.contains(['/', '\\']) || *text == ".." || text.is_empty() {
+                return Err(LeRobotError::field(file, field, format!("'{text}' cannot name a folder")));
+            }
+            out.push_str(text);
+        } else {
+            let value = values.iter().find(|(n, _)| *n == name).map(|(_, v)| *v).ok_or_else(|| {
+                LeRobotError::field(file, field, format!("unknown placeholder '{{{name}}}' in '{template}'"))
+            })?;
+            let width: usize = format.trim_start_matches('0').trim_end_matches('d').parse().unwrap_or(0);
+            out.push_str(&format!("{value:0width$}"));
+        }
         rest = &rest[close + 1..];
     }
     out.push_str(rest);
@@ -189,9 +211,22 @@ impl LeRobotDataset {
         if info.chunks_size == 0 {
             return Err(LeRobotError::field(&info_file, "chunks_size", "must be at least 1"));
         }
+        let video_keys: Vec<&str> =
+            info.features.iter().filter(|(_, f)| f.dtype == "video").map(|(k, _)| k.as_str()).collect();
+        if !video_keys.is_empty() && info.video_path.is_none() {
+            return Err(LeRobotError::field(
+                &info_file,
+                "video_path",
+                format!("missing, but features {} are stored as video", video_keys.join(", ")),
+            ));
+        }
         let (tasks, episodes) = match version {
-            Version::V30 => (Self::tasks_v30(root)?, Self::episodes_v30(root)?),
-            Version::V21 => (Self::tasks_v21(root)?, Self::episodes_v21(root, &info, &info_file)?),
+            Version::V30 => {
+                (Self::tasks_v30(root)?, Self::episodes_v30(root, &info, &info_file, &video_keys)?)
+            }
+            Version::V21 => {
+                (Self::tasks_v21(root)?, Self::episodes_v21(root, &info, &info_file, &video_keys)?)
+            }
         };
         let stats_file = root.join("meta/stats.json");
         let stats = if stats_file.exists() {
@@ -269,7 +304,12 @@ impl LeRobotDataset {
         Ok(by_index.into_values().collect())
     }
 
-    fn episodes_v30(root: &Path) -> Result<Vec<EpisodeMeta>, LeRobotError> {
+    fn episodes_v30(
+        root: &Path,
+        info: &DatasetInfo,
+        info_file: &Path,
+        video_keys: &[&str],
+    ) -> Result<Vec<EpisodeMeta>, LeRobotError> {
         let dir = root.join("meta/episodes");
         let mut files = Vec::new();
         let chunks =
@@ -282,10 +322,22 @@ impl LeRobotDataset {
             }
         }
         files.sort();
-        let wanted = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index"];
+        let mut wanted: Vec<String> =
+            ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index"]
+                .map(String::from)
+                .to_vec();
+        for key in video_keys {
+            for column in ["chunk_index", "file_index", "from_timestamp"] {
+                wanted.push(format!("videos/{key}/{column}"));
+            }
+        }
+        let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
         let mut out = Vec::new();
         for file in files {
-            let (_, rows) = read_rows(&file, Some(&wanted))?;
+            let (present, rows) = read_rows(&file, Some(&wanted))?;
+            if let Some(missing) = wanted.iter().find(|c| !present.iter().any(|p| p == *c)) {
+                return Err(LeRobotError::field(&file, *missing, "column is missing"));
+            }
             for r in &rows {
                 let int = |c: &str| -> Result<usize, LeRobotError> {
                     cell(&file, r, c)?
@@ -297,11 +349,34 @@ impl LeRobotDataset {
                     .as_str_vec()
                     .ok_or_else(|| LeRobotError::field(&file, "tasks", "not a list of strings"))?;
                 let (chunk, data_file) = (int("data/chunk_index")?, int("data/file_index")?);
+                let mut videos = BTreeMap::new();
+                for key in video_keys {
+                    let column = |c: &str| format!("videos/{key}/{c}");
+                    let from = cell(&file, r, &column("from_timestamp"))?
+                        .as_f64()
+                        .filter(|t| t.is_finite() && *t >= 0.0)
+                        .ok_or_else(|| {
+                            LeRobotError::field(&file, column("from_timestamp"), "not a non-negative number")
+                        })?;
+                    let template = info.video_path.as_deref().expect("checked when opening");
+                    let path = format_path(
+                        template,
+                        &[
+                            ("chunk_index", int(&column("chunk_index"))? as u64),
+                            ("file_index", int(&column("file_index"))? as u64),
+                        ],
+                        &[("video_key", key)],
+                        info_file,
+                        "video_path",
+                    )?;
+                    videos.insert(key.to_string(), VideoSegment { file: path, from_timestamp: from });
+                }
                 out.push(EpisodeMeta {
                     index: int("episode_index")?,
                     tasks,
                     length: int("length")?,
                     data_file: format!("data/chunk-{chunk:03}/file-{data_file:03}.parquet"),
+                    videos,
                 });
             }
         }
@@ -312,6 +387,7 @@ impl LeRobotDataset {
         root: &Path,
         info: &DatasetInfo,
         info_file: &Path,
+        video_keys: &[&str],
     ) -> Result<Vec<EpisodeMeta>, LeRobotError> {
         let file = root.join("meta/episodes.jsonl");
         let mut out = Vec::new();
@@ -330,12 +406,21 @@ impl LeRobotDataset {
                 .and_then(|a| a.iter().map(|t| t.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
                 .ok_or_else(|| LeRobotError::field(&file, "tasks", "missing or not a list of strings"))?;
             let chunk = index / info.chunks_size as u64;
-            let data_file = format_path(
-                &info.data_path,
-                &[("episode_chunk", chunk), ("episode_index", index)],
-                info_file,
-            )?;
-            out.push(EpisodeMeta { index: index as usize, tasks, length: length as usize, data_file });
+            let numbers = [("episode_chunk", chunk), ("episode_index", index)];
+            let data_file = format_path(&info.data_path, &numbers, &[], info_file, "data_path")?;
+            let mut videos = BTreeMap::new();
+            for key in video_keys {
+                let template = info.video_path.as_deref().expect("checked when opening");
+                let file = format_path(template, &numbers, &[("video_key", key)], info_file, "video_path")?;
+                videos.insert(key.to_string(), VideoSegment { file, from_timestamp: 0.0 });
+            }
+            out.push(EpisodeMeta {
+                index: index as usize,
+                tasks,
+                length: length as usize,
+                data_file,
+                videos,
+            });
         }
         Self::check_episodes(&file, out)
     }
@@ -381,10 +466,24 @@ mod tests {
         let f = Path::new("info.json");
         let t = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet";
         assert_eq!(
-            format_path(t, &[("episode_chunk", 1), ("episode_index", 1042)], f).unwrap(),
+            format_path(t, &[("episode_chunk", 1), ("episode_index", 1042)], &[], f, "data_path").unwrap(),
             "data/chunk-001/episode_001042.parquet"
         );
-        let err = format_path("x/{nope}.parquet", &[], f).unwrap_err().to_string();
-        assert!(err.contains("nope") && err.contains("info.json"), "{err}");
+        let err = format_path("x/{nope}.parquet", &[], &[], f, "data_path").unwrap_err().to_string();
+        assert!(err.contains("nope") && err.contains("info.json") && err.contains("data_path"), "{err}");
+        let v = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+        let cam = [("video_key", "observation.images.top")];
+        assert_eq!(
+            format_path(v, &[("chunk_index", 0), ("file_index", 7)], &cam, f, "video_path").unwrap(),
+            "videos/observation.images.top/chunk-000/file-007.mp4"
+        );
+        let escape = format_path(
+            v,
+            &[("chunk_index", 0), ("file_index", 0)],
+            &[("video_key", "../x")],
+            f,
+            "video_path",
+        );
+        assert!(escape.unwrap_err().to_string().contains("video_path"));
     }
 }

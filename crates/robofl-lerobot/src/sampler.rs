@@ -34,6 +34,12 @@ pub struct DatasetConfig {
     /// Leading action dimensions made relative to the state under `actions = "delta"`
     /// (0: as many as both widths allow).
     pub delta_dims: usize,
+    /// Video frames: how far (seconds) the nearest frame may lie from the requested
+    /// timestamp (lerobot's `tolerance_s`).
+    pub tolerance_s: f64,
+    /// Bound on the decoded, resized frames held for training (MiB); loading more is
+    /// refused before anything is decoded.
+    pub frame_memory_mib: usize,
 }
 
 impl Default for DatasetConfig {
@@ -46,6 +52,8 @@ impl Default for DatasetConfig {
             normalization: Normalization::MeanStd,
             actions: ActionMode::Absolute,
             delta_dims: 0,
+            tolerance_s: crate::views::DEFAULT_TOLERANCE_S,
+            frame_memory_mib: 8192,
         }
     }
 }
@@ -65,27 +73,10 @@ pub fn observation_key(feature: &str) -> String {
     feature.replace('.', "/")
 }
 
-/// Decode an encoded image and fit it into `size × size` (aspect kept, black padding:
-/// openpi's `resize_with_pad`).
-pub fn decode_image(
-    bytes: &[u8],
-    expected_hw: (usize, usize),
-    size: usize,
-    file: &Path,
-    feature: &str,
-) -> Result<Vec<u8>, LeRobotError> {
-    let img = image::load_from_memory(bytes)
-        .map_err(|e| LeRobotError::field(file, feature, format!("undecodable image: {e}")))?
-        .to_rgb8();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    if (h, w) != expected_hw {
-        return Err(LeRobotError::field(
-            file,
-            feature,
-            format!("image is {h}×{w}, info.json says {}×{}", expected_hw.0, expected_hw.1),
-        ));
-    }
-    Ok(resize_with_pad(&img, size).into_raw())
+/// Fit a recorded frame into `size × size` (aspect kept, black padding: openpi's
+/// `resize_with_pad`).
+pub fn fit_view(img: &RgbImage, size: usize) -> Vec<u8> {
+    resize_with_pad(img, size).into_raw()
 }
 
 fn resize_with_pad(img: &RgbImage, size: usize) -> RgbImage {
@@ -121,6 +112,13 @@ pub fn load_from(
     tasks: Option<&[String]>,
 ) -> Result<LoadedDataset, LeRobotError> {
     let info_file = dataset.root.join("meta/info.json");
+    if !(config.tolerance_s.is_finite() && config.tolerance_s > 0.0 && config.tolerance_s < 1.0) {
+        return Err(LeRobotError::field(
+            &info_file,
+            "tolerance_s",
+            format!("{} is not a tolerance in seconds (0 < tolerance_s < 1)", config.tolerance_s),
+        ));
+    }
     let views = view_slots(dataset, config, spec, &info_file)?;
     let state_feature = dataset.feature(&config.state)?;
     let action_feature = dataset.feature(&config.action)?;
@@ -202,28 +200,44 @@ pub fn load_from(
         };
     }
     let image_keys: Vec<&str> = views.iter().flatten().map(String::as_str).collect();
+    let frame_count: usize = selected.iter().map(|&e| dataset.episodes[e].length).sum();
+    let frame_bytes =
+        (frame_count as u128) * (image_keys.len() as u128) * (spec.image_size as u128).pow(2) * 3;
+    if frame_bytes > (config.frame_memory_mib as u128) << 20 {
+        return Err(LeRobotError::field(
+            &info_file,
+            "frame_memory_mib",
+            format!(
+                "{frame_count} frames × {} views at {size}×{size} need {} MiB of decoded frames, more than \
+                 frame_memory_mib = {} (select fewer tasks or raise the bound)",
+                image_keys.len(),
+                frame_bytes >> 20,
+                config.frame_memory_mib,
+                size = spec.image_size,
+            ),
+        ));
+    }
     let frames = dataset.read_episodes(&selected, &[&config.state, &config.action], &image_keys)?;
+    // Each view decoded once for the whole run, resized as it is decoded.
+    let mut decoded_views: Vec<Option<Vec<Vec<Vec<u8>>>>> = Vec::with_capacity(views.len());
+    for key in &views {
+        decoded_views.push(match key {
+            None => None,
+            Some(k) => Some(
+                dataset.decode_view(&frames, k, config.tolerance_s, |img| fit_view(&img, spec.image_size))?,
+            ),
+        });
+    }
     let mut demonstrations = Vec::with_capacity(frames.len());
-    for (f, &e) in frames.iter().zip(&selected) {
+    for (i, (f, &e)) in frames.iter().zip(&selected).enumerate() {
         let meta = &dataset.episodes[e];
-        let data_file = dataset.root.join(&meta.data_file);
         let states = &f.vectors[&config.state];
         let actions: Vec<Vec<f32>> =
             f.vectors[&config.action].iter().zip(states).map(|(a, s)| io.action_to_model(a, s)).collect();
-        let mut slot_images = Vec::with_capacity(views.len());
-        for key in &views {
-            slot_images.push(match key {
-                None => None,
-                Some(k) => {
-                    let hwc = dataset.feature(k)?.image_hwc().expect("checked at open");
-                    let decoded = f.images[k]
-                        .iter()
-                        .map(|b| decode_image(b, (hwc.0, hwc.1), spec.image_size, &data_file, k))
-                        .collect::<Result<Vec<_>, _>>()?;
-                    Some(decoded)
-                }
-            });
-        }
+        let slot_images: Vec<Option<Vec<Vec<u8>>>> = decoded_views
+            .iter_mut()
+            .map(|view| view.as_mut().map(|episodes| std::mem::take(&mut episodes[i])))
+            .collect();
         let task = f.task_index.first().copied().unwrap_or(0);
         demonstrations.push(Demonstration {
             task,

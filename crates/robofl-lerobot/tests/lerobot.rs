@@ -228,8 +228,9 @@ fn malformed_datasets_give_one_clear_error_naming_file_and_field() {
         edit_info(video.path(), |i| {
             i["features"]["observation.images.top"]["dtype"] = serde_json::json!("video")
         });
+        // A feature claimed as video in a dataset with no video files.
         let err = load_error(video.path());
-        assert!(err.contains("observation.images.top") && err.contains("video"), "{dir}: {err}");
+        assert!(err.contains("video_path") && err.contains("observation.images.top"), "{dir}: {err}");
 
         let truncated = copy(dir);
         let data = match dir {

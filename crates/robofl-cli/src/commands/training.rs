@@ -47,6 +47,13 @@ pub struct DataArgs {
     actions: ActionChoice,
     #[arg(long, default_value_t = 0)]
     delta_dims: usize,
+    /// Video datasets: how far (seconds) the nearest video frame may lie from a frame's
+    /// timestamp (lerobot's tolerance_s).
+    #[arg(long, default_value_t = robofl_lerobot::views::DEFAULT_TOLERANCE_S)]
+    tolerance_s: f64,
+    /// Bound (MiB) on the decoded, resized camera frames held for training.
+    #[arg(long, default_value_t = 8192)]
+    frame_memory_mib: usize,
     /// Select the tasks of one owner of this manifest (with --owner).
     #[arg(long)]
     manifest: Option<String>,
@@ -274,6 +281,8 @@ fn training_data(
             ActionChoice::Delta => ActionMode::Delta,
         },
         delta_dims: data.delta_dims,
+        tolerance_s: data.tolerance_s,
+        frame_memory_mib: data.frame_memory_mib,
     };
     let tasks: Option<Vec<String>> = owner_tasks.or_else(|| {
         (data.tasks != "all").then(|| data.tasks.split(',').map(|s| s.trim().to_string()).collect())
