@@ -6,7 +6,9 @@ use clap::{Parser, Subcommand};
 
 mod commands;
 
-use commands::{certs, client, comm, convert, evaluate, parity, peft, serve, server, simulation, training};
+use commands::{
+    certs, client, comm, convert, dataset, evaluate, parity, peft, serve, server, simulation, training,
+};
 
 #[derive(Parser)]
 #[command(name = "robofl", version, about = "Federated expert assembly of world-action models")]
@@ -53,6 +55,9 @@ enum Command {
     Export(peft::ExportArgs),
     /// Read a PEFT LoRA adapter made for upstream InternVLA-A1 into a robofl adapter file.
     Import(peft::ImportArgs),
+    /// Look into a LeRobot dataset: `info` (features, codecs, episodes, tasks) and
+    /// `frames` (an episode's camera frames as PNG, as the reader decodes them).
+    Dataset(dataset::DatasetArgs),
 }
 
 fn main() {
@@ -74,6 +79,7 @@ fn main() {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Simulate(args) => simulation::simulate(args),
+        Command::Dataset(args) => dataset::dataset(args),
         Command::Comm(args) => comm::comm(args),
         Command::Convert(args) => convert::convert(args),
         Command::Pretrain(args) => training::pretrain(args),

@@ -1,4 +1,5 @@
-//! `robofl pretrain` and `robofl train` on the LeRobot fixture, then `robofl serve` driven
+//! `robofl pretrain` and `robofl train` on the LeRobot fixtures (images in parquet, and AV1
+//! video), then `robofl serve` driven
 //! by the unmodified `openpi-client` from PyPI (a throwaway venv the test script makes):
 //! metadata frame first, action chunks of the announced shape, the same actions on a new
 //! connection under the same seed, openpi's error convention, `/healthz`; and an upstream
@@ -55,11 +56,24 @@ fn serve_and_drive(args: &[&std::ffi::OsStr], prompt: &str) -> serde_json::Value
 
 #[test]
 fn openpi_client_drives_a_policy_trained_on_a_lerobot_dataset() {
+    pretrain_train_serve(&repo().join("tests/fixtures/lerobot/v30"), &["observation/images/top"]);
+}
+
+/// The same on a dataset whose two cameras are AV1 video (lerobot's default): one per
+/// view slot of the model.
+#[test]
+fn openpi_client_drives_a_policy_trained_on_a_lerobot_video_dataset() {
+    pretrain_train_serve(
+        &repo().join("tests/fixtures/lerobot_video/v30_av1"),
+        &["observation/images/top", "observation/images/wrist"],
+    );
+}
+
+fn pretrain_train_serve(dataset: &Path, image_keys: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
-    let dataset = repo().join("tests/fixtures/lerobot/v30");
     let (base, lora) = (dir.path().join("base"), dir.path().join("lora"));
     let steps = ["--steps", "2", "--batch-size", "2", "--warmup", "1"];
-    run(robofl().arg("pretrain").arg("--out").arg(&base).arg("--dataset").arg(&dataset).args(steps));
+    run(robofl().arg("pretrain").arg("--out").arg(&base).arg("--dataset").arg(dataset).args(steps));
     assert!(base.join("policy_io.json").exists());
     let task = "press the green button";
     run(robofl()
@@ -69,7 +83,7 @@ fn openpi_client_drives_a_policy_trained_on_a_lerobot_dataset() {
         .arg("--out")
         .arg(&lora)
         .arg("--dataset")
-        .arg(&dataset)
+        .arg(dataset)
         .args(["--tasks", task, "--actions", "delta"])
         .args(steps));
     let io: serde_json::Value =
@@ -90,7 +104,7 @@ fn openpi_client_drives_a_policy_trained_on_a_lerobot_dataset() {
 
     let meta = &report["metadata"];
     assert_eq!(meta["server"], "robofl");
-    assert_eq!(meta["image_keys"], serde_json::json!(["observation/images/top"]));
+    assert_eq!(meta["image_keys"], serde_json::json!(image_keys));
     assert_eq!(meta["image_shape"], serde_json::json!([32, 32, 3]), "the tiny model's view size");
     assert_eq!(
         (meta["state_key"].as_str(), meta["state_dim"].as_u64()),

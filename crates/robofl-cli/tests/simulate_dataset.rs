@@ -26,6 +26,59 @@ tasks = []
 
 #[test]
 fn simulate_trains_every_method_on_a_lerobot_dataset() {
+    simulate_on("lerobot/v21");
+}
+
+/// The same on the video fixture (AV1 cameras, lerobot 0.3.3's default codec).
+#[test]
+fn simulate_trains_every_method_on_a_lerobot_video_dataset() {
+    simulate_on("lerobot_video/v21_av1");
+}
+
+/// H.264 cameras go through the ffmpeg program: without it, the run fails at load with
+/// one line naming the file, the feature and what to install; with it (CI installs it;
+/// docs/video.md), it trains.
+#[test]
+fn pretrain_reads_an_h264_video_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/lerobot_video/v30_h264");
+    let pretrain = |out: &str| {
+        let mut cmd = robofl();
+        cmd.arg("pretrain").arg("--out").arg(dir.path().join(out)).arg("--dataset").arg(&dataset).args([
+            "--steps",
+            "1",
+            "--batch-size",
+            "2",
+            "--warmup",
+            "0",
+        ]);
+        cmd
+    };
+    let o = pretrain("without").env("ROBOFL_FFMPEG", "/nonexistent/ffmpeg").output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("file-000.mp4")
+            && stderr.contains("observation.images")
+            && stderr.contains("install"),
+        "{stderr}"
+    );
+    assert_eq!(stderr.lines().count(), 1, "one line: {stderr}");
+    assert!(!dir.path().join("without").exists(), "nothing written");
+
+    let have_ffmpeg =
+        std::process::Command::new("ffmpeg").arg("-version").output().is_ok_and(|o| o.status.success());
+    assert!(have_ffmpeg || std::env::var_os("ROBOFL_REQUIRE_FFMPEG").is_none(), "CI must have ffmpeg");
+    if have_ffmpeg {
+        let o = pretrain("with").output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(dir.path().join("with/policy_io.json").exists());
+    } else {
+        eprintln!("NOTE: H.264 training check skipped: the ffmpeg program is not on PATH");
+    }
+}
+
+fn simulate_on(fixture: &str) {
     let dir = tempfile::tempdir().unwrap();
     let manifest = dir.path().join("fixture.toml");
     std::fs::write(&manifest, MANIFEST).unwrap();
@@ -43,7 +96,7 @@ fn simulate_trains_every_method_on_a_lerobot_dataset() {
         .replace("client_batch_size = 16", "client_batch_size = 2")
         .replace("server_batch_size = 16", "server_batch_size = 2");
     std::fs::write(&config, text).unwrap();
-    let dataset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/lerobot/v21");
+    let dataset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures").join(fixture);
     let out = dir.path().join("run");
     let o = robofl()
         .arg("simulate")

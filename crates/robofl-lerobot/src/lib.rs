@@ -17,6 +17,7 @@
 //!   (frames located by timestamp as lerobot does).
 
 pub mod frames;
+pub mod inspect;
 pub mod meta;
 pub mod sampler;
 pub mod stats;

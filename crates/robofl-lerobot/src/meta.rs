@@ -27,6 +27,9 @@ pub struct Feature {
     pub shape: Vec<usize>,
     #[serde(default)]
     pub names: Option<serde_json::Value>,
+    /// Video features: lerobot's `video.codec`, `video.pix_fmt`, `video.fps`, … as recorded.
+    #[serde(default)]
+    pub info: Option<serde_json::Value>,
 }
 
 /// More values per frame than any camera or robot records: a shape past it is damage.

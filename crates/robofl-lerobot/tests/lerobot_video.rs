@@ -16,9 +16,15 @@ use robofl_lerobot::{load_demonstrations, DatasetConfig, LeRobotDataset};
 use safetensors::SafeTensors;
 
 mod common;
-use common::{copy_from, video_fixtures};
+use common::{copy_from, h264_checks, video_fixtures};
 
 const DATASETS: [(&str, u8); 4] = [("v30_av1", 2), ("v21_av1", 2), ("v30_h264", 0), ("v21_h264", 0)];
+
+/// The fixtures this machine can decode (H.264 needs the ffmpeg program).
+fn datasets() -> Vec<(&'static str, u8)> {
+    let h264 = h264_checks();
+    DATASETS.into_iter().filter(|(name, _)| h264 || !name.ends_with("h264")).collect()
+}
 const CAMERAS: [&str; 2] = ["observation.images.top", "observation.images.wrist"];
 
 fn all_frames(ds: &LeRobotDataset, key: &str) -> Vec<Vec<Vec<u8>>> {
@@ -29,7 +35,7 @@ fn all_frames(ds: &LeRobotDataset, key: &str) -> Vec<Vec<Vec<u8>>> {
 
 #[test]
 fn every_frame_matches_lerobots_decoder() {
-    for (name, bound) in DATASETS {
+    for (name, bound) in datasets() {
         let ds = LeRobotDataset::open(&video_fixtures().join(name)).unwrap();
         let bytes = std::fs::read(video_fixtures().join(format!("{name}.reference.safetensors"))).unwrap();
         let reference = SafeTensors::deserialize(&bytes).unwrap();
@@ -54,7 +60,7 @@ fn every_frame_matches_lerobots_decoder() {
 
 #[test]
 fn video_datasets_train_like_image_datasets() {
-    for (name, _) in DATASETS {
+    for (name, _) in datasets() {
         let root = video_fixtures().join(name);
         let spec = FrameSpec {
             image_size: 32,
@@ -113,7 +119,7 @@ fn load_error(root: &Path) -> String {
 #[test]
 fn damaged_videos_are_each_refused_naming_file_and_feature() {
     let streams = video_fixtures().join("streams");
-    for (name, _) in DATASETS {
+    for (name, _) in datasets() {
         let v30 = name.starts_with("v30");
         let video = |root: &Path, episode: usize| {
             if v30 {

@@ -11,7 +11,15 @@ use proptest::prelude::*;
 use robofl_lerobot::video::VideoStream;
 use safetensors::SafeTensors;
 
+mod common;
+
 const STREAMS: [(&str, u8); 2] = [("av1_gop12", 2), ("h264_bframes", 0)];
+
+/// The streams this machine can decode (H.264 needs the ffmpeg program).
+fn streams_here() -> Vec<(&'static str, u8)> {
+    let h264 = common::h264_checks();
+    STREAMS.into_iter().filter(|(name, _)| h264 || !name.starts_with("h264")).collect()
+}
 
 fn streams() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/lerobot_video/streams")
@@ -48,7 +56,7 @@ fn max_abs(a: &[u8], b: &[u8]) -> u8 {
 
 #[test]
 fn every_frame_and_timestamp_matches_pyav() {
-    for (name, bound) in STREAMS {
+    for (name, bound) in streams_here() {
         let stream = VideoStream::open(&streams().join(format!("{name}.mp4"))).unwrap();
         let want = reference(name);
         assert_eq!(stream.timestamps.len(), want.pts.len(), "{name}");
@@ -68,7 +76,7 @@ fn every_frame_and_timestamp_matches_pyav() {
 
 #[test]
 fn frames_reached_by_seeking_equal_those_of_a_full_decode() {
-    for (name, _) in STREAMS {
+    for (name, _) in streams_here() {
         let stream = VideoStream::open(&streams().join(format!("{name}.mp4"))).unwrap();
         let all: Vec<usize> = (0..stream.frames()).collect();
         let full = decode(&stream, &all);
@@ -109,7 +117,7 @@ fn try_all(file: &Path) -> Result<(), String> {
 #[test]
 fn truncated_streams_are_refused_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
-    for (name, _) in STREAMS {
+    for (name, _) in streams_here() {
         let bytes = std::fs::read(streams().join(format!("{name}.mp4"))).unwrap();
         for cut in (1..16).map(|k| bytes.len() * k / 16) {
             let file = dir.path().join(format!("{name}-{cut}.mp4"));
@@ -125,11 +133,13 @@ proptest! {
 
     #[test]
     fn damaged_bytes_never_panic_and_errors_name_the_file(
-        which in 0usize..2,
+        which in 0usize..STREAMS.len(),
         at in 0.0f64..1.0,
         len in 1usize..64,
         xor in 1u8..=255,
     ) {
+        // Damage must be found whether or not ffmpeg is here: without it, H.264 fails at
+        // the decoder's start, which is an error that names the file too.
         let (name, _) = STREAMS[which];
         let mut bytes = std::fs::read(streams().join(format!("{name}.mp4"))).unwrap();
         let start = ((bytes.len() - 1) as f64 * at) as usize;

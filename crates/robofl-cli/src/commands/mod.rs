@@ -4,6 +4,7 @@ pub mod certs;
 pub mod client;
 pub mod comm;
 pub mod convert;
+pub mod dataset;
 pub mod evaluate;
 pub mod flags;
 pub mod parity;

@@ -37,3 +37,25 @@ pub fn copy_from(root: &Path, dir: &str) -> tempfile::TempDir {
     walk(&root.join(dir), tmp.path());
     tmp
 }
+
+/// Whether the H.264 checks can run: the ffmpeg program decodes H.264 (docs/video.md).
+/// Without it they are skipped with a notice, unless `ROBOFL_REQUIRE_FFMPEG` is set (CI
+/// installs ffmpeg and sets it), where its absence fails the test.
+pub fn h264_checks() -> bool {
+    let program = std::env::var_os("ROBOFL_FFMPEG").unwrap_or_else(|| "ffmpeg".into());
+    let found = std::process::Command::new(&program)
+        .arg("-version")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !found {
+        assert!(
+            std::env::var_os("ROBOFL_REQUIRE_FFMPEG").is_none(),
+            "ROBOFL_REQUIRE_FFMPEG is set but {} cannot be run",
+            program.to_string_lossy()
+        );
+        eprintln!("NOTE: H.264 checks skipped: the ffmpeg program is not on PATH (.ci/run installs it)");
+    }
+    found
+}
