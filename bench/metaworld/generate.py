@@ -1,14 +1,17 @@
 """Meta-World demonstrations as a LeRobot (codebase v3.0) dataset, for robofl.
 
     MUJOCO_GL=osmesa python generate.py --out DIR [--tasks all|a-v3,b-v3] [--episodes 20]
-        [--seed 0] [--image 64] [--views corner]
+        [--seed 0] [--image 64] [--views corner] [--video]
 
 Scripted experts (`metaworld.policies`) act on training variations of `metaworld.MT1(task,
 seed)`; each episode is cut at its first success and failed episodes are dropped
 (BENCHMARK.md). Per frame: the 39-d observation as `observation.state`, one 64×64 RGB
 view per camera as `observation.images.<camera>` (PNG bytes in parquet, rendered in the
 fast mode: no shadows, no multisampling, offscreen buffer at image size; `corner*` cameras
-flipped 180°), the executed (clipped) 4-d action, and the task. LeRobot's task string is
+flipped 180°) — or, with `--video`, one MP4 per camera holding every episode in order, as
+lerobot's default encoder writes it (AV1 by SVT-AV1, yuv420p, g=2, crf=30, preset 12;
+each episode located by `videos/<key>/from_timestamp`) — the executed (clipped) 4-d
+action, and the task. LeRobot's task string is
 the instruction; `DIR/manifest.toml` is the Meta-World MT50 task-silo manifest of
 `configs/manifests/metaworld-mt50.toml` rewritten in those strings, ready for
 `robofl simulate --dataset DIR --manifest DIR/manifest.toml`.
@@ -125,6 +128,31 @@ def stats(rows):
     }
 
 
+FPS = 80
+
+
+def write_videos(out, cameras, images, fps):
+    """Every camera's frames, all episodes in order, as one AV1 MP4 with lerobot's encoder
+    settings (`lerobot.datasets.video_utils.encode_video_frames`)."""
+    import av
+    from PIL import Image
+
+    for c in cameras:
+        path = out / "videos" / f"observation.images.{c}" / "chunk-000" / "file-000.mp4"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with av.open(str(path), "w") as container:
+            stream = container.add_stream("libsvtav1", fps, options={"g": "2", "crf": "30", "preset": "12"})
+            stream.pix_fmt = "yuv420p"
+            first = Image.open(io.BytesIO(images[c][0]["bytes"]))
+            stream.width, stream.height = first.size
+            for cell in images[c]:
+                rgb = Image.open(io.BytesIO(cell["bytes"])).convert("RGB")
+                for packet in stream.encode(av.VideoFrame.from_image(rgb)):
+                    container.mux(packet)
+            for packet in stream.encode():
+                container.mux(packet)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
@@ -134,6 +162,8 @@ def main():
     ap.add_argument("--image", type=int, default=64)
     ap.add_argument("--views", default="corner")
     ap.add_argument("--max-steps", type=int, default=500)
+    ap.add_argument("--video", action="store_true",
+                    help="store the cameras as AV1 video (lerobot's default) instead of PNG in parquet")
     ap.add_argument(
         "--noise",
         type=float,
@@ -160,7 +190,7 @@ def main():
             for i, (state, imgs, action) in enumerate(frames):
                 columns["state"].append(state)
                 columns["action"].append(action)
-                columns["timestamp"].append(np.float32(i / 80.0))
+                columns["timestamp"].append(np.float32(i / FPS))
                 columns["frame_index"].append(i)
                 columns["episode_index"].append(e)
                 columns["index"].append(first + i)
@@ -171,7 +201,11 @@ def main():
                              "from": first, "to": first + len(frames)})
         print(f"{task}: kept {len(kept)} of {tried} episodes ({time.time() - started:.0f}s)", file=sys.stderr)
     image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-    table = {f"observation.images.{c}": pa.array(images[c], type=image_type) for c in cameras}
+    if args.video:
+        table = {}
+        write_videos(out, cameras, images, FPS)
+    else:
+        table = {f"observation.images.{c}": pa.array(images[c], type=image_type) for c in cameras}
     table["observation.state"] = pa.array(columns["state"], type=pa.list_(pa.float32(), 39))
     table["action"] = pa.array(columns["action"], type=pa.list_(pa.float32(), 4))
     table["timestamp"] = pa.array(columns["timestamp"], type=pa.float32())
@@ -189,6 +223,16 @@ def main():
             "dataset_to_index": pa.array([e["to"] for e in episodes], type=pa.int64()),
             "meta/episodes/chunk_index": pa.array([0] * len(episodes), type=pa.int64()),
             "meta/episodes/file_index": pa.array([0] * len(episodes), type=pa.int64()),
+            **({
+                f"videos/observation.images.{c}/{k}": pa.array(v, type=t)
+                for c in cameras
+                for k, v, t in [
+                    ("chunk_index", [0] * len(episodes), pa.int64()),
+                    ("file_index", [0] * len(episodes), pa.int64()),
+                    ("from_timestamp", [e["from"] / FPS for e in episodes], pa.float64()),
+                    ("to_timestamp", [e["to"] / FPS for e in episodes], pa.float64()),
+                ]
+            } if args.video else {}),
         }),
         out / "meta" / "episodes" / "chunk-000" / "file-000.parquet",
     )
@@ -196,8 +240,13 @@ def main():
     pd.DataFrame({"task_index": range(len(tasks))}, index=[instruction(t) for t in tasks]).to_parquet(
         out / "meta" / "tasks.parquet"
     )
-    features = {f"observation.images.{c}": {"dtype": "image", "shape": [args.image, args.image, 3],
-                                            "names": ["height", "width", "channel"]} for c in cameras}
+    video_info = {"video.height": args.image, "video.width": args.image, "video.codec": "av1",
+                  "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": FPS,
+                  "video.channels": 3, "has_audio": False}
+    features = {f"observation.images.{c}": {"dtype": "video" if args.video else "image",
+                                            "shape": [args.image, args.image, 3],
+                                            "names": ["height", "width", "channel"],
+                                            **({"info": video_info} if args.video else {})} for c in cameras}
     features["observation.state"] = {"dtype": "float32", "shape": [39], "names": None}
     features["action"] = {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "grip"]}
     for k, d in [("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
@@ -206,9 +255,10 @@ def main():
     info = {
         "codebase_version": "v3.0", "robot_type": "sawyer", "total_episodes": len(episodes),
         "total_frames": len(columns["index"]), "total_tasks": len(tasks), "chunks_size": 1000,
-        "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": 80,
+        "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": FPS,
         "splits": {"train": f"0:{len(episodes)}"},
-        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4" if args.video else None,
         "features": features,
     }
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=4))

@@ -115,8 +115,8 @@ def data_done(out, name):
     return (out / "data" / name / "meta" / "info.json").exists()
 
 
-def stage_data(out, cfg, tasks, python, env):
-    for name, extra, episodes in [("train", [], cfg["episodes"]),
+def stage_data(out, cfg, tasks, python, env, video=False):
+    for name, extra, episodes in [("train", ["--video"] if video else [], cfg["episodes"]),
                                   ("noisy", ["--noise", "0.5", "--seed", "7", "--max-steps", "150"],
                                    cfg["noisy_episodes"])]:
         if data_done(out, name):
@@ -415,6 +415,8 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--robofl", default=str(ROOT / "target" / "release" / "robofl"))
     ap.add_argument("--no-publish", action="store_true", help="do not copy a full run's report to docs/results/")
+    ap.add_argument("--video", action="store_true",
+                    help="write the clients' training data with AV1 video cameras (lerobot's default) and train from it")
     args = ap.parse_args()
     cfg = QUICK if args.quick else FULL
     out = Path(args.out).resolve()
@@ -425,7 +427,7 @@ def main():
     tasks = [t for _, ts in owners for t in ts]
     log(f"stage data: {len(tasks)} tasks")
     missing_data = [n for n in ["train", "noisy"] if not data_done(out, n)]
-    timed(out, "data", lambda: stage_data(out, cfg, tasks, python, env), ", ".join(missing_data))
+    timed(out, "data", lambda: stage_data(out, cfg, tasks, python, env, args.video), ", ".join(missing_data))
     log("stage base")
     if not (out / "base" / "base.safetensors").exists():
         timed(out, "base", lambda: run([args.robofl, "pretrain", "--model", ROOT / "configs" / "models" / "tiny-metaworld.toml",

@@ -9,7 +9,7 @@ use image::RgbImage;
 
 use crate::frames::EpisodeFrames;
 use crate::meta::LeRobotDataset;
-use crate::video::{VideoError, VideoStream};
+use crate::video::{decode_many, DecodeJob, VideoError, VideoStream};
 use crate::LeRobotError;
 
 /// lerobot's default `tolerance_s` (`LeRobotDataset(..., tolerance_s=1e-4)`).
@@ -86,6 +86,9 @@ impl LeRobotDataset {
             }
         }
         let mut out: Vec<Vec<Option<T>>> = frames.iter().map(|f| vec![None; f.timestamp.len()]).collect();
+        // Every file's index first, so that bad timestamps are found before any decoding.
+        let mut streams = Vec::with_capacity(by_file.len());
+        let mut targets: Vec<BTreeMap<usize, Vec<(usize, usize)>>> = Vec::with_capacity(by_file.len());
         for (relative, requests) in by_file {
             let path = self.root.join(relative);
             let stream = VideoStream::open(&path).map_err(|e| video_error(key, e))?;
@@ -99,7 +102,7 @@ impl LeRobotDataset {
                     ),
                 });
             }
-            let mut targets: BTreeMap<usize, Vec<(usize, usize)>> = BTreeMap::new();
+            let mut wanted: BTreeMap<usize, Vec<(usize, usize)>> = BTreeMap::new();
             for (slot, t, from, ts) in requests {
                 let query = from + ts;
                 let frame = stream.lookup(query, tolerance_s).map_err(|nearest| LeRobotError::Video {
@@ -116,18 +119,21 @@ impl LeRobotDataset {
                         stream.timestamps[stream.frames() - 1],
                     ),
                 })?;
-                targets.entry(frame).or_default().push((slot, t));
+                wanted.entry(frame).or_default().push((slot, t));
             }
-            let wanted: Vec<usize> = targets.keys().copied().collect();
-            stream
-                .decode(&wanted, |p, img| {
-                    let value = map(img);
-                    for &(slot, t) in &targets[&p] {
-                        out[slot][t] = Some(value.clone());
-                    }
-                })
-                .map_err(|e| video_error(key, e))?;
+            streams.push(stream);
+            targets.push(wanted);
         }
+        let wanted: Vec<Vec<usize>> = targets.iter().map(|t| t.keys().copied().collect()).collect();
+        let jobs: Vec<DecodeJob> =
+            streams.iter().zip(&wanted).map(|(stream, wanted)| DecodeJob { stream, wanted }).collect();
+        decode_many(&jobs, |job, p, img| {
+            let value = map(img);
+            for &(slot, t) in &targets[job][&p] {
+                out[slot][t] = Some(value.clone());
+            }
+        })
+        .map_err(|e| video_error(key, e))?;
         out.into_iter()
             .zip(frames)
             .map(|(episode, f)| {

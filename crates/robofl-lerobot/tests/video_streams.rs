@@ -155,3 +155,26 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn one_batch_over_several_files_decodes_what_each_file_alone_does() {
+    use robofl_lerobot::video::{decode_many, DecodeJob};
+    let names: Vec<&str> = streams_here().iter().map(|(n, _)| *n).collect();
+    let opened: Vec<VideoStream> = names
+        .iter()
+        .chain(&names)
+        .map(|n| VideoStream::open(&streams().join(format!("{n}.mp4"))).unwrap())
+        .collect();
+    let wanted: Vec<Vec<usize>> = (0..opened.len()).map(|j| vec![3 + j, 17, 29 - j, 12]).collect();
+    let jobs: Vec<DecodeJob> =
+        opened.iter().zip(&wanted).map(|(stream, wanted)| DecodeJob { stream, wanted }).collect();
+    let mut batched = Vec::new();
+    decode_many(&jobs, |j, p, img| batched.push((j, p, img.into_raw()))).unwrap();
+    batched.sort_by_key(|(j, p, _)| (*j, *p));
+    let mut alone = Vec::new();
+    for (j, (stream, wanted)) in opened.iter().zip(&wanted).enumerate() {
+        alone.extend(decode(stream, wanted).into_iter().map(|(p, img)| (j, p, img)));
+    }
+    assert_eq!(batched.len(), alone.len());
+    assert!(batched == alone, "batched frames differ from single-file decoding");
+}

@@ -81,19 +81,77 @@ fn annex_b(file: &Path, length_size: usize, sample: &[u8], out: &mut Vec<u8>) ->
     Ok(())
 }
 
+/// One decode run of one stream, in an ffmpeg batch.
+pub(super) struct Part<'a> {
+    pub job: usize,
+    pub stream: &'a VideoStream,
+    /// Decode order, from a keyframe (IDR).
+    pub samples: Vec<Vec<u8>>,
+    /// Presentation index of each sample.
+    pub shown: Vec<usize>,
+}
+
+/// Decode `parts` (all of one frame size) in one ffmpeg process: each part's parameter
+/// sets and samples, one after another, as one Annex B stream. Every part starts at an
+/// IDR frame, at which the decoder outputs what it holds, so the frames come out part by
+/// part, each part's in display order. A batch that fails is decoded part by part, so
+/// that the error names the damaged file. `take` must ignore a frame it was given before.
 pub(super) fn decode(
+    parts: &[Part],
+    take: &mut impl FnMut(usize, usize, RgbImage),
+) -> Result<(), VideoError> {
+    let Some(first) = parts.first() else { return Ok(()) };
+    let mut input = Vec::new();
+    for part in parts {
+        let Codec::H264 { length_size, parameter_sets } = &part.stream.codec else {
+            unreachable!("only H.264 parts are batched")
+        };
+        input.extend_from_slice(parameter_sets);
+        for s in &part.samples {
+            annex_b(&part.stream.file, *length_size, s, &mut input)?;
+        }
+    }
+    let expected: Vec<(usize, usize)> = parts
+        .iter()
+        .flat_map(|part| {
+            let mut order = part.shown.clone();
+            order.sort_unstable();
+            order.into_iter().map(move |p| (part.job, p))
+        })
+        .collect();
+    // Frames go out as they come: after a failure the parts are decoded again one by one,
+    // and `take` ignores frames it already has.
+    let outcome = run_ffmpeg(first.stream, &input, expected.len(), |k, rgb| {
+        let (job, p) = expected[k];
+        take(job, p, rgb);
+    });
+    match outcome {
+        Ok(()) => Ok(()),
+        Err(e) if parts.len() == 1 => Err(e),
+        Err(_) => {
+            for part in parts {
+                let single = Part {
+                    job: part.job,
+                    stream: part.stream,
+                    samples: part.samples.clone(),
+                    shown: part.shown.clone(),
+                };
+                decode(std::slice::from_ref(&single), take)?;
+            }
+            Ok(())
+        }
+    }
+}
+
+/// Run ffmpeg on an Annex B stream of frames of `stream`'s size; `take(k, frame)` for
+/// the k-th frame out. It must put out exactly `frames` frames.
+fn run_ffmpeg(
     stream: &VideoStream,
-    length_size: usize,
-    parameter_sets: &[u8],
-    samples: &[Vec<u8>],
-    shown: &[usize],
-    take: &mut impl FnMut(usize, RgbImage),
+    input: &[u8],
+    frames: usize,
+    mut take: impl FnMut(usize, RgbImage),
 ) -> Result<(), VideoError> {
     let file = &stream.file;
-    let mut input = parameter_sets.to_vec();
-    for s in samples {
-        annex_b(file, length_size, s, &mut input)?;
-    }
     let program = ffmpeg_program();
     let mut child = Command::new(&program)
         // Damage is an error, not a concealed frame: lerobot's data is trained on as is.
@@ -120,45 +178,42 @@ pub(super) fn decode(
         child.stderr.take().expect("piped"),
     );
     let frame_bytes = stream.width * stream.height * 3;
-    let mut order: Vec<usize> = shown.to_vec();
-    order.sort_unstable();
-    let (frames, message) = std::thread::scope(|scope| {
+    let (count, message) = std::thread::scope(|scope| {
         // Feeding and draining at once: FFmpeg blocks on a full pipe either way.
         scope.spawn(move || {
             // A write error means FFmpeg stopped early; its exit status tells why.
-            let _ = stdin.write_all(&input);
+            let _ = stdin.write_all(input);
         });
         let errors = scope.spawn(move || {
             let mut text = String::new();
             let _ = stderr.read_to_string(&mut text);
             text
         });
-        let mut frames = 0usize;
-        let mut buffer = vec![0u8; frame_bytes];
+        let mut count = 0usize;
         let outcome = loop {
+            let mut buffer = vec![0u8; frame_bytes];
             match read_frame(&mut stdout, &mut buffer) {
                 Ok(false) => break Ok(()),
                 Ok(true) => {
-                    if let Some(&p) = order.get(frames) {
-                        let rgb =
-                            RgbImage::from_raw(stream.width as u32, stream.height as u32, buffer.clone())
-                                .expect("buffer holds one frame");
-                        take(p, rgb);
+                    if count < frames {
+                        let rgb = RgbImage::from_raw(stream.width as u32, stream.height as u32, buffer)
+                            .expect("buffer holds one frame");
+                        take(count, rgb);
                     }
-                    frames += 1;
+                    count += 1;
                 }
                 Err(e) => break Err(e),
             }
         };
-        (outcome.map(|()| frames), errors.join().unwrap_or_default())
+        (outcome.map(|()| count), errors.join().unwrap_or_default())
     });
     let status = child.wait().map_err(|e| VideoError::new(file, format!("ffmpeg: {e}")))?;
     let first_line = message.lines().find(|l| !l.trim().is_empty()).unwrap_or("").trim().to_string();
-    match frames {
-        Ok(n) if status.success() && n == order.len() => Ok(()),
+    match count {
+        Ok(n) if status.success() && n == frames => Ok(()),
         Ok(n) if status.success() => Err(VideoError::new(
             file,
-            format!("H.264 stream is damaged: ffmpeg decoded {n} of {} frames {first_line}", order.len()),
+            format!("H.264 stream is damaged: ffmpeg decoded {n} of {frames} frames {first_line}"),
         )),
         Ok(_) => Err(VideoError::new(
             file,

@@ -207,6 +207,11 @@ impl VideoStream {
     /// at the keyframe before each run of wanted frames, so a few frames of a long file
     /// cost a few GOPs, not the file.
     pub fn decode(&self, wanted: &[usize], mut sink: impl FnMut(usize, RgbImage)) -> Result<(), VideoError> {
+        decode_many(&[DecodeJob { stream: self, wanted }], |_, p, img| sink(p, img))
+    }
+
+    /// The sorted, distinct frames of `wanted` and the decode runs covering them.
+    fn plan(&self, wanted: &[usize]) -> Result<(Vec<usize>, Vec<Run>), VideoError> {
         let mut needed: Vec<usize> = wanted.to_vec();
         needed.sort_unstable();
         needed.dedup();
@@ -218,36 +223,12 @@ impl VideoStream {
         }
         let mut decode_order: Vec<usize> = needed.iter().map(|&p| self.decode_index[p]).collect();
         decode_order.sort_unstable();
-        let mut file =
-            File::open(&self.file).map_err(|e| VideoError::new(&self.file, format!("cannot open: {e}")))?;
-        for run in self.runs(&decode_order) {
-            let samples = self.read_samples(&mut file, run.clone())?;
-            let shown: Vec<usize> = run.clone().map(|d| self.samples[d].presentation).collect();
-            let mut remaining: Vec<usize> =
-                needed.iter().copied().filter(|&p| run.contains(&self.decode_index[p])).collect();
-            let mut take = |p: usize, rgb: RgbImage| {
-                if let Ok(i) = remaining.binary_search(&p) {
-                    remaining.remove(i);
-                    sink(p, rgb);
-                }
-            };
-            match &self.codec {
-                Codec::Av1 => av1::decode(self, &samples, &shown, &mut take)?,
-                Codec::H264 { length_size, parameter_sets } => {
-                    h264::decode(self, *length_size, parameter_sets, &samples, &shown, &mut take)?
-                }
-            }
-            if let Some(&p) = remaining.first() {
-                return Err(VideoError::new(
-                    &self.file,
-                    format!(
-                        "frame {p} (t = {:.6} s) could not be decoded: the stream is damaged",
-                        self.timestamps[p]
-                    ),
-                ));
-            }
-        }
-        Ok(())
+        let runs = self
+            .runs(&decode_order)
+            .into_iter()
+            .map(|range| Run { shown: range.clone().map(|d| self.samples[d].presentation).collect(), range })
+            .collect();
+        Ok((needed, runs))
     }
 
     /// Decode-order ranges to decode, each from a keyframe to the last wanted frame after
@@ -275,6 +256,84 @@ impl VideoStream {
         })
         .collect()
     }
+}
+
+/// Frames wanted from one stream, for [`decode_many`].
+pub struct DecodeJob<'a> {
+    pub stream: &'a VideoStream,
+    /// Presentation indices (any order, repeats allowed).
+    pub wanted: &'a [usize],
+}
+
+/// A decode-order range from a keyframe, and the presentation index of each of its
+/// samples.
+struct Run {
+    range: std::ops::Range<usize>,
+    shown: Vec<usize>,
+}
+
+/// Bound on the coded bytes sent to one ffmpeg process (its input is held in memory).
+const H264_BATCH_BYTES: usize = 64 << 20;
+
+/// Decode the wanted frames of several streams; `sink(job, frame, image)` gets each
+/// wanted frame once. AV1 is decoded in-process run by run; H.264 runs of all jobs with
+/// one frame size go through one ffmpeg process (up to 64 MiB of coded input each),
+/// since starting the program costs about as much as decoding a hundred frames — a
+/// v2.1 dataset has one file per episode.
+pub fn decode_many(
+    jobs: &[DecodeJob],
+    mut sink: impl FnMut(usize, usize, RgbImage),
+) -> Result<(), VideoError> {
+    let mut plans = Vec::with_capacity(jobs.len());
+    for job in jobs {
+        plans.push(job.stream.plan(job.wanted)?);
+    }
+    let mut remaining: Vec<Vec<usize>> = plans.iter().map(|(needed, _)| needed.clone()).collect();
+    let mut take = |j: usize, p: usize, rgb: RgbImage| {
+        if let Ok(i) = remaining[j].binary_search(&p) {
+            remaining[j].remove(i);
+            sink(j, p, rgb);
+        }
+    };
+    let mut h264_batch: Vec<h264::Part> = Vec::new();
+    let mut batch_bytes = 0;
+    for (j, (job, (_, runs))) in jobs.iter().zip(&plans).enumerate() {
+        let stream = job.stream;
+        let mut file = File::open(&stream.file)
+            .map_err(|e| VideoError::new(&stream.file, format!("cannot open: {e}")))?;
+        for run in runs {
+            let samples = stream.read_samples(&mut file, run.range.clone())?;
+            match &stream.codec {
+                Codec::Av1 => av1::decode(stream, &samples, &run.shown, &mut |p, rgb| take(j, p, rgb))?,
+                Codec::H264 { .. } => {
+                    let same_size = h264_batch.first().is_none_or(|first| {
+                        (first.stream.width, first.stream.height) == (stream.width, stream.height)
+                    });
+                    if !same_size || batch_bytes > H264_BATCH_BYTES {
+                        h264::decode(&std::mem::take(&mut h264_batch), &mut take)?;
+                        batch_bytes = 0;
+                    }
+                    batch_bytes += samples.iter().map(Vec::len).sum::<usize>();
+                    h264_batch.push(h264::Part { job: j, stream, samples, shown: run.shown.clone() });
+                }
+            }
+        }
+    }
+    if !h264_batch.is_empty() {
+        h264::decode(&h264_batch, &mut take)?;
+    }
+    for (job, left) in jobs.iter().zip(&remaining) {
+        if let Some(&p) = left.first() {
+            return Err(VideoError::new(
+                &job.stream.file,
+                format!(
+                    "frame {p} (t = {:.6} s) could not be decoded: the stream is damaged",
+                    job.stream.timestamps[p]
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// `av1C`: 8-bit 4:2:0 (or monochrome) only; the error names what the stream holds.
