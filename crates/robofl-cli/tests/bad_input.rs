@@ -94,6 +94,20 @@ fn every_bad_config_value_is_refused_by_key_and_nothing_is_written() {
         refused(&["simulate", "--config", &config_arg, "--out", &out_arg], &[&config_arg, named]);
         assert!(!out.exists(), "{section}.{key} = {value}: the run directory was written");
     }
+    // The dataset section is absent from the smoke config: appended whole.
+    for (i, value) in ["0.0", "-1.0", "nan", "2.0"].iter().enumerate() {
+        let config = dir.path().join(format!("dataset{i}.toml"));
+        let text = tiny_federation(0, &["fedavg"], 1, "")
+            + &format!("\n[dataset]\npath = \"/nonexistent\"\ntolerance_s = {value}\n");
+        std::fs::write(&config, text).unwrap();
+        let out = dir.path().join(format!("dataset-run{i}"));
+        let (config_arg, out_arg) = (config.display().to_string(), out.display().to_string());
+        refused(
+            &["simulate", "--config", &config_arg, "--out", &out_arg],
+            &[&config_arg, "dataset.tolerance_s"],
+        );
+        assert!(!out.exists(), "dataset.tolerance_s = {value}: the run directory was written");
+    }
 }
 
 #[test]
@@ -109,6 +123,8 @@ fn every_bad_flag_is_refused_by_name() {
         (&["pretrain", "--out", &out, "--batch-size", "0"], "--batch-size"),
         (&["pretrain", "--out", &out, "--noise=-1"], "--noise"),
         (&["pretrain", "--out", &out, "--episodes", "0"], "--episodes"),
+        (&["pretrain", "--out", &out, "--tolerance-s", "0"], "--tolerance-s"),
+        (&["train", "--base", &none, "--out", &out, "--tolerance-s", "nan"], "--tolerance-s"),
         (&["train", "--base", &none, "--out", &out, "--alpha", "nan"], "--alpha"),
         (&["train", "--base", &none, "--out", &out, "--rank", "0"], "--rank"),
         (&["train", "--base", &none, "--out", &out, "--dropout", "1"], "--dropout"),

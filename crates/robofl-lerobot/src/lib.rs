@@ -49,6 +49,9 @@ pub enum LeRobotError {
     Version { file: PathBuf, found: String },
     #[error("{file}: {message}")]
     Invalid { file: PathBuf, message: String },
+    /// A dataset setting (`[dataset]` key or data flag) out of range, whatever the dataset.
+    #[error("dataset setting {message}")]
+    Config { message: String },
 }
 
 impl LeRobotError {

@@ -58,6 +58,19 @@ impl Default for DatasetConfig {
     }
 }
 
+impl DatasetConfig {
+    /// Values that make no sense whatever the dataset; the message names the key.
+    pub fn check(&self) -> Result<(), String> {
+        if !(self.tolerance_s.is_finite() && self.tolerance_s > 0.0 && self.tolerance_s < 1.0) {
+            return Err(format!(
+                "tolerance_s: {} is not a tolerance in seconds (0 < tolerance_s < 1)",
+                self.tolerance_s
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Demonstrations of the selected tasks, the dataset's task table and the contract a
 /// policy trained on them serves under.
 pub struct LoadedDataset {
@@ -112,13 +125,7 @@ pub fn load_from(
     tasks: Option<&[String]>,
 ) -> Result<LoadedDataset, LeRobotError> {
     let info_file = dataset.root.join("meta/info.json");
-    if !(config.tolerance_s.is_finite() && config.tolerance_s > 0.0 && config.tolerance_s < 1.0) {
-        return Err(LeRobotError::field(
-            &info_file,
-            "tolerance_s",
-            format!("{} is not a tolerance in seconds (0 < tolerance_s < 1)", config.tolerance_s),
-        ));
-    }
+    config.check().map_err(|message| LeRobotError::Config { message })?;
     let views = view_slots(dataset, config, spec, &info_file)?;
     let state_feature = dataset.feature(&config.state)?;
     let action_feature = dataset.feature(&config.action)?;

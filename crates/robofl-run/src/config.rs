@@ -208,6 +208,9 @@ impl RunConfig {
         }
         // The rank's upper bound needs the model; everything else about LoRA does not.
         self.lora.check(usize::MAX).map_err(|e| format!("lora.{e}"))?;
+        if let Some(dataset) = &self.dataset {
+            dataset.check().map_err(|e| format!("dataset.{e}"))?;
+        }
         let f = &self.fedmoe;
         if f.experts != 0 && f.client_experts > f.experts {
             return Err(format!(

@@ -41,7 +41,7 @@ enum DatasetCommand {
         #[arg(long)]
         out: PathBuf,
         /// How far (seconds) the nearest video frame may lie from a frame's timestamp.
-        #[arg(long, default_value_t = robofl_lerobot::views::DEFAULT_TOLERANCE_S, value_parser = tolerance)]
+        #[arg(long, default_value_t = robofl_lerobot::views::DEFAULT_TOLERANCE_S, value_parser = super::flags::tolerance_seconds)]
         tolerance_s: f64,
     },
 }
@@ -54,13 +54,6 @@ fn frame_range(text: &str) -> Result<Range<usize>, String> {
             let a = number(text)?;
             Ok(a..a + 1)
         }
-    }
-}
-
-fn tolerance(text: &str) -> Result<f64, String> {
-    match text.parse::<f64>() {
-        Ok(t) if t.is_finite() && t > 0.0 && t < 1.0 => Ok(t),
-        _ => Err(format!("'{text}' is not a tolerance in seconds (0 < t < 1)")),
     }
 }
 

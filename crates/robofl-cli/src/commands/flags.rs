@@ -65,3 +65,11 @@ mod tests {
         assert_eq!(dropout("0.05"), Ok(0.05));
     }
 }
+
+/// A video frame tolerance in seconds: 0 < t < 1.
+pub fn tolerance_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(t) if t.is_finite() && t > 0.0 && t < 1.0 => Ok(t),
+        _ => Err(format!("'{text}' is not a tolerance in seconds (0 < t < 1)")),
+    }
+}

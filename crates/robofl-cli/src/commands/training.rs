@@ -49,7 +49,7 @@ pub struct DataArgs {
     delta_dims: usize,
     /// Video datasets: how far (seconds) the nearest video frame may lie from a frame's
     /// timestamp (lerobot's tolerance_s).
-    #[arg(long, default_value_t = robofl_lerobot::views::DEFAULT_TOLERANCE_S)]
+    #[arg(long, default_value_t = robofl_lerobot::views::DEFAULT_TOLERANCE_S, value_parser = super::flags::tolerance_seconds)]
     tolerance_s: f64,
     /// Bound (MiB) on the decoded, resized camera frames held for training.
     #[arg(long, default_value_t = 8192)]
