@@ -45,6 +45,14 @@ pub fn dropout(s: &str) -> Result<f32, String> {
     }
 }
 
+/// A video frame tolerance in seconds: 0 < t < 1.
+pub fn tolerance_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(t) if t.is_finite() && t > 0.0 && t < 1.0 => Ok(t),
+        _ => Err(format!("'{text}' is not a tolerance in seconds (0 < t < 1)")),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -63,13 +71,5 @@ mod tests {
         assert_eq!(non_negative_f32("0"), Ok(0.0));
         assert!(dropout("1").is_err() && dropout("-0.01").is_err() && dropout("nan").is_err());
         assert_eq!(dropout("0.05"), Ok(0.05));
-    }
-}
-
-/// A video frame tolerance in seconds: 0 < t < 1.
-pub fn tolerance_seconds(text: &str) -> Result<f64, String> {
-    match text.parse::<f64>() {
-        Ok(t) if t.is_finite() && t > 0.0 && t < 1.0 => Ok(t),
-        _ => Err(format!("'{text}' is not a tolerance in seconds (0 < t < 1)")),
     }
 }
