@@ -181,10 +181,17 @@ pub fn check_config(config: &RunConfig) -> Result<(), RunError> {
     };
     let model = ModelConfig::load(&config.model).map_err(|e| named("model", &e))?;
     let manifest = Manifest::load(&config.manifest).map_err(|e| named("manifest", &e))?;
-    if config.dataset.is_none() {
-        // The built-in suite's task names cost nothing to know; a dataset's are read later.
-        let suite = robofl_data::TaskSuite::builtin();
-        manifest.check_against(suite.tasks.iter().map(|t| t.name.as_str()))?;
+    match &config.dataset {
+        None => {
+            let suite = robofl_data::TaskSuite::builtin();
+            manifest.check_against(suite.tasks.iter().map(|t| t.name.as_str()))?;
+        }
+        // The dataset's metadata (not its frames) is cheap: a wrong path, a damaged
+        // info.json or a task the dataset lacks is found before the run directory exists.
+        Some(dataset) => {
+            let opened = robofl_lerobot::LeRobotDataset::open(std::path::Path::new(&dataset.path))?;
+            manifest.check_against(opened.tasks.iter().map(String::as_str))?;
+        }
     }
     check_against(config, &model, manifest.num_clients())
 }
