@@ -213,7 +213,7 @@ def safetensors_arrays(path, suffix):
             for k, v in header.items() if k != "__metadata__" and k.endswith(suffix)}
 
 
-def report(out, cfg, rows, owners, quick):
+def report(out, cfg, rows, owners, quick, video=False):
     """DIR/results.md with success-coverage.png, success.png, curves.png, routing.png."""
     import matplotlib
 
@@ -228,7 +228,8 @@ def report(out, cfg, rows, owners, quick):
     commit, dirty = head_commit()
     provenance = read_json(out / "provenance.json", [])
     lines = ["# Meta-World MT50 under the task-silo protocol", ""]
-    lines += [f"Produced by `MUJOCO_GL=osmesa python bench/metaworld/run.py --out DIR{' --quick' if quick else ''}` at "
+    flags = (" --quick" if quick else "") + (" --video" if video else "")
+    lines += [f"Produced by `MUJOCO_GL=osmesa python bench/metaworld/run.py --out DIR{flags}` at "
               f"commit `{commit}`{' (with uncommitted changes)' if dirty else ''}; "
               f"wall time {sum(timings.values()) / 60:.1f} min (" +
               ", ".join(f"{k} {v / 60:.1f}" for k, v in timings.items()) + " min).", ""]
@@ -445,7 +446,7 @@ def main():
                        "" if (out / "eval" / f"{row}.json").exists() else row)
             for row in ["base", *METHODS]}
     log("stage report")
-    report(out, cfg, rows, owners, args.quick)
+    report(out, cfg, rows, owners, args.quick, args.video)
     if not args.quick and not args.no_publish:
         publish(out)
     print((out / "results.md").read_text())
