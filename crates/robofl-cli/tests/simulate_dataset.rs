@@ -78,6 +78,56 @@ fn pretrain_reads_an_h264_video_dataset() {
     }
 }
 
+/// A dataset whose video cannot be decoded fails the run at load, in one line naming the
+/// file, and leaves no run directory behind.
+#[test]
+fn a_damaged_video_dataset_leaves_no_run_directory() {
+    fn copy(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap().flatten() {
+            if e.path().is_dir() {
+                copy(&e.path(), &to.join(e.file_name()));
+            } else {
+                std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+            }
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("v21_av1");
+    copy(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/lerobot_video/v21_av1"), &dataset);
+    let video = dataset.join("videos/chunk-000/observation.images.top/episode_000002.mp4");
+    let bytes = std::fs::read(&video).unwrap();
+    std::fs::write(&video, &bytes[..bytes.len() / 2]).unwrap();
+    let manifest = dir.path().join("fixture.toml");
+    std::fs::write(&manifest, MANIFEST).unwrap();
+    let config = dir.path().join("sim.toml");
+    let text = include_str!("../../../configs/simulate/builtin.toml")
+        .replace(
+            r#"methods = ["centralized", "fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]"#,
+            r#"methods = ["fedavg"]"#,
+        )
+        .replace("server_steps = 40", "server_steps = 0")
+        .replace("min_participants = 4", "min_participants = 2");
+    std::fs::write(&config, text).unwrap();
+    let out = dir.path().join("run");
+    let o = robofl()
+        .arg("simulate")
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&out)
+        .arg("--dataset")
+        .arg(&dataset)
+        .arg("--manifest")
+        .arg(&manifest)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("episode_000002.mp4"), "{stderr}");
+    assert!(stderr.contains("observation.images.top"), "{stderr}");
+    assert!(!out.exists(), "the run directory was written: {stderr}");
+}
+
 fn simulate_on(fixture: &str) {
     let dir = tempfile::tempdir().unwrap();
     let manifest = dir.path().join("fixture.toml");

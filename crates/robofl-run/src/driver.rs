@@ -51,8 +51,8 @@ pub fn simulate(
     run_dir: &Path,
     mut progress: impl FnMut(Progress),
 ) -> Result<SimulationReport, RunError> {
-    claim_run_dir(config, run_dir)?;
-    let parts = FederationParts::open(config, run_dir, &mut progress)?;
+    crate::parts::check_config(config)?;
+    let parts = FederationParts::open(config, run_dir, || claim_run_dir(config, run_dir), &mut progress)?;
     let eval_base = parts.base.clone().valid();
     let base_result_file = run_dir.join("base").join("result.json");
     let base_result = match read_json::<MethodResult>(&base_result_file)? {

@@ -43,9 +43,13 @@ pub struct FederationParts {
 
 impl FederationParts {
     /// Load the data and silos and load (or pretrain into `run_dir/base`) the base.
+    /// `before_writing` runs once the data has loaded (a dataset's frames decoded) and
+    /// before anything is written under `run_dir`: claiming the run directory there means
+    /// a dataset that cannot be read leaves no run directory behind.
     pub fn open(
         config: &RunConfig,
         run_dir: &Path,
+        before_writing: impl FnOnce() -> Result<(), RunError>,
         progress: &mut dyn FnMut(Progress),
     ) -> Result<Self, RunError> {
         let model_config = ModelConfig::load(&config.model)?;
@@ -65,6 +69,7 @@ impl FederationParts {
         let k = silos.clients.len();
         let (experts, client_experts) = expert_counts(config, k);
         check_against(config, &model_config, k)?;
+        before_writing()?;
         let device = robofl_model::default_device();
         let base = base_model(config, &corpus, run_dir, &device.autodiff(), progress)?;
         let data_seed = derive_seed(config.seed, "demonstrations");

@@ -79,7 +79,7 @@ pub fn client(args: ClientArgs) -> Result<()> {
             args.chunk_kib
         );
     }
-    let parts = FederationParts::open(&config, &args.base, &mut |_| {})?;
+    let parts = FederationParts::open(&config, &args.base, || Ok(()), &mut |_| {})?;
     let client = parts.client(method, args.id)?;
     let exit_after_upload_chunks = match std::env::var(FAULT_EXIT_AFTER_UPLOAD_CHUNKS) {
         Ok(v) => Some(

@@ -76,7 +76,7 @@ pub fn server(args: ServerArgs) -> Result<()> {
             anyhow::bail!("--min-participants {m}: manifest '{}' has {clients} clients", config.manifest);
         }
     }
-    claim_run_dir(&config, &args.out)?;
+    robofl_run::parts::check_config(&config)?;
     let method_dir = args.out.join(method.name());
     let mut log_stage = |p: Progress| match p {
         Progress::Stage(s) => tracing::info!("{s}"),
@@ -86,7 +86,8 @@ pub fn server(args: ServerArgs) -> Result<()> {
         // The server logs each round itself, with its wire accounting.
         Progress::Round { .. } => {}
     };
-    let mut parts = FederationParts::open(&config, &args.out, &mut log_stage)?;
+    let mut parts =
+        FederationParts::open(&config, &args.out, || claim_run_dir(&config, &args.out), &mut log_stage)?;
     if let Some(m) = args.min_participants {
         parts.config.min_participants = m;
     }
