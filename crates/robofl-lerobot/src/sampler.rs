@@ -211,18 +211,18 @@ pub fn load_from(
     let frame_bytes =
         (frame_count as u128) * (image_keys.len() as u128) * (spec.image_size as u128).pow(2) * 3;
     if frame_bytes > (config.frame_memory_mib as u128) << 20 {
-        return Err(LeRobotError::field(
-            &info_file,
-            "frame_memory_mib",
-            format!(
-                "{frame_count} frames × {} views at {size}×{size} need {} MiB of decoded frames, more than \
-                 frame_memory_mib = {} (select fewer tasks or raise the bound)",
-                image_keys.len(),
-                frame_bytes >> 20,
+        // A setting, not the dataset, is at fault: named as the setting.
+        return Err(LeRobotError::Config {
+            message: format!(
+                "frame_memory_mib = {}: {frame_count} frames × {} views of {} at {size}×{size} need {} MiB \
+                 of decoded frames (select fewer tasks or raise the bound)",
                 config.frame_memory_mib,
+                image_keys.len(),
+                dataset.root.display(),
+                frame_bytes >> 20,
                 size = spec.image_size,
             ),
-        ));
+        });
     }
     let frames = dataset.read_episodes(&selected, &[&config.state, &config.action], &image_keys)?;
     // Each view decoded once for the whole run, resized as it is decoded.

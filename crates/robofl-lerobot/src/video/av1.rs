@@ -10,17 +10,17 @@ use super::{VideoError, VideoStream};
 /// presentation index) and hand every picture to `take`.
 pub(super) fn decode(
     stream: &VideoStream,
-    samples: &[Vec<u8>],
+    samples: Vec<Vec<u8>>,
     shown: &[usize],
     take: &mut impl FnMut(usize, RgbImage),
 ) -> Result<(), VideoError> {
-    let fail = |what: &str, e: dav1d::Error| VideoError::new(&stream.file, format!("AV1 {what}: {e}"));
     let mut settings = dav1d::Settings::new();
     // Frame threads on both cores; the decoder's output order is unchanged by them.
     settings.set_n_threads(std::thread::available_parallelism().map_or(1, |n| n.get()) as u32);
-    let mut decoder = dav1d::Decoder::with_settings(&settings).map_err(|e| fail("decoder", e))?;
-    for (bytes, &presentation) in samples.iter().zip(shown) {
-        let mut sent = decoder.send_data(bytes.clone(), None, Some(presentation as i64), None);
+    let mut decoder = dav1d::Decoder::with_settings(&settings)
+        .map_err(|e| VideoError::new(&stream.file, format!("AV1 decoder: {e}")))?;
+    for (bytes, &presentation) in samples.into_iter().zip(shown) {
+        let mut sent = decoder.send_data(bytes, None, Some(presentation as i64), None);
         loop {
             match sent {
                 Ok(()) => break,
@@ -28,25 +28,20 @@ pub(super) fn decode(
                     drain(stream, &mut decoder, take)?;
                     sent = decoder.send_pending_data();
                 }
-                Err(e) => return Err(fail("stream is damaged", e)),
+                Err(e) => return Err(damaged(stream, e)),
             }
         }
         drain(stream, &mut decoder, take)?;
     }
     // Pictures still held by frame threads: dav1d waits for them only on the second
-    // `get_picture` after the last `send_data` (the first one sets its drain flag).
-    let mut idle = 0;
-    while idle < 2 {
-        match decoder.get_picture() {
-            Ok(picture) => {
-                deliver(stream, &picture, take)?;
-                idle = 0;
-            }
-            Err(dav1d::Error::Again) => idle += 1,
-            Err(e) => return Err(fail("stream is damaged", e)),
-        }
-    }
-    Ok(())
+    // `get_picture` after the last `send_data` (the first one sets its drain flag), so
+    // draining twice empties it.
+    drain(stream, &mut decoder, take)?;
+    drain(stream, &mut decoder, take)
+}
+
+fn damaged(stream: &VideoStream, e: dav1d::Error) -> VideoError {
+    VideoError::new(&stream.file, format!("AV1 stream is damaged: {e}"))
 }
 
 fn drain(
@@ -58,7 +53,7 @@ fn drain(
         match decoder.get_picture() {
             Ok(picture) => deliver(stream, &picture, take)?,
             Err(dav1d::Error::Again) => return Ok(()),
-            Err(e) => return Err(VideoError::new(&stream.file, format!("AV1 stream is damaged: {e}"))),
+            Err(e) => return Err(damaged(stream, e)),
         }
     }
 }

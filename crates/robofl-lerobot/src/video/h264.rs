@@ -85,6 +85,9 @@ fn annex_b(file: &Path, length_size: usize, sample: &[u8], out: &mut Vec<u8>) ->
 pub(super) struct Part<'a> {
     pub job: usize,
     pub stream: &'a VideoStream,
+    /// The stream's `avcC`: NAL length size and Annex B parameter sets.
+    pub length_size: usize,
+    pub parameter_sets: &'a [u8],
     /// Decode order, from a keyframe (IDR).
     pub samples: Vec<Vec<u8>>,
     /// Presentation index of each sample.
@@ -103,12 +106,9 @@ pub(super) fn decode(
     let Some(first) = parts.first() else { return Ok(()) };
     let mut input = Vec::new();
     for part in parts {
-        let Codec::H264 { length_size, parameter_sets } = &part.stream.codec else {
-            unreachable!("only H.264 parts are batched")
-        };
-        input.extend_from_slice(parameter_sets);
+        input.extend_from_slice(part.parameter_sets);
         for s in &part.samples {
-            annex_b(&part.stream.file, *length_size, s, &mut input)?;
+            annex_b(&part.stream.file, part.length_size, s, &mut input)?;
         }
     }
     let expected: Vec<(usize, usize)> = parts
@@ -130,13 +130,7 @@ pub(super) fn decode(
         Err(e) if parts.len() == 1 => Err(e),
         Err(_) => {
             for part in parts {
-                let single = Part {
-                    job: part.job,
-                    stream: part.stream,
-                    samples: part.samples.clone(),
-                    shown: part.shown.clone(),
-                };
-                decode(std::slice::from_ref(&single), take)?;
+                decode(std::slice::from_ref(part), take)?;
             }
             Ok(())
         }

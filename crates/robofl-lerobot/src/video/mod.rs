@@ -34,6 +34,10 @@ impl VideoError {
     }
 }
 
+fn open_file(file: &Path) -> Result<File, VideoError> {
+    File::open(file).map_err(|e| VideoError::new(file, format!("cannot open: {e}")))
+}
+
 /// The codecs robofl decodes, with what each needs from the container.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Codec {
@@ -89,7 +93,7 @@ impl VideoStream {
     /// wrong: not an MP4, no video track, a codec or pixel format robofl does not decode,
     /// samples past the end of the file.
     pub fn open(file: &Path) -> Result<Self, VideoError> {
-        let handle = File::open(file).map_err(|e| VideoError::new(file, format!("cannot open: {e}")))?;
+        let handle = open_file(file)?;
         let size = handle.metadata().map_err(|e| VideoError::new(file, e.to_string()))?.len();
         // The demuxer is outside code parsing outside bytes: a panic in it is a damaged
         // file to us, not a crash.
@@ -284,11 +288,8 @@ pub fn decode_many(
     jobs: &[DecodeJob],
     mut sink: impl FnMut(usize, usize, RgbImage),
 ) -> Result<(), VideoError> {
-    let mut plans = Vec::with_capacity(jobs.len());
-    for job in jobs {
-        plans.push(job.stream.plan(job.wanted)?);
-    }
-    let mut remaining: Vec<Vec<usize>> = plans.iter().map(|(needed, _)| needed.clone()).collect();
+    let plans = jobs.iter().map(|job| job.stream.plan(job.wanted)).collect::<Result<Vec<_>, _>>()?;
+    let (mut remaining, runs): (Vec<Vec<usize>>, Vec<Vec<Run>>) = plans.into_iter().unzip();
     let mut take = |j: usize, p: usize, rgb: RgbImage| {
         if let Ok(i) = remaining[j].binary_search(&p) {
             remaining[j].remove(i);
@@ -297,15 +298,14 @@ pub fn decode_many(
     };
     let mut h264_batch: Vec<h264::Part> = Vec::new();
     let mut batch_bytes = 0;
-    for (j, (job, (_, runs))) in jobs.iter().zip(&plans).enumerate() {
+    for (j, (job, runs)) in jobs.iter().zip(&runs).enumerate() {
         let stream = job.stream;
-        let mut file = File::open(&stream.file)
-            .map_err(|e| VideoError::new(&stream.file, format!("cannot open: {e}")))?;
+        let mut file = open_file(&stream.file)?;
         for run in runs {
             let samples = stream.read_samples(&mut file, run.range.clone())?;
             match &stream.codec {
-                Codec::Av1 => av1::decode(stream, &samples, &run.shown, &mut |p, rgb| take(j, p, rgb))?,
-                Codec::H264 { .. } => {
+                Codec::Av1 => av1::decode(stream, samples, &run.shown, &mut |p, rgb| take(j, p, rgb))?,
+                Codec::H264 { length_size, parameter_sets } => {
                     let same_size = h264_batch.first().is_none_or(|first| {
                         (first.stream.width, first.stream.height) == (stream.width, stream.height)
                     });
@@ -314,7 +314,14 @@ pub fn decode_many(
                         batch_bytes = 0;
                     }
                     batch_bytes += samples.iter().map(Vec::len).sum::<usize>();
-                    h264_batch.push(h264::Part { job: j, stream, samples, shown: run.shown.clone() });
+                    h264_batch.push(h264::Part {
+                        job: j,
+                        stream,
+                        length_size: *length_size,
+                        parameter_sets,
+                        samples,
+                        shown: run.shown.clone(),
+                    });
                 }
             }
         }
