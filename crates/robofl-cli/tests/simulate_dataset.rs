@@ -98,45 +98,25 @@ fn a_damaged_video_dataset_leaves_no_run_directory() {
     let video = dataset.join("videos/chunk-000/observation.images.top/episode_000002.mp4");
     let bytes = std::fs::read(&video).unwrap();
     std::fs::write(&video, &bytes[..bytes.len() / 2]).unwrap();
-    let manifest = dir.path().join("fixture.toml");
-    std::fs::write(&manifest, MANIFEST).unwrap();
-    let config = dir.path().join("sim.toml");
-    let text = include_str!("../../../configs/simulate/builtin.toml")
-        .replace(
-            r#"methods = ["centralized", "fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]"#,
-            r#"methods = ["fedavg"]"#,
-        )
-        .replace("server_steps = 40", "server_steps = 0")
-        .replace("min_participants = 4", "min_participants = 2");
-    std::fs::write(&config, text).unwrap();
+    let (config, manifest) = smoke_run_files(dir.path(), r#"["fedavg"]"#);
     let out = dir.path().join("run");
-    let o = robofl()
-        .arg("simulate")
-        .arg("--config")
-        .arg(&config)
-        .arg("--out")
-        .arg(&out)
-        .arg("--dataset")
-        .arg(&dataset)
-        .arg("--manifest")
-        .arg(&manifest)
-        .output()
-        .unwrap();
+    let o = simulate(&config, &out, &dataset, &manifest);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && stderr.contains("episode_000002.mp4"), "{stderr}");
     assert!(stderr.contains("observation.images.top"), "{stderr}");
     assert!(!out.exists(), "the run directory was written: {stderr}");
 }
 
-fn simulate_on(fixture: &str) {
-    let dir = tempfile::tempdir().unwrap();
-    let manifest = dir.path().join("fixture.toml");
+/// The fixture manifest and the embedded default config cut to a smoke run of `methods`
+/// (a TOML list), written into `dir`: (config, manifest).
+fn smoke_run_files(dir: &Path, methods: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let manifest = dir.join("fixture.toml");
     std::fs::write(&manifest, MANIFEST).unwrap();
-    let config = dir.path().join("sim.toml");
+    let config = dir.join("sim.toml");
     let text = include_str!("../../../configs/simulate/builtin.toml")
         .replace(
             r#"methods = ["centralized", "fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]"#,
-            r#"methods = ["centralized", "fedavg", "mosaic"]"#,
+            &format!("methods = {methods}"),
         )
         .replace("rounds = 4", "rounds = 1")
         .replace("local_steps = 40", "local_steps = 2")
@@ -146,20 +126,30 @@ fn simulate_on(fixture: &str) {
         .replace("client_batch_size = 16", "client_batch_size = 2")
         .replace("server_batch_size = 16", "server_batch_size = 2");
     std::fs::write(&config, text).unwrap();
-    let dataset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures").join(fixture);
-    let out = dir.path().join("run");
-    let o = robofl()
+    (config, manifest)
+}
+
+fn simulate(config: &Path, out: &Path, dataset: &Path, manifest: &Path) -> std::process::Output {
+    robofl()
         .arg("simulate")
         .arg("--config")
-        .arg(&config)
+        .arg(config)
         .arg("--out")
-        .arg(&out)
+        .arg(out)
         .arg("--dataset")
-        .arg(&dataset)
+        .arg(dataset)
         .arg("--manifest")
-        .arg(&manifest)
+        .arg(manifest)
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+fn simulate_on(fixture: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let (config, manifest) = smoke_run_files(dir.path(), r#"["centralized", "fedavg", "mosaic"]"#);
+    let dataset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures").join(fixture);
+    let out = dir.path().join("run");
+    let o = simulate(&config, &out, &dataset, &manifest);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{stdout}{}", String::from_utf8_lossy(&o.stderr));
     assert!(stdout.contains("held-out action error"), "{stdout}");
