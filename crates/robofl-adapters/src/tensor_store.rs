@@ -129,7 +129,7 @@ pub fn parameter_shapes<M: Module>(module: &M) -> BTreeMap<String, Vec<usize>> {
             self.0.exit();
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            self.1.insert(self.0.key(), param.val().dims().to_vec());
+            self.1.insert(self.0.key(), param.lazy_shape().to_vec());
         }
     }
     let mut s = Shapes(PathTracker::default(), BTreeMap::new());
@@ -155,22 +155,19 @@ impl ModuleMapper for Applier<'_> {
         let key = self.path.key();
         let Some(host) = self.tensors.get(&key) else { return param };
         self.used.push(key.clone());
-        let (id, old, mapper) = param.consume();
-        let expected = old.dims().to_vec();
+        // Shape and device are read without initializing a lazy placeholder.
+        let expected = param.lazy_shape().to_vec();
         if host.shape != expected {
             self.error.get_or_insert(TensorStoreError::Shape { key, expected, found: host.shape.clone() });
-            return Param::from_mapped_value(id, old, mapper);
+            return param;
         }
         if host.data.iter().any(|v| !v.is_finite()) {
             self.error.get_or_insert(TensorStoreError::NonFinite { key });
-            return Param::from_mapped_value(id, old, mapper);
+            return param;
         }
-        let required = old.is_require_grad();
-        let mut fresh: Tensor<D> = host.to_tensor(&old.device());
-        if required {
-            fresh = fresh.require_grad();
-        }
-        Param::from_mapped_value(id, fresh, mapper)
+        let fresh: Tensor<D> = host.to_tensor(&param.lazy_device());
+        let id = param.id;
+        param.transform_for_load(fresh, id)
     }
 }
 

@@ -154,3 +154,16 @@ fn peft_commands_refuse_what_has_no_upstream_counterpart() {
     assert!(stderr.contains("adapter_config.json"), "{stderr}");
     assert!(!dir.path().join("a.safetensors").exists());
 }
+
+#[test]
+fn base_storage_is_chosen_by_flag_and_an_unknown_one_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ours.safetensors");
+    let expected = fixture().join("expected.safetensors");
+    let o = parity(&out, &["--base-storage", "bf16", "--expected", expected.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = parity(&dir.path().join("other.safetensors"), &["--base-storage", "f16"]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("--base-storage") && stderr.contains("choose f32 or bf16"), "{stderr}");
+}

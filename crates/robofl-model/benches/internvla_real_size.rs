@@ -12,6 +12,11 @@
 //! 48-token prompt, Cosmos latents of 3 views × 2 frames (inference) or 3 frames
 //! (training, with the future frame) encoded from 224 × 224 frames, a 50-step chunk of 32
 //! action dims. Not a test; asserts nothing.
+//!
+//! `ROBOFL_INTERNVLA_BASE_STORAGE=bf16` keeps the bf16 projection matrices and token table
+//! in bf16 (see `checkpoint::BaseStorage`); `f32`, the default, widens everything.
+//! `ROBOFL_INTERNVLA_PART=inference` or `training` runs one half, so each half's peak
+//! memory is its own (peak RSS never goes down within a process).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -22,6 +27,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use robofl_adapters::{AdapterKind, ForwardContext, LoraConfig};
 use robofl_model::flow_matching::sample_noise;
+use robofl_model::internvla::checkpoint::BaseStorage;
 use robofl_model::internvla::{checkpoint, InternVlaA1, Observation};
 use robofl_model::optim::{AdamW, OptimConfig};
 use robofl_model::{ModelConfig, TrainScope};
@@ -64,6 +70,18 @@ fn main() {
     let dir = PathBuf::from(
         std::env::var("ROBOFL_INTERNVLA_CHECKPOINT").unwrap_or_else(|_| "/tmp/internvla-a1-3b-random".into()),
     );
+    let storage: BaseStorage = std::env::var("ROBOFL_INTERNVLA_BASE_STORAGE")
+        .unwrap_or_else(|_| "f32".into())
+        .parse()
+        .unwrap_or_else(|e| panic!("ROBOFL_INTERNVLA_BASE_STORAGE: {e}"));
+    let part = std::env::var("ROBOFL_INTERNVLA_PART").unwrap_or_else(|_| "both".into());
+    let (inference, training) = match part.as_str() {
+        "both" => (true, true),
+        "inference" => (true, false),
+        "training" => (false, true),
+        other => panic!("ROBOFL_INTERNVLA_PART: '{other}' is none of both, inference, training"),
+    };
+    println!("base storage {}", storage.name());
     let config = ModelConfig::preset("internvla-a1-3b").unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let chunk = [1, config.chunk_size, config.action_dim];
@@ -72,15 +90,15 @@ fn main() {
     checkpoint::check(&config, &dir).unwrap_or_else(|e| panic!("{e}"));
     println!("check (headers only)            {:>8.2} s", start.elapsed().as_secs_f64());
 
-    {
+    if inference {
         let device = robofl_model::default_device();
         let start = Instant::now();
         let model = InternVlaA1::new(&config, &AdapterKind::None, 0, &device).unwrap();
         println!("build (zero placeholders)       {:>8.2} s", start.elapsed().as_secs_f64());
         let start = Instant::now();
-        let model = checkpoint::load(model, &dir).unwrap();
+        let model = checkpoint::load_stored(model, &dir, storage).unwrap();
         println!(
-            "load bf16 shards → f32          {:>8.2} s   peak RSS {:.2} GiB",
+            "load bf16 shards                {:>8.2} s   peak RSS {:.2} GiB",
             start.elapsed().as_secs_f64(),
             peak_rss_gib()
         );
@@ -104,10 +122,14 @@ fn main() {
         }
     }
 
+    if !training {
+        return;
+    }
     let device = robofl_model::default_device().autodiff();
     let kind = AdapterKind::Lora(LoraConfig::default());
     let model = InternVlaA1::new(&config, &kind, 0, &device).unwrap();
-    let model = checkpoint::load(model, &dir).unwrap().with_scope(TrainScope::AdaptersAndHead);
+    let model =
+        checkpoint::load_stored(model, &dir, storage).unwrap().with_scope(TrainScope::AdaptersAndHead);
     let mut obs = observation(&config, &mut rng, &device);
     let frames: Tensor<6> = sample_noise([1, 3, 3, 3, 224, 224], &mut rng, &device).clamp(0.0, 1.0);
     obs.gen_latents = model.cosmos_latents(frames).unwrap().detach();

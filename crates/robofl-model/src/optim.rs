@@ -13,7 +13,7 @@ use std::path::Path;
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{DType, Device, Tensor};
 use robofl_adapters::{tensor_store, HostTensor, TensorMap, TensorStoreError};
 use serde::{Deserialize, Serialize};
 
@@ -264,7 +264,10 @@ impl ModuleMapper for Updater<'_> {
         let n: usize = shape.iter().product();
         let autodiff = tensor.is_autodiff();
         let required = tensor.is_require_grad();
-        let p = tensor.inner().reshape([n]);
+        // A parameter held narrower than f32 (a bf16 base under `TrainScope::Full`) is
+        // updated in f32 and rounded back once.
+        let stored = tensor.dtype();
+        let p = tensor.inner().reshape([n]).cast(DType::F32);
         let g = grad.inner().reshape([n]).mul_scalar(self.clip);
         let device = p.device();
         let entry = self.opt.state.entry(self.path.key()).or_insert_with(|| Moments {
@@ -282,7 +285,7 @@ impl ModuleMapper for Updater<'_> {
         let decayed = p.mul_scalar(1.0 - self.lr * c.weight_decay);
         let denom = entry.exp_avg_sq.clone().sqrt().div_scalar(bc2.sqrt()).add_scalar(c.eps);
         let updated = decayed - (entry.exp_avg.clone() / denom).mul_scalar(self.lr / bc1);
-        let mut updated: Tensor<D> = updated.reshape(shape);
+        let mut updated: Tensor<D> = updated.reshape(shape).cast(stored);
         if autodiff {
             updated = Tensor::from_inner(updated);
         }

@@ -201,3 +201,100 @@ fn a_model_without_the_cosmos_encoder_reads_its_tensors_past() {
     let with = checkpoint::load(self::model(), &fixture().join("checkpoint")).unwrap();
     assert_eq!(with.cosmos.unwrap().wavelet, 0.70703125);
 }
+
+/// Each base parameter's dtype, by our key.
+fn dtypes(model: &InternVlaA1) -> BTreeMap<String, burn::tensor::DType> {
+    use burn::module::{Module, ModuleVisitor, Param};
+    use burn::tensor::Tensor;
+    struct Dtypes(Vec<String>, BTreeMap<String, burn::tensor::DType>);
+    impl ModuleVisitor for Dtypes {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.0.push(name.to_string());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.0.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.1.insert(self.0.join("."), param.val().dtype());
+        }
+    }
+    let mut visitor = Dtypes(Vec::new(), BTreeMap::new());
+    model.visit(&mut visitor);
+    visitor.1
+}
+
+#[test]
+fn a_bf16_checkpoint_kept_in_bf16_computes_exactly_what_its_f32_widening_computes() {
+    use burn::tensor::DType;
+    use checkpoint::BaseStorage;
+    use robofl_model::internvla::parity;
+    let dir = tempfile::tempdir().unwrap();
+    write_sharded(dir.path(), &upstream_tensors(), Encoding::Bf16);
+    let wide = checkpoint::load_stored(model(), dir.path(), BaseStorage::F32).unwrap();
+    let narrow = checkpoint::load_stored(model(), dir.path(), BaseStorage::Bf16).unwrap();
+
+    let kept = dtypes(&narrow);
+    let bf16: Vec<&String> = kept.iter().filter(|(_, d)| **d == DType::BF16).map(|(k, _)| k).collect();
+    assert!(kept["embed_tokens"] == DType::BF16);
+    assert!(kept["layers.0.act.self_attn.q_proj.base.weight"] == DType::BF16);
+    assert!(kept["vision.blocks.0.qkv.weight"] == DType::BF16, "{bf16:?}");
+    for key in &bf16 {
+        let matrix = key.ends_with("weight") && !key.contains("norm");
+        assert!(matrix || key.as_str() == "embed_tokens", "{key} is no projection matrix");
+    }
+    for key in ["layers.0.act.input_norm.weight", "state_proj.base.bias", "action_out_proj.weight"] {
+        assert_eq!(kept[key], DType::F32, "{key}");
+    }
+    assert!(dtypes(&wide).values().all(|d| *d == DType::F32));
+    assert_eq!(parameters(&wide), parameters(&narrow), "the same values, held narrower");
+    let one_by_one = checkpoint::load_in_batches(model(), dir.path(), BaseStorage::Bf16, 1).unwrap();
+    assert_eq!(dtypes(&one_by_one), kept);
+    assert_eq!(parameters(&one_by_one), parameters(&narrow), "batching changes nothing");
+
+    let device = robofl_model::default_device();
+    let inputs = fixture().join("inputs.safetensors");
+    let a = parity::run(&wide, &inputs, &device).unwrap();
+    let b = parity::run(&narrow, &inputs, &device).unwrap();
+    assert_eq!(a.len(), b.len());
+    for (name, out) in &a {
+        assert_eq!(out, &b[name], "{name}");
+    }
+
+    // An f32 checkpoint asked for bf16 storage stays f32: narrowing would round it.
+    let f32_kept =
+        checkpoint::load_stored(model(), &fixture().join("checkpoint"), BaseStorage::Bf16).unwrap();
+    assert!(dtypes(&f32_kept).values().all(|d| *d == DType::F32));
+}
+
+#[test]
+fn a_lora_step_on_a_bf16_base_matches_the_f32_base_and_leaves_it_bf16() {
+    use burn::optim::GradientsParams;
+    use burn::tensor::DType;
+    use checkpoint::BaseStorage;
+    use robofl_adapters::{ForwardContext, LoraConfig};
+    use robofl_model::internvla::parity;
+    use robofl_model::optim::{AdamW, OptimConfig};
+    let dir = tempfile::tempdir().unwrap();
+    write_sharded(dir.path(), &upstream_tensors(), Encoding::Bf16);
+    let device = robofl_model::default_device().autodiff();
+    let config = ModelConfig::load(fixture().join("tiny.toml").to_str().unwrap()).unwrap();
+    let kind = AdapterKind::Lora(LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 });
+    let step = |storage: BaseStorage| {
+        let model = InternVlaA1::new(&config, &kind, 3, &device).unwrap();
+        let model = checkpoint::load_stored(model, dir.path(), storage).unwrap();
+        let model = model.with_scope(robofl_model::TrainScope::AdaptersAndHead);
+        let parity::ParityInputs { observation, actions, noise, time, .. } =
+            parity::read_inputs(&fixture().join("inputs.safetensors"), &device).unwrap();
+        let pass =
+            model.training_pass(&observation, actions, noise, &time, &mut ForwardContext::eval()).unwrap();
+        let loss = model.loss(&pass, 5);
+        let value = loss.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        (value, AdamW::new(OptimConfig::default()).step(model, grads).0)
+    };
+    let (loss_wide, wide) = step(BaseStorage::F32);
+    let (loss_narrow, narrow) = step(BaseStorage::Bf16);
+    assert_eq!(loss_wide, loss_narrow);
+    assert_eq!(parameters(&wide), parameters(&narrow), "the same step");
+    assert_eq!(dtypes(&narrow)["layers.1.und.mlp.up_proj.base.weight"], DType::BF16);
+}

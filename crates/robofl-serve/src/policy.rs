@@ -145,12 +145,13 @@ impl ServedPolicy {
     /// `[backbone]`), its prompts through `tokenizer` (Qwen's `tokenizer.json`), with a PEFT
     /// adapter if given. The I/O contract is the directory's `policy_io.json`, else raw
     /// state and actions of the model's widths under `observation/images/<view>`,
-    /// `observation/state` and `prompt`.
+    /// `observation/state` and `prompt`. `storage` says how the frozen base is held.
     pub fn load_internvla(
         dir: &Path,
         config: &ModelConfig,
         tokenizer: &Path,
         adapter: Option<&Path>,
+        storage: upstream::BaseStorage,
         device: &Device,
     ) -> Result<Self, PolicyError> {
         let backbone = config.backbone.as_ref().ok_or_else(|| {
@@ -160,7 +161,7 @@ impl ServedPolicy {
         let tokenizer = PromptTokenizer::from_file(tokenizer, config.max_instruction_tokens)?;
         let model = InternVlaA1::new(config, &robofl_adapters::AdapterKind::None, 0, device)
             .map_err(|e| PolicyError::Model(e.to_string()))?;
-        let mut model = upstream::load(model, dir)?;
+        let mut model = upstream::load_stored(model, dir, storage)?;
         let mut source = dir.display().to_string();
         if let Some(a) = adapter {
             let adapter = peft::read(a, config)?;

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rmpv::Value;
+use robofl_model::internvla::checkpoint::BaseStorage;
 use robofl_model::ModelConfig;
 use robofl_serve::msgpack_numpy::{map, NdArray};
 use robofl_serve::policy::ViewHistory;
@@ -36,6 +37,7 @@ fn policy() -> ServedPolicy {
         &config,
         &fixture().join("tokenizer.json"),
         None,
+        BaseStorage::F32,
         &device,
     )
     .unwrap()
@@ -111,6 +113,7 @@ fn a_checkpoint_that_does_not_fit_is_refused_before_serving() {
         &big,
         &fixture().join("tokenizer.json"),
         None,
+        BaseStorage::F32,
         &device,
     )
     .err()
@@ -122,6 +125,7 @@ fn a_checkpoint_that_does_not_fit_is_refused_before_serving() {
         &tiny,
         &fixture().join("tokenizer.json"),
         None,
+        BaseStorage::F32,
         &device,
     )
     .err()

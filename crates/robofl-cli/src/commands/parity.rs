@@ -30,6 +30,10 @@ pub struct ParityArgs {
     /// A PEFT LoRA adapter (upstream module names) to attach first.
     #[arg(long)]
     peft: Option<PathBuf>,
+    /// How the frozen base is held: f32, or bf16 (the checkpoint's bf16 matrices kept as
+    /// stored and widened per product; the intermediates are the same).
+    #[arg(long, default_value = "f32")]
+    base_storage: checkpoint::BaseStorage,
     /// Upstream's intermediates for the same inputs: print each tensor's relative error
     /// and fail when one exceeds --tolerance.
     #[arg(long)]
@@ -51,7 +55,7 @@ pub fn parity(args: ParityArgs) -> Result<()> {
     checkpoint::check(&config, &args.base)?;
     let device = robofl_model::default_device();
     let model = InternVlaA1::new(&config, &AdapterKind::None, 0, &device)?;
-    let mut model = checkpoint::load(model, &args.base)?;
+    let mut model = checkpoint::load_stored(model, &args.base, args.base_storage)?;
     if let Some(dir) = &args.peft {
         let adapter = peft::read(dir, &config)?;
         model = peft::attach(model, &adapter, 0).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;

@@ -4,6 +4,7 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
+use robofl_model::internvla::checkpoint::BaseStorage;
 
 /// Serve a checkpoint as an openpi-compatible policy server (websocket, msgpack with
 /// numpy arrays): `openpi_client.websocket_client_policy.WebsocketClientPolicy`
@@ -25,6 +26,11 @@ pub struct ServeArgs {
     /// hub; here it is a file).
     #[arg(long)]
     tokenizer: Option<PathBuf>,
+    /// How an InternVLA-A1 checkpoint's frozen base is held: f32 (fastest), or bf16 (the
+    /// bf16 matrices kept as stored, widened per product: same outputs, about half the
+    /// memory).
+    #[arg(long, default_value = "f32")]
+    base_storage: BaseStorage,
     #[arg(long, default_value = "127.0.0.1")]
     host: String,
     /// 0 picks a free port (printed on the first line).
@@ -54,6 +60,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         adapter,
         model,
         tokenizer,
+        base_storage,
         host,
         port,
         seed,
@@ -73,8 +80,22 @@ pub fn serve(args: ServeArgs) -> Result<()> {
             );
         };
         let config = robofl_model::ModelConfig::load(&model)?;
-        robofl_serve::ServedPolicy::load_internvla(&base, &config, &tokenizer, adapter.as_deref(), &device)?
+        robofl_serve::ServedPolicy::load_internvla(
+            &base,
+            &config,
+            &tokenizer,
+            adapter.as_deref(),
+            base_storage,
+            &device,
+        )?
     } else {
+        if base_storage != BaseStorage::F32 {
+            bail!(
+                "--base-storage {}: {} is a robofl base, held in f32; bf16 storage is for InternVLA-A1 checkpoints",
+                base_storage.name(),
+                base.display()
+            );
+        }
         robofl_serve::ServedPolicy::load(&base, adapter.as_deref(), &device)?
     };
     let listener = std::net::TcpListener::bind((host.as_str(), port))

@@ -2,7 +2,8 @@
 //!
 //! A directory holds `model.safetensors`, or shards listed by
 //! `model.safetensors.index.json` (`weight_map`: name → shard file). Tensors may be F32,
-//! BF16 or F16; they are widened to f32. Names map to ours through [`super::names`]. Of
+//! BF16 or F16; they are widened to f32, or, with [`BaseStorage::Bf16`], the projection
+//! matrices and the token table that the checkpoint stores in bf16 stay bf16. Names map to ours through [`super::names`]. Of
 //! the Cosmos tokenizer, the encoder's tensors
 //! (`model.cosmos._enc_model.…`) are loaded when the config has `[backbone.cosmos]` and
 //! read past otherwise; the decoder's are always read past.
@@ -13,12 +14,13 @@ use std::path::{Path, PathBuf};
 use robofl_adapters::tensor_store::{self, HostTensor, TensorMap};
 use robofl_adapters::{ModulePath, Part, PathKind, Projection};
 
-use safetensors::tensor::{Dtype, SafeTensors};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use super::names::TIED_EMBEDDING;
 pub use super::names::{destination, upstream_name, Destination};
 use super::InternVlaA1;
 use crate::config::ModelConfig;
+use crate::TrainScope;
 
 pub const SINGLE_FILE: &str = "model.safetensors";
 pub const INDEX_FILE: &str = "model.safetensors.index.json";
@@ -118,42 +120,50 @@ pub fn read_shard(file: &Path) -> Result<TensorMap, CheckpointError> {
 /// Every tensor of a safetensors file whose name `keep` accepts, F32, BF16 or F16 widened
 /// to f32 and checked finite (PyTorch saves adapters and checkpoints in the model's dtype).
 pub fn read_widened(file: &Path, keep: impl Fn(&str) -> bool) -> Result<TensorMap, CheckpointError> {
-    let bytes =
-        std::fs::read(file).map_err(|source| CheckpointError::Io { file: file.to_path_buf(), source })?;
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| CheckpointError::Format {
-        file: file.to_path_buf(),
-        reason: format!("not a safetensors file: {e}"),
-    })?;
+    let bytes = read_file(file)?;
+    let st = deserialize(file, &bytes)?;
     let mut out = TensorMap::new();
     for (key, view) in st.tensors() {
-        if !keep(&key) {
-            continue;
+        if keep(&key) {
+            let tensor = widen(file, &key, &view)?;
+            out.insert(key, tensor);
         }
-        let data = view.data();
-        let values: Vec<f32> = match view.dtype() {
-            Dtype::F32 => {
-                data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-            }
-            Dtype::BF16 => {
-                data.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
-            }
-            Dtype::F16 => {
-                data.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
-            }
-            other => {
-                return Err(CheckpointError::Dtype {
-                    file: file.to_path_buf(),
-                    key,
-                    dtype: format!("{other:?}"),
-                })
-            }
-        };
-        if values.iter().any(|v| !v.is_finite()) {
-            return Err(CheckpointError::NonFinite { file: file.to_path_buf(), key });
-        }
-        out.insert(key, HostTensor::new(view.shape().to_vec(), values));
     }
     Ok(out)
+}
+
+fn read_file(file: &Path) -> Result<Vec<u8>, CheckpointError> {
+    std::fs::read(file).map_err(|source| CheckpointError::Io { file: file.to_path_buf(), source })
+}
+
+fn deserialize<'a>(file: &Path, bytes: &'a [u8]) -> Result<SafeTensors<'a>, CheckpointError> {
+    SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Format {
+        file: file.to_path_buf(),
+        reason: format!("not a safetensors file: {e}"),
+    })
+}
+
+/// One tensor widened to f32 and checked finite.
+fn widen(file: &Path, key: &str, view: &TensorView<'_>) -> Result<HostTensor, CheckpointError> {
+    let data = view.data();
+    let values: Vec<f32> = match view.dtype() {
+        Dtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        Dtype::BF16 => {
+            data.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+        }
+        Dtype::F16 => data.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+        other => {
+            return Err(CheckpointError::Dtype {
+                file: file.to_path_buf(),
+                key: key.to_string(),
+                dtype: format!("{other:?}"),
+            })
+        }
+    };
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(CheckpointError::NonFinite { file: file.to_path_buf(), key: key.to_string() });
+    }
+    Ok(HostTensor::new(view.shape().to_vec(), values))
 }
 
 /// The model's base parameters (adapters are not in upstream checkpoints).
@@ -252,39 +262,137 @@ pub fn check(config: &ModelConfig, dir: &Path) -> Result<(), CheckpointError> {
     check_files(&expected_shapes(config), dir, &shard_files(dir)?)
 }
 
-/// [`check`], then loads the directory into `model`, shard by shard (peak memory: the
-/// model plus one shard's bytes and their f32 copy).
+/// How the loaded frozen base is held in memory.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum BaseStorage {
+    /// Every tensor widened to f32: the fastest on CPU, and what parity runs.
+    #[default]
+    F32,
+    /// The projection matrices and the token table that the checkpoint stores in bf16
+    /// are kept in bf16 (exactly the checkpoint's values) and widened for each product,
+    /// so results are those of [`BaseStorage::F32`] with about half the resident base.
+    /// Norms, convolutions, biases, adapters and the action head stay f32.
+    Bf16,
+}
+
+impl BaseStorage {
+    pub fn name(self) -> &'static str {
+        match self {
+            BaseStorage::F32 => "f32",
+            BaseStorage::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::str::FromStr for BaseStorage {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(BaseStorage::F32),
+            "bf16" => Ok(BaseStorage::Bf16),
+            other => Err(format!("'{other}' is no base storage; choose f32 or bf16")),
+        }
+    }
+}
+
+/// [`load_stored`] with every tensor widened to f32.
 pub fn load(model: InternVlaA1, dir: &Path) -> Result<InternVlaA1, CheckpointError> {
+    load_stored(model, dir, BaseStorage::F32)
+}
+
+/// [`check`], then loads the directory into `model`, shard by shard (peak memory: the
+/// model, one shard's bytes and [`LOAD_BATCH_BYTES`] of widened tensors), holding the base
+/// as `storage` says.
+pub fn load_stored(
+    model: InternVlaA1,
+    dir: &Path,
+    storage: BaseStorage,
+) -> Result<InternVlaA1, CheckpointError> {
+    load_in_batches(model, dir, storage, LOAD_BATCH_BYTES)
+}
+
+/// [`load_stored`], writing widened tensors into the model whenever `batch_bytes` of them
+/// are held (tests pass 1: one tensor at a time).
+#[doc(hidden)]
+pub fn load_in_batches(
+    model: InternVlaA1,
+    dir: &Path,
+    storage: BaseStorage,
+    batch_bytes: usize,
+) -> Result<InternVlaA1, CheckpointError> {
     let files = shard_files(dir)?;
     let expected = base_parameter_shapes(&model);
     check_files(&expected, dir, &files)?;
     let mut model = model;
     for file in &files {
-        let mut shard = read_shard(file)?;
-        let mut wavelets = shard.remove(COSMOS_WAVELETS);
-        let mut ours = TensorMap::new();
-        for (name, mut tensor) in shard {
-            if let Destination::Parameter(key) = destination(&name) {
-                if let Some(shape) = expected.get(&key) {
-                    tensor.shape = shape.clone();
-                    ours.insert(key, tensor);
+        let bytes = read_file(file)?;
+        let shard = deserialize(file, &bytes)?;
+        let mut names = shard.names();
+        names.sort();
+        let mut batch = Batch::default();
+        for name in names {
+            let view = shard.tensor(name).map_err(|e| CheckpointError::Format {
+                file: file.clone(),
+                reason: format!("tensor '{name}': {e}"),
+            })?;
+            if name == COSMOS_WAVELETS {
+                if let Some(cosmos) = model.cosmos.as_mut() {
+                    cosmos.wavelet = haar_tap(file, &widen(file, name, &view)?)?;
                 }
+                continue;
+            }
+            let Destination::Parameter(key) = destination(name) else { continue };
+            let Some(shape) = expected.get(&key) else { continue };
+            let mut tensor = widen(file, name, &view)?;
+            tensor.shape = shape.clone();
+            if storage == BaseStorage::Bf16 && view.dtype() == Dtype::BF16 {
+                batch.narrow.insert(key.clone());
+            }
+            batch.bytes += tensor.numel() * 4;
+            batch.tensors.insert(key, tensor);
+            if batch.bytes >= batch_bytes {
+                model = std::mem::take(&mut batch).apply(model, file)?;
             }
         }
-        model = tensor_store::apply(model, &ours, |_| false)
-            .map_err(|e| CheckpointError::Format { file: file.clone(), reason: e.to_string() })?;
-        if let (Some(wavelets), Some(cosmos)) = (wavelets.take(), model.cosmos.as_mut()) {
-            let tap = wavelets.data.first().copied().unwrap_or(f32::NAN);
-            if !(tap > 0.0 && tap <= 1.0) {
-                return Err(CheckpointError::Format {
-                    file: file.clone(),
-                    reason: format!("'{COSMOS_WAVELETS}' starts with {tap}, not a Haar tap in (0, 1]"),
-                });
-            }
-            cosmos.wavelet = tap;
-        }
+        model = batch.apply(model, file)?;
     }
     Ok(model)
+}
+
+/// f32 bytes widened before they are written into the model: what loading holds beside
+/// the model and the shard's own bytes.
+const LOAD_BATCH_BYTES: usize = 256 << 20;
+
+#[derive(Default)]
+struct Batch {
+    tensors: TensorMap,
+    /// Keys of `tensors` to keep in bf16 once written.
+    narrow: BTreeSet<String>,
+    bytes: usize,
+}
+
+impl Batch {
+    fn apply(self, model: InternVlaA1, file: &Path) -> Result<InternVlaA1, CheckpointError> {
+        if self.tensors.is_empty() {
+            return Ok(model);
+        }
+        let model = tensor_store::apply(model, &self.tensors, |_| false)
+            .map_err(|e| CheckpointError::Format { file: file.to_path_buf(), reason: e.to_string() })?;
+        drop(self.tensors);
+        Ok(if self.narrow.is_empty() { model } else { keep_in_bf16(model, &self.narrow) })
+    }
+}
+
+/// The Haar filter tap the Cosmos encoder computes with: the first value of its buffer.
+fn haar_tap(file: &Path, wavelets: &HostTensor) -> Result<f32, CheckpointError> {
+    let tap = wavelets.data.first().copied().unwrap_or(f32::NAN);
+    if !(tap > 0.0 && tap <= 1.0) {
+        return Err(CheckpointError::Format {
+            file: file.to_path_buf(),
+            reason: format!("'{COSMOS_WAVELETS}' starts with {tap}, not a Haar tap in (0, 1]"),
+        });
+    }
+    Ok(tap)
 }
 
 fn check_files(
@@ -342,6 +450,51 @@ fn check_files(
 /// flattening is our linear map (same leading dimension, or the 4-D transposed kernel).
 fn compatible(found: &[usize], want: &[usize]) -> bool {
     found == want || (found.len() > want.len() && found.first() == want.first())
+}
+
+/// The frozen base parameters among `keys` that only ever enter a product through
+/// [`robofl_adapters::Dense::forward`] or the token lookup, which widen them, cast to bf16;
+/// any other parameter stays as it is.
+fn keep_in_bf16(model: InternVlaA1, keys: &BTreeSet<String>) -> InternVlaA1 {
+    use burn::module::{Module, ModuleMapper, Param};
+    use burn::tensor::{DType, Tensor};
+    struct Narrower<'a> {
+        path: Vec<String>,
+        containers: Vec<String>,
+        keys: &'a BTreeSet<String>,
+    }
+    impl ModuleMapper for Narrower<'_> {
+        fn enter_module(&mut self, name: &str, container_type: &str) {
+            self.path.push(name.to_string());
+            self.containers.push(container_type.to_string());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+            self.containers.pop();
+        }
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let key = self.path.join(".");
+            let dense_weight = self.containers.last().is_some_and(|c| c == "Struct:Dense")
+                && self.path.last().is_some_and(|p| p == "weight");
+            // The action head trains in federated rounds: it stays f32.
+            let frozen = !TrainScope::AdaptersAndHead.trains(&key);
+            if D == 2 && frozen && (dense_weight || key == "embed_tokens") && self.keys.contains(&key) {
+                // Cast off the graph, so the narrowed tensor is a leaf again on an autodiff device.
+                param.map(|t| {
+                    let (autodiff, tracked) = (t.is_autodiff(), t.is_require_grad());
+                    let narrowed = t.without_autodiff().cast(DType::BF16);
+                    match (autodiff, tracked) {
+                        (false, _) => narrowed,
+                        (true, false) => narrowed.autodiff(),
+                        (true, true) => narrowed.autodiff().require_grad(),
+                    }
+                })
+            } else {
+                param
+            }
+        }
+    }
+    model.map(&mut Narrower { path: Vec::new(), containers: Vec::new(), keys })
 }
 
 fn header_shapes(file: &Path) -> Result<Vec<(String, Vec<usize>)>, CheckpointError> {

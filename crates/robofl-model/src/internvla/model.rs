@@ -103,7 +103,7 @@ impl InternVlaA1 {
         Ok(InternVlaA1 {
             vision: VisionTower::new(&backbone.vision, du, device),
             cosmos: backbone.cosmos.as_ref().map(|c| CosmosEncoder::new(c, device)),
-            embed_tokens: Param::from_tensor(Tensor::zeros([config.vocab_size, du], device)),
+            embed_tokens: robofl_adapters::dense::lazy_zeros([config.vocab_size, du], device),
             layers: (0..config.num_layers)
                 .map(|l| MotLayer::new(config, l, adapters, seed, device))
                 .collect(),
@@ -203,27 +203,30 @@ impl InternVlaA1 {
     /// the vision tower's merged patches.
     fn embed_prefix(&self, obs: &Observation) -> (Tensor<3>, SegmentMask, super::vision::VisionFeatures) {
         let features = self.vision.forward(obs.pixel_values.clone(), &obs.image_grids);
-        let vocab = self.config.vocab_size as i64;
         let image = self.backbone.image_token_id as i64;
         let (b, len) = (obs.lang_tokens.len(), obs.lang_tokens[0].len());
-        let mut next_image = 0i64;
-        let index: Vec<i64> = obs
-            .lang_tokens
-            .iter()
-            .flatten()
-            .map(|&t| {
-                if t == image {
-                    next_image += 1;
-                    vocab + next_image - 1
-                } else {
-                    t
-                }
-            })
-            .collect();
+        let tokens = b * len;
+        // Rows of the prompt's own embeddings (image tokens look up row 0, replaced below),
+        // then the vision features after them: only these rows are gathered, never the
+        // whole vocabulary table, which may be stored narrower than the model computes.
+        let mut text_ids = Vec::with_capacity(tokens);
+        let mut index = Vec::with_capacity(tokens);
+        let mut next_image = tokens as i64;
+        for (position, &t) in obs.lang_tokens.iter().flatten().enumerate() {
+            if t == image {
+                text_ids.push(0);
+                index.push(next_image);
+                next_image += 1;
+            } else {
+                text_ids.push(t);
+                index.push(position as i64);
+            }
+        }
         let device = obs.pixel_values.device();
-        let table = Tensor::cat(vec![self.embed_tokens.val(), features.tokens.clone()], 0);
-        let ids = Tensor::<1, Int>::from_data(TensorData::new(index, [b * len]), &device);
-        let embeds = table.select(0, ids).reshape([b, len, self.config.und.hidden]);
+        let int = |values: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(values, [tokens]), &device);
+        let text = self.embed_tokens.val().select(0, int(text_ids)).cast(features.tokens.dtype());
+        let rows = Tensor::cat(vec![text, features.tokens.clone()], 0);
+        let embeds = rows.select(0, int(index)).reshape([b, len, self.config.und.hidden]);
         let mask = SegmentMask::new(obs.lang_masks.clone(), vec![false; len]);
         (embeds, mask, features)
     }
