@@ -3,14 +3,20 @@
 //! Redistribution"). `Π_r` is the truncated SVD (Eckart–Young optimal in Frobenius norm).
 //!
 //! The dense `d_out × d_in` matrix is never formed. With `U = [w_1 γ B_1 | … | w_n γ B_n]`
-//! and `V = [A_1; …; A_n]`, `Σ_i w_i ΔW_i = U V`:
+//! (`d_out × R`) and `V = [A_1; …; A_n]` (`R × d_in`), `Σ_i w_i ΔW_i = U V`, and with the
+//! polar factors `U = Q_u H_u`, `Vᵀ = Q_v H_v` (`H_u = (UᵀU)^½`, `H_v = (VVᵀ)^½`, both
+//! `R × R`; `Q_u`, `Q_v` orthonormal on their ranges):
 //!
-//! 1. thin QR `U = Q_u R_u` and `Vᵀ = Q_v R_v` (both tall, `Σ r_i` columns);
-//! 2. SVD of the small core `R_u R_vᵀ = X S Yᵀ`;
-//! 3. `Π_r = (Q_u X_r) S_r (Q_v Y_r)ᵀ`, returned as LoRA factors with the same γ:
-//!    `B = Q_u X_r √S_r / √γ`, `A = √S_r Y_rᵀ Q_vᵀ / √γ`, zero-padded to rank r.
+//! 1. the Gram matrices `UᵀU`, `VVᵀ` and their square roots (symmetric eigendecompositions);
+//! 2. the SVD of the small core `K = H_u H_v = X S Yᵀ`, so `UV = (Q_u X) S (Q_v Y)ᵀ`;
+//! 3. the singular vectors without forming `Q_u`, `Q_v` or inverting anything:
+//!    `Q_u x_k = U H_v y_k / s_k` and `Q_v y_k = Vᵀ H_u x_k / s_k`, so the LoRA factors
+//!    with the same γ are `B_k = U H_v y_k / √(s_k γ)` and `A_k = (Vᵀ H_u x_k)ᵀ / √(s_k γ)`,
+//!    zero-padded to rank r (a direction whose `s_k` is within round-off of zero,
+//!    `s_k ≤ 10⁻⁷ s_1`, is a padding slot).
 //!
-//! All in f64 on the host (faer).
+//! All in f64 on the host (faer): `2 d R²` for the Gram matrices and `2 d R r` for the
+//! factors, products of tall matrices only (no Householder QR, no explicit Q).
 
 use faer::Mat;
 
@@ -29,7 +35,7 @@ pub enum LowRankError {
     Empty,
     #[error("term {index}: factor shapes {a:?} and {b:?} do not form a d_out × d_in residual of the others")]
     Shape { index: usize, a: Vec<usize>, b: Vec<usize> },
-    #[error("SVD did not converge")]
+    #[error("an eigen- or singular value decomposition did not converge")]
     Svd,
 }
 
@@ -90,47 +96,58 @@ pub fn weighted_rank_projection(
         }
     }
     let total: usize = terms.iter().map(|(_, f)| f.rank()).sum();
-    // 1. stacked factors: U (d_out × R) carries the weights and γ, V (R × d_in)
-    let mut u = Mat::<f64>::zeros(d_out, total);
-    let mut vt = Mat::<f64>::zeros(d_in, total);
-    let mut col = 0;
+    // 1. stacked factors: U (d_out × R) carries the weights and γ, Vᵀ (d_in × R)
+    let mut columns = Vec::with_capacity(total);
     for (w, f) in terms {
-        let (a, b) = (to_mat(&f.a), to_mat(&f.b));
-        for k in 0..f.rank() {
-            for i in 0..d_out {
-                u[(i, col + k)] = w * gamma * b[(i, k)];
-            }
-            for j in 0..d_in {
-                vt[(j, col + k)] = a[(k, j)];
-            }
-        }
-        col += f.rank();
+        columns.extend((0..f.rank()).map(|k| (w * gamma, *f, k)));
     }
-    // 2. thin QR of both tall factors
-    let qr_u = u.qr();
-    let qr_v = vt.qr();
-    let (q_u, r_u) = (qr_u.compute_thin_Q(), qr_u.thin_R().to_owned());
-    let (q_v, r_v) = (qr_v.compute_thin_Q(), qr_v.thin_R().to_owned());
-    // 3. small core and its SVD
-    let core = &r_u * r_v.transpose();
-    let svd = core.thin_svd().map_err(|_| LowRankError::Svd)?;
+    let u = Mat::<f64>::from_fn(d_out, total, |i, c| {
+        let (scale, f, k) = columns[c];
+        scale * f.b.data[i * f.rank() + k] as f64
+    });
+    let vt = Mat::<f64>::from_fn(d_in, total, |j, c| {
+        let (_, f, k) = columns[c];
+        f.a.data[k * d_in + j] as f64
+    });
+    // 2. Gram matrices, their square roots, the small core and its SVD
+    let h_u = psd_sqrt(&(u.transpose() * &u))?;
+    let h_v = psd_sqrt(&(vt.transpose() * &vt))?;
+    let svd = (&h_u * &h_v).thin_svd().map_err(|_| LowRankError::Svd)?;
     let s = svd.S().column_vector();
     let keep = rank.min(s.nrows());
-    let left = &q_u * svd.U();
-    let right = &q_v * svd.V();
-    // 4. balanced split of √S between the factors, γ divided back out
+    let largest = if s.nrows() > 0 { s[0].max(0.0) } else { 0.0 };
+    // 3. s_k-scaled singular vectors of the kept directions only
+    let left = &u * (&h_v * svd.V().subcols(0, keep));
+    let right = &vt * (&h_u * svd.U().subcols(0, keep));
     let mut a = Mat::<f64>::zeros(rank, d_in);
     let mut b = Mat::<f64>::zeros(d_out, rank);
     for k in 0..keep {
-        let root = (s[k].max(0.0) / gamma).sqrt();
+        let resolved = s[k] > ROUND_OFF * largest; // false for NaN too
+        if !resolved {
+            continue;
+        }
+        let scale = 1.0 / (s[k] * gamma).sqrt();
         for i in 0..d_out {
-            b[(i, k)] = left[(i, k)] * root;
+            b[(i, k)] = left[(i, k)] * scale;
         }
         for j in 0..d_in {
-            a[(k, j)] = right[(j, k)] * root;
+            a[(k, j)] = right[(j, k)] * scale;
         }
     }
     Ok(LoraFactors { a: from_mat(&a), b: from_mat(&b) })
+}
+
+/// Singular values at most this fraction of the largest are round-off of a zero: the
+/// Gram route resolves `s_k` to about `√ε s_1`.
+const ROUND_OFF: f64 = 1e-7;
+
+/// The square root of a symmetric positive semi-definite matrix (negative round-off in its
+/// eigenvalues clamped to zero).
+fn psd_sqrt(gram: &Mat<f64>) -> Result<Mat<f64>, LowRankError> {
+    let eigen = gram.self_adjoint_eigen(faer::Side::Lower).map_err(|_| LowRankError::Svd)?;
+    let (p, lambda) = (eigen.U(), eigen.S().column_vector());
+    let scaled = Mat::<f64>::from_fn(p.nrows(), p.ncols(), |i, j| p[(i, j)] * lambda[j].max(0.0).sqrt());
+    Ok(&scaled * p.transpose())
 }
 
 #[cfg(test)]
@@ -161,7 +178,7 @@ mod tests {
     /// truncate to rank r. Same matrix, and the error equals the Eckart–Young bound
     /// `√(Σ_{i>r} σ_i²)`.
     #[test]
-    fn qr_svd_conversion_matches_dense_truncated_svd() {
+    fn factored_conversion_matches_dense_truncated_svd() {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let (r, d_in, d_out, gamma) = (3, 17, 11, 2.0);
         let experts: Vec<LoraFactors> = (0..4).map(|_| random_factors(&mut rng, r, d_in, d_out)).collect();
@@ -190,6 +207,40 @@ mod tests {
         let tail: f64 = (r..s.nrows()).map(|k| s[k] * s[k]).sum::<f64>().sqrt();
         let err = frob(&(&dense - &ours));
         assert!((err - tail).abs() / tail < 1e-5, "error {err} vs Eckart–Young bound {tail}");
+    }
+
+    /// At the shape of a real round (E = 8 experts of rank 16, so R = 128 ≫ r) the factored
+    /// route equals the dense truncated SVD, and freshly initialised experts (B = 0) give
+    /// zero factors, not NaN.
+    #[test]
+    fn eight_rank_16_experts_match_the_dense_route_and_zero_experts_give_zero() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (r, d_in, d_out, gamma) = (16, 160, 144, 2.0);
+        let experts: Vec<LoraFactors> = (0..8).map(|_| random_factors(&mut rng, r, d_in, d_out)).collect();
+        let terms: Vec<(f64, &LoraFactors)> =
+            experts.iter().enumerate().map(|(e, f)| ((e + 1) as f64 / 36.0, f)).collect();
+        let got = weighted_rank_projection(&terms, gamma, r).unwrap();
+        let mut dense = Mat::<f64>::zeros(d_out, d_in);
+        for (w, f) in &terms {
+            dense += f.dense(gamma) * *w;
+        }
+        let svd = dense.thin_svd().unwrap();
+        let s = svd.S().column_vector();
+        let mut truncated = Mat::<f64>::zeros(d_out, d_in);
+        for k in 0..r {
+            truncated += (svd.U().subcols(k, 1) * svd.V().subcols(k, 1).transpose()) * s[k];
+        }
+        let diff = frob(&(&got.dense(gamma) - &truncated)) / frob(&truncated);
+        assert!(diff < 1e-6, "relative difference to dense Π_r: {diff}");
+
+        let zero = |f: &LoraFactors| LoraFactors {
+            a: f.a.clone(),
+            b: HostTensor::new(f.b.shape.clone(), vec![0.0; f.b.numel()]),
+        };
+        let fresh: Vec<LoraFactors> = experts.iter().map(zero).collect();
+        let terms: Vec<(f64, &LoraFactors)> = fresh.iter().map(|f| (0.125, f)).collect();
+        let got = weighted_rank_projection(&terms, gamma, r).unwrap();
+        assert!(got.a.data.iter().chain(&got.b.data).all(|v| *v == 0.0));
     }
 
     /// A sum of rank lower than r is reproduced exactly and padded with zero rank slots.

@@ -12,6 +12,8 @@ use robofl_adapters::lowrank::{weighted_rank_projection, LoraFactors, LowRankErr
 use robofl_adapters::pcea::{uniform_weights, PceaWeights};
 use robofl_adapters::{ModulePath, Part, TensorMap};
 
+use rayon::prelude::*;
+
 use crate::slot::{expert_count, expert_modules, slot_factors};
 
 /// How experts are weighted into the global adapter.
@@ -82,6 +84,21 @@ fn factors(adapter: &TensorMap, module: ModulePath) -> Option<LoraFactors> {
     })
 }
 
+/// `convert(module)` for every module, spread over the cores (modules are independent),
+/// gathered in module order; the first failing module's error, in that order, is returned.
+fn per_module(
+    modules: Vec<ModulePath>,
+    convert: impl Fn(ModulePath) -> Result<LoraFactors, ConversionError> + Sync,
+) -> Result<TensorMap, ConversionError> {
+    let converted: Vec<Result<LoraFactors, ConversionError>> =
+        modules.par_iter().map(|m| convert(*m)).collect();
+    let mut out = TensorMap::new();
+    for (module, factors) in modules.into_iter().zip(converted) {
+        insert(&mut out, module, factors?);
+    }
+    Ok(out)
+}
+
 /// The global adapter (LoRA keys) from the server's expert banks.
 pub fn global_adapter(
     experts: &TensorMap,
@@ -90,8 +107,7 @@ pub fn global_adapter(
     weights: &ConversionWeights,
 ) -> Result<TensorMap, ConversionError> {
     check_names(experts, weights)?;
-    let mut out = TensorMap::new();
-    for module in expert_modules(experts) {
+    per_module(expert_modules(experts).into_iter().collect(), |module| {
         let missing = || ConversionError::Missing { module: module.to_string() };
         let count = expert_count(experts, module).ok_or_else(missing)?;
         let w = weights.for_module(module, count);
@@ -106,11 +122,9 @@ pub fn global_adapter(
             .map(|e| slot_factors(experts, module, e).ok_or_else(missing))
             .collect::<Result<_, _>>()?;
         let terms: Vec<(f64, &LoraFactors)> = w.iter().copied().zip(slots.iter()).collect();
-        let f = weighted_rank_projection(&terms, gamma, rank)
-            .map_err(|source| ConversionError::LowRank { module: module.to_string(), source })?;
-        insert(&mut out, module, f);
-    }
-    Ok(out)
+        weighted_rank_projection(&terms, gamma, rank)
+            .map_err(|source| ConversionError::LowRank { module: module.to_string(), source })
+    })
 }
 
 /// Client `slot`'s next starting adapter: `Π_r(½ ΔW^srv_k + ½ ΔW^glob)` per module.
@@ -121,16 +135,13 @@ pub fn personalized_adapter(
     gamma: f64,
     rank: usize,
 ) -> Result<TensorMap, ConversionError> {
-    let mut out = TensorMap::new();
-    for module in expert_modules(experts) {
+    per_module(expert_modules(experts).into_iter().collect(), |module| {
         let missing = || ConversionError::Missing { module: module.to_string() };
         let own = slot_factors(experts, module, slot).ok_or_else(missing)?;
         let glob = factors(global, module).ok_or_else(missing)?;
-        let f = weighted_rank_projection(&[(0.5, &own), (0.5, &glob)], gamma, rank)
-            .map_err(|source| ConversionError::LowRank { module: module.to_string(), source })?;
-        insert(&mut out, module, f);
-    }
-    Ok(out)
+        weighted_rank_projection(&[(0.5, &own), (0.5, &glob)], gamma, rank)
+            .map_err(|source| ConversionError::LowRank { module: module.to_string(), source })
+    })
 }
 
 /// The whole conversion of one round: the global adapter, then every slot's
