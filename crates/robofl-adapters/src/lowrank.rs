@@ -174,6 +174,23 @@ mod tests {
         s.sqrt()
     }
 
+    /// The dense reference: `Σ w_e γ B_e A_e` formed, its rank-r truncation by SVD, and its
+    /// singular values.
+    fn dense_route(terms: &[(f64, &LoraFactors)], gamma: f64, r: usize) -> (Mat<f64>, Mat<f64>, Vec<f64>) {
+        let (d_in, d_out) = (terms[0].1.d_in(), terms[0].1.d_out());
+        let mut dense = Mat::<f64>::zeros(d_out, d_in);
+        for (w, f) in terms {
+            dense += f.dense(gamma) * *w;
+        }
+        let svd = dense.thin_svd().unwrap();
+        let s: Vec<f64> = (0..svd.S().column_vector().nrows()).map(|k| svd.S().column_vector()[k]).collect();
+        let mut truncated = Mat::<f64>::zeros(d_out, d_in);
+        for (k, sk) in s.iter().enumerate().take(r) {
+            truncated += (svd.U().subcols(k, 1) * svd.V().subcols(k, 1).transpose()) * *sk;
+        }
+        (dense, truncated, s)
+    }
+
     /// Compared with the dense reference: form Σ w_e γ B_e A_e, take its full SVD,
     /// truncate to rank r. Same matrix, and the error equals the Eckart–Young bound
     /// `√(Σ_{i>r} σ_i²)`.
@@ -187,24 +204,11 @@ mod tests {
         let got = weighted_rank_projection(&terms, gamma, r).unwrap();
         assert_eq!((got.rank(), got.d_in(), got.d_out()), (r, d_in, d_out));
 
-        let mut dense = Mat::<f64>::zeros(d_out, d_in);
-        for (w, f) in &terms {
-            dense += f.dense(gamma) * *w;
-        }
-        let svd = dense.svd().unwrap();
-        let s = svd.S().column_vector();
-        let mut truncated = Mat::<f64>::zeros(d_out, d_in);
-        for k in 0..r {
-            for i in 0..d_out {
-                for j in 0..d_in {
-                    truncated[(i, j)] += svd.U()[(i, k)] * s[k] * svd.V()[(j, k)];
-                }
-            }
-        }
+        let (dense, truncated, s) = dense_route(&terms, gamma, r);
         let ours = got.dense(gamma);
         let diff = frob(&(&ours - &truncated)) / frob(&truncated);
         assert!(diff < 1e-5, "relative difference to dense Π_r: {diff}");
-        let tail: f64 = (r..s.nrows()).map(|k| s[k] * s[k]).sum::<f64>().sqrt();
+        let tail: f64 = s[r..].iter().map(|v| v * v).sum::<f64>().sqrt();
         let err = frob(&(&dense - &ours));
         assert!((err - tail).abs() / tail < 1e-5, "error {err} vs Eckart–Young bound {tail}");
     }
@@ -220,16 +224,7 @@ mod tests {
         let terms: Vec<(f64, &LoraFactors)> =
             experts.iter().enumerate().map(|(e, f)| ((e + 1) as f64 / 36.0, f)).collect();
         let got = weighted_rank_projection(&terms, gamma, r).unwrap();
-        let mut dense = Mat::<f64>::zeros(d_out, d_in);
-        for (w, f) in &terms {
-            dense += f.dense(gamma) * *w;
-        }
-        let svd = dense.thin_svd().unwrap();
-        let s = svd.S().column_vector();
-        let mut truncated = Mat::<f64>::zeros(d_out, d_in);
-        for k in 0..r {
-            truncated += (svd.U().subcols(k, 1) * svd.V().subcols(k, 1).transpose()) * s[k];
-        }
+        let (_, truncated, _) = dense_route(&terms, gamma, r);
         let diff = frob(&(&got.dense(gamma) - &truncated)) / frob(&truncated);
         assert!(diff < 1e-6, "relative difference to dense Π_r: {diff}");
 
