@@ -3,8 +3,8 @@
 //! A directory holds `model.safetensors`, or shards listed by
 //! `model.safetensors.index.json` (`weight_map`: name → shard file). Tensors may be F32,
 //! BF16 or F16; they are widened to f32, or, with [`BaseStorage::Bf16`], the projection
-//! matrices and the token table that the checkpoint stores in bf16 stay bf16. Names map to ours through [`super::names`]. Of
-//! the Cosmos tokenizer, the encoder's tensors
+//! matrices and the token table that the checkpoint stores in bf16 stay bf16. Names map
+//! to ours through [`super::names`]. Of the Cosmos tokenizer, the encoder's tensors
 //! (`model.cosmos._enc_model.…`) are loaded when the config has `[backbone.cosmos]` and
 //! read past otherwise; the decoder's are always read past.
 
