@@ -241,6 +241,24 @@ impl AdamW {
     }
 }
 
+/// `replace` applied to the tensor's value off the autodiff graph, returned as a fresh
+/// leaf with the autodiff association and gradient requirement the tensor had: what
+/// rewriting a parameter's value (an optimizer update, a narrower storage dtype) needs.
+pub fn replace_leaf<const D: usize>(
+    tensor: Tensor<D>,
+    replace: impl FnOnce(Tensor<D>) -> Tensor<D>,
+) -> Tensor<D> {
+    let (autodiff, required) = (tensor.is_autodiff(), tensor.is_require_grad());
+    let mut fresh = replace(tensor.inner());
+    if autodiff {
+        fresh = Tensor::from_inner(fresh);
+    }
+    if required {
+        fresh = fresh.require_grad();
+    }
+    fresh
+}
+
 struct Updater<'a> {
     opt: &'a mut AdamW,
     grads: GradientsParams,
@@ -262,36 +280,30 @@ impl ModuleMapper for Updater<'_> {
         let c = &self.opt.config;
         let shape = tensor.dims();
         let n: usize = shape.iter().product();
-        let autodiff = tensor.is_autodiff();
-        let required = tensor.is_require_grad();
-        // A parameter held narrower than f32 (a bf16 base under `TrainScope::Full`) is
-        // updated in f32 and rounded back once.
-        let stored = tensor.dtype();
-        let p = tensor.inner().reshape([n]).cast(DType::F32);
-        let g = grad.inner().reshape([n]).mul_scalar(self.clip);
-        let device = p.device();
-        let entry = self.opt.state.entry(self.path.key()).or_insert_with(|| Moments {
-            step: 0,
-            exp_avg: Tensor::zeros([n], &device),
-            exp_avg_sq: Tensor::zeros([n], &device),
+        let updated = replace_leaf(tensor, |value| {
+            // A parameter held narrower than f32 (a bf16 base under `TrainScope::Full`) is
+            // updated in f32 and rounded back once.
+            let stored = value.dtype();
+            let p = value.reshape([n]).cast(DType::F32);
+            let g = grad.inner().reshape([n]).mul_scalar(self.clip);
+            let device = p.device();
+            let entry = self.opt.state.entry(self.path.key()).or_insert_with(|| Moments {
+                step: 0,
+                exp_avg: Tensor::zeros([n], &device),
+                exp_avg_sq: Tensor::zeros([n], &device),
+            });
+            entry.step += 1;
+            let (b1, b2) = (c.beta1, c.beta2);
+            entry.exp_avg = entry.exp_avg.clone().mul_scalar(b1) + g.clone().mul_scalar(1.0 - b1);
+            entry.exp_avg_sq = entry.exp_avg_sq.clone().mul_scalar(b2) + g.square().mul_scalar(1.0 - b2);
+            let bc1 = 1.0 - b1.powi(entry.step as i32);
+            let bc2 = 1.0 - b2.powi(entry.step as i32);
+            // p ← p − lr·wd·p, then p ← p − (lr / bc1) · m / (√v / √bc2 + eps)
+            let decayed = p.mul_scalar(1.0 - self.lr * c.weight_decay);
+            let denom = entry.exp_avg_sq.clone().sqrt().div_scalar(bc2.sqrt()).add_scalar(c.eps);
+            let updated = decayed - (entry.exp_avg.clone() / denom).mul_scalar(self.lr / bc1);
+            updated.reshape(shape).cast(stored)
         });
-        entry.step += 1;
-        let (b1, b2) = (c.beta1, c.beta2);
-        entry.exp_avg = entry.exp_avg.clone().mul_scalar(b1) + g.clone().mul_scalar(1.0 - b1);
-        entry.exp_avg_sq = entry.exp_avg_sq.clone().mul_scalar(b2) + g.square().mul_scalar(1.0 - b2);
-        let bc1 = 1.0 - b1.powi(entry.step as i32);
-        let bc2 = 1.0 - b2.powi(entry.step as i32);
-        // p ← p − lr·wd·p, then p ← p − (lr / bc1) · m / (√v / √bc2 + eps)
-        let decayed = p.mul_scalar(1.0 - self.lr * c.weight_decay);
-        let denom = entry.exp_avg_sq.clone().sqrt().div_scalar(bc2.sqrt()).add_scalar(c.eps);
-        let updated = decayed - (entry.exp_avg.clone() / denom).mul_scalar(self.lr / bc1);
-        let mut updated: Tensor<D> = updated.reshape(shape).cast(stored);
-        if autodiff {
-            updated = Tensor::from_inner(updated);
-        }
-        if required {
-            updated = updated.require_grad();
-        }
         Param::from_mapped_value(id, updated, mapper)
     }
 }

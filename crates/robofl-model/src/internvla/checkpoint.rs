@@ -18,9 +18,10 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use super::names::TIED_EMBEDDING;
 pub use super::names::{destination, upstream_name, Destination};
+use super::storage::keep_in_bf16;
+pub use super::storage::BaseStorage;
 use super::InternVlaA1;
 use crate::config::ModelConfig;
-use crate::TrainScope;
 
 pub const SINGLE_FILE: &str = "model.safetensors";
 pub const INDEX_FILE: &str = "model.safetensors.index.json";
@@ -262,39 +263,6 @@ pub fn check(config: &ModelConfig, dir: &Path) -> Result<(), CheckpointError> {
     check_files(&expected_shapes(config), dir, &shard_files(dir)?)
 }
 
-/// How the loaded frozen base is held in memory.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum BaseStorage {
-    /// Every tensor widened to f32: the fastest on CPU, and what parity runs.
-    #[default]
-    F32,
-    /// The projection matrices and the token table that the checkpoint stores in bf16
-    /// are kept in bf16 (exactly the checkpoint's values) and widened for each product,
-    /// so results are those of [`BaseStorage::F32`] with about half the resident base.
-    /// Norms, convolutions, biases, adapters and the action head stay f32.
-    Bf16,
-}
-
-impl BaseStorage {
-    pub fn name(self) -> &'static str {
-        match self {
-            BaseStorage::F32 => "f32",
-            BaseStorage::Bf16 => "bf16",
-        }
-    }
-}
-
-impl std::str::FromStr for BaseStorage {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "f32" => Ok(BaseStorage::F32),
-            "bf16" => Ok(BaseStorage::Bf16),
-            other => Err(format!("'{other}' is no base storage; choose f32 or bf16")),
-        }
-    }
-}
-
 /// [`load_stored`] with every tensor widened to f32.
 pub fn load(model: InternVlaA1, dir: &Path) -> Result<InternVlaA1, CheckpointError> {
     load_stored(model, dir, BaseStorage::F32)
@@ -450,51 +418,6 @@ fn check_files(
 /// flattening is our linear map (same leading dimension, or the 4-D transposed kernel).
 fn compatible(found: &[usize], want: &[usize]) -> bool {
     found == want || (found.len() > want.len() && found.first() == want.first())
-}
-
-/// The frozen base parameters among `keys` that only ever enter a product through
-/// [`robofl_adapters::Dense::forward`] or the token lookup, which widen them, cast to bf16;
-/// any other parameter stays as it is.
-fn keep_in_bf16(model: InternVlaA1, keys: &BTreeSet<String>) -> InternVlaA1 {
-    use burn::module::{Module, ModuleMapper, Param};
-    use burn::tensor::{DType, Tensor};
-    struct Narrower<'a> {
-        path: Vec<String>,
-        containers: Vec<String>,
-        keys: &'a BTreeSet<String>,
-    }
-    impl ModuleMapper for Narrower<'_> {
-        fn enter_module(&mut self, name: &str, container_type: &str) {
-            self.path.push(name.to_string());
-            self.containers.push(container_type.to_string());
-        }
-        fn exit_module(&mut self, _: &str, _: &str) {
-            self.path.pop();
-            self.containers.pop();
-        }
-        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-            let key = self.path.join(".");
-            let dense_weight = self.containers.last().is_some_and(|c| c == "Struct:Dense")
-                && self.path.last().is_some_and(|p| p == "weight");
-            // The action head trains in federated rounds: it stays f32.
-            let frozen = !TrainScope::AdaptersAndHead.trains(&key);
-            if D == 2 && frozen && (dense_weight || key == "embed_tokens") && self.keys.contains(&key) {
-                // Cast off the graph, so the narrowed tensor is a leaf again on an autodiff device.
-                param.map(|t| {
-                    let (autodiff, tracked) = (t.is_autodiff(), t.is_require_grad());
-                    let narrowed = t.without_autodiff().cast(DType::BF16);
-                    match (autodiff, tracked) {
-                        (false, _) => narrowed,
-                        (true, false) => narrowed.autodiff(),
-                        (true, true) => narrowed.autodiff().require_grad(),
-                    }
-                })
-            } else {
-                param
-            }
-        }
-    }
-    model.map(&mut Narrower { path: Vec::new(), containers: Vec::new(), keys })
 }
 
 fn header_shapes(file: &Path) -> Result<Vec<(String, Vec<usize>)>, CheckpointError> {

@@ -12,7 +12,7 @@
 //! - [`model`]: embeddings of the three paths, the training forward with both losses, and
 //!   prefix-cached sampling; the joint layers are [`crate::mot::MotLayer`] with QK-norm;
 //! - [`checkpoint`]: upstream checkpoint directories; [`names`]: the one parameter-name
-//!   mapping;
+//!   mapping; [`storage`]: f32 or bf16 storage of the loaded base;
 //! - [`parity`]: the named intermediates `robofl parity` writes;
 //! - [`peft`]: PEFT LoRA adapters both ways, in upstream module names;
 //! - [`prompt`]: the prefix prompt (image blocks per view, the task text through Qwen's
@@ -33,6 +33,7 @@ pub mod peft;
 pub mod processor;
 pub mod prompt;
 pub mod rope;
+pub mod storage;
 pub mod vision;
 
 pub use config::{BackboneConfig, VisionConfig};
