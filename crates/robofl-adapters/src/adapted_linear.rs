@@ -151,9 +151,14 @@ impl AdaptedLinear {
             delta = delta + lora.delta(rows.clone(), ctx);
         }
         if let Some(bank) = &self.experts {
-            let (d, route) = bank.delta(rows, ctx);
+            let (d, route) = bank.delta(rows, self.path, ctx);
             let e = route.probs.dims()[1];
-            ctx.record_route(self.path, route.probs.reshape([b, t, e]), route.active.reshape([b, t, e]));
+            ctx.record_route(
+                self.path,
+                route.probs.reshape([b, t, e]),
+                route.active.reshape([b, t, e]),
+                route.weights.reshape([b, t, e]),
+            );
             delta = delta + d;
         }
         base + delta.reshape([b, t, self.d_out()])

@@ -5,7 +5,23 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::module_path::ModulePath;
+use crate::module_path::{ModulePath, PathKind};
+
+/// A probe's intervention on the routing of one path (paper, "Routing Coupling and
+/// Intervention"): the router still computes and records its own dense distribution `p`;
+/// the experts are then mixed with the intervened weights instead of `p`'s top-k.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RouteIntervention {
+    /// Every expert of the bank mixed with weight 1/E (the flat distribution, whose top-k
+    /// would be a tie, keeps all E).
+    Uniform,
+    /// Each token's `p` with its expert entries permuted at random (ForwardContext's
+    /// RNG), then top-k renormalised as usual.
+    Scrambled,
+    /// Every token sent to this one expert slot with weight 1 (the oracle and
+    /// wrong-expert controls of the routing diagnostics).
+    Expert(usize),
+}
 
 /// Dense (pre-top-k) router probabilities of one expert bank in one forward.
 #[derive(Clone, Debug)]
@@ -17,6 +33,9 @@ pub struct RouteRecord {
     /// 1 where the token used the expert (after top-k, and the expert gate if any), same
     /// shape, no gradient.
     pub active: Tensor<3>,
+    /// The mixing weights π the experts were combined with (a probe's intervention
+    /// included), same shape.
+    pub weights: Tensor<3>,
 }
 
 pub struct ForwardContext {
@@ -29,6 +48,9 @@ pub struct ForwardContext {
     /// prefix is computed once per inference call.
     pub prefix_passes: usize,
     pub suffix_passes: usize,
+    /// Probes only: the intervention applied to the expert banks of one path (`None` as
+    /// the path: of every path).
+    pub intervention: Option<(Option<PathKind>, RouteIntervention)>,
 }
 
 impl ForwardContext {
@@ -47,6 +69,7 @@ impl ForwardContext {
             routes: Vec::new(),
             prefix_passes: 0,
             suffix_passes: 0,
+            intervention: None,
         }
     }
 
@@ -65,7 +88,24 @@ impl ForwardContext {
         x * Tensor::<D>::from_data(TensorData::new(mask, shape), &device)
     }
 
-    pub fn record_route(&mut self, module: ModulePath, probs: Tensor<3>, active: Tensor<3>) {
-        self.routes.push(RouteRecord { module, probs, active });
+    /// The intervention that applies to an expert bank of `module`, if any.
+    pub fn intervention_for(&self, module: ModulePath) -> Option<RouteIntervention> {
+        self.intervention.filter(|(path, _)| path.is_none_or(|p| p == module.path())).map(|(_, i)| i)
+    }
+
+    /// A uniform `[0, 1)` value from the forward's RNG (scrambling draws its permutations
+    /// from it).
+    pub fn uniform_draw(&mut self) -> f32 {
+        self.rng.gen::<f32>()
+    }
+
+    pub fn record_route(
+        &mut self,
+        module: ModulePath,
+        probs: Tensor<3>,
+        active: Tensor<3>,
+        weights: Tensor<3>,
+    ) {
+        self.routes.push(RouteRecord { module, probs, active, weights });
     }
 }

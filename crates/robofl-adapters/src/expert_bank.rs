@@ -6,13 +6,14 @@
 //! client `e`'s upload there.
 
 use burn::module::{Module, Param};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::{
-    context::ForwardContext,
+    context::{ForwardContext, RouteIntervention},
     init,
     lora::LoraConfig,
-    router::{Router, RouterOutput, RoutingConfig},
+    module_path::ModulePath,
+    router::{top_k_gated, Router, RouterOutput, RoutingConfig},
 };
 
 #[derive(Module, Debug)]
@@ -55,12 +56,22 @@ impl ExpertBank {
     }
 
     /// `(γ Σ_e π_e B_e A_e dropout(z), route)` for rows `z: (N, d_in)`; the route holds
-    /// the dense router probabilities and which experts each row used.
-    pub fn delta(&self, z: Tensor<2>, ctx: &mut ForwardContext) -> (Tensor<2>, RouterOutput) {
+    /// the dense router probabilities and which experts each row used. A probe's
+    /// intervention on `module`'s path replaces π (never the recorded probabilities).
+    pub fn delta(
+        &self,
+        z: Tensor<2>,
+        module: ModulePath,
+        ctx: &mut ForwardContext,
+    ) -> (Tensor<2>, RouterOutput) {
         let [e, r, d_in] = self.lora_a.val().dims();
         let d_out = self.lora_b.val().dims()[1];
         let n = z.dims()[0];
-        let route = self.router.forward(z.clone());
+        let mut route = self.router.forward(z.clone());
+        if let Some(intervention) = ctx.intervention_for(module) {
+            let (weights, active) = intervened_weights(&route.probs, intervention, self.router.top_k, ctx);
+            (route.weights, route.active) = (weights, active);
+        }
         let z = ctx.dropout(z, self.dropout);
         // 1. every expert's A at once: (N, d_in) x (d_in, E·r) -> (N, E, r)
         let a_all = self.lora_a.val().reshape([e * r, d_in]).transpose();
@@ -71,5 +82,46 @@ impl ExpertBank {
         let b_all = self.lora_b.val().swap_dims(1, 2).reshape([e * r, d_out]);
         let delta = h.reshape([n, e * r]).matmul(b_all).mul_scalar(self.scale);
         (delta, route)
+    }
+}
+
+/// π and its mask under a probe's intervention, from the router's dense `probs: (N, E)`.
+fn intervened_weights(
+    probs: &Tensor<2>,
+    intervention: RouteIntervention,
+    top_k: usize,
+    ctx: &mut ForwardContext,
+) -> (Tensor<2>, Tensor<2>) {
+    let [n, e] = probs.dims();
+    let device = probs.device();
+    let table = |values: Vec<f32>| Tensor::<2>::from_data(TensorData::new(values, [n, e]), &device);
+    match intervention {
+        RouteIntervention::Uniform => {
+            (Tensor::ones([n, e], &device).div_scalar(e as f32), Tensor::ones([n, e], &device))
+        }
+        RouteIntervention::Expert(slot) => {
+            let one_hot: Vec<f32> = (0..n * e).map(|i| if i % e == slot { 1.0 } else { 0.0 }).collect();
+            (table(one_hot.clone()), table(one_hot))
+        }
+        RouteIntervention::Scrambled => {
+            let p: Vec<f32> = probs
+                .clone()
+                .detach()
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .expect("f32 probabilities");
+            let mut scrambled = Vec::with_capacity(n * e);
+            for row in p.chunks(e) {
+                // Fisher–Yates from the forward's RNG
+                let mut order: Vec<usize> = (0..e).collect();
+                for i in (1..e).rev() {
+                    let j = ((ctx.uniform_draw() * (i + 1) as f32) as usize).min(i);
+                    order.swap(i, j);
+                }
+                scrambled.extend(order.iter().map(|&j| row[j]));
+            }
+            top_k_gated(table(scrambled), top_k)
+        }
     }
 }

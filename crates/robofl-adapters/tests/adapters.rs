@@ -310,3 +310,73 @@ fn safetensors_bytes_are_deterministic_and_read_back() {
     assert_eq!(back["b.weight"].data, tensors["b.weight"].data);
     assert_eq!(back["a.bias"].shape, vec![3]);
 }
+
+/// A bank of three experts with fixed factors on `layers.0.act.mlp.up_proj`, and the same
+/// module carrying expert `e` alone as a plain LoRA.
+fn probe_bank(d: &Device) -> (AdaptedLinear, Vec<AdaptedLinear>) {
+    let lora = LoraConfig { rank: 2, alpha: 4.0, dropout: 0.0 };
+    let kind = AdapterKind::Experts { lora: lora.clone(), experts: 3, top_k: 2, gating: Gating::TopK };
+    let path = module("layers.0.act.mlp.up_proj");
+    let mut bank = AdaptedLinear::new(path, 3, 2, false, &kind, 1, d);
+    bank.base.weight = Param::from_tensor(t2(&[0.1, 0.2, 0.3, -0.3, 0.1, 0.0], [2, 3], d));
+    let a = [0.1, 0.0, -0.2, 0.3, 0.1, 0.0, 0.0, 0.2, 0.1, -0.1, 0.0, 0.4, 0.2, -0.3, 0.0, 0.0, 0.1, 0.1];
+    let b = [1.0, 0.5, 0.0, -1.0, 0.5, 0.5, 1.0, 0.0, -1.0, 0.0, 0.5, 2.0];
+    let experts = bank.experts.as_mut().unwrap();
+    experts.lora_a = Param::from_tensor(t3(&a, [3, 2, 3], d));
+    experts.lora_b = Param::from_tensor(t3(&b, [3, 2, 2], d));
+    experts.router.weight =
+        Param::from_tensor(t2(&[0.2, -0.1, 0.3, 0.0, 0.4, -0.2, -0.3, 0.1, 0.1], [3, 3], d));
+    let singles = (0..3)
+        .map(|e| {
+            let mut single = AdaptedLinear::new(path, 3, 2, false, &AdapterKind::Lora(lora.clone()), 1, d);
+            single.base.weight = bank.base.weight.clone();
+            let one = single.lora.as_mut().unwrap();
+            one.lora_a = Param::from_tensor(t2(&a[e * 6..e * 6 + 6], [2, 3], d));
+            one.lora_b = Param::from_tensor(t2(&b[e * 4..e * 4 + 4], [2, 2], d));
+            single
+        })
+        .collect();
+    (bank, singles)
+}
+
+/// The probes' interventions replace the mixing weights of the banks of one path only, and
+/// never the probabilities the router records.
+#[test]
+fn route_interventions_mix_the_experts_as_they_say() {
+    use robofl_adapters::{PathKind, RouteIntervention};
+    let d = Device::flex();
+    let (bank, singles) = probe_bank(&d);
+    let z = t3(&[0.5, -1.0, 2.0, 1.5, 0.25, -0.5, -0.2, 0.7, 0.1], [1, 3, 3], &d);
+    let run = |intervention: Option<(Option<PathKind>, RouteIntervention)>| {
+        let mut ctx = ForwardContext::eval();
+        ctx.intervention = intervention;
+        let h = values(bank.forward(z.clone(), &mut ctx));
+        (h, values(ctx.routes[0].probs.clone()))
+    };
+    let (routed, probs) = run(None);
+    let wide = |v: Vec<f32>| v.into_iter().map(f64::from).collect::<Vec<f64>>();
+    let single: Vec<Vec<f64>> =
+        singles.iter().map(|s| wide(values(s.forward(z.clone(), &mut ForwardContext::eval())))).collect();
+    for (e, alone) in single.iter().enumerate() {
+        let (h, p) = run(Some((Some(PathKind::Act), RouteIntervention::Expert(e))));
+        assert_close(&h, alone, 1e-6);
+        assert_close(&p, &wide(probs.clone()), 0.0);
+    }
+    // Uniform: the mean of the three single-expert outputs (the base is common).
+    let mean: Vec<f64> =
+        (0..single[0].len()).map(|i| single.iter().map(|s| s[i]).sum::<f64>() / 3.0).collect();
+    assert_close(&run(Some((None, RouteIntervention::Uniform))).0, &mean, 1e-6);
+    // An intervention on another path leaves this bank routed as usual.
+    assert_close(&run(Some((Some(PathKind::Und), RouteIntervention::Uniform))).0, &wide(routed), 0.0);
+    // Scrambled: each token mixes with the top-2 of a permutation of its own p; over many
+    // draws each token meets several different mixes, all from its own probabilities.
+    let mut ctx = ForwardContext::train(7);
+    ctx.intervention = Some((None, RouteIntervention::Scrambled));
+    ctx.training = false;
+    let mut outputs = std::collections::BTreeSet::new();
+    for _ in 0..12 {
+        let h = values(bank.forward(z.clone(), &mut ctx));
+        outputs.insert(h.iter().map(|v| (v * 1e6).round() as i64).collect::<Vec<_>>());
+    }
+    assert!(outputs.len() > 1, "scrambling draws different permutations");
+}

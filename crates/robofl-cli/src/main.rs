@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand};
 mod commands;
 
 use commands::{
-    certs, client, comm, convert, dataset, evaluate, parity, peft, serve, server, simulation, training,
+    certs, client, comm, convert, dataset, evaluate, parity, peft, probe, serve, server, simulation, training,
 };
 
 #[derive(Parser)]
@@ -55,6 +55,8 @@ enum Command {
     Export(peft::ExportArgs),
     /// Read a PEFT LoRA adapter made for upstream InternVLA-A1 into a robofl adapter file.
     Import(peft::ImportArgs),
+    /// What a run's server MoE routers do: expert usage by task owner per layer and path.
+    Probe(probe::ProbeArgs),
     /// Look into a LeRobot dataset: `info` (features, codecs, episodes, tasks) and
     /// `frames` (an episode's camera frames as PNG, as the reader decodes them).
     Dataset(dataset::DatasetArgs),
@@ -96,5 +98,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Parity(args) => parity::parity(args),
         Command::Export(args) => peft::export(args),
         Command::Import(args) => peft::import(args),
+        Command::Probe(args) => probe::probe(args),
     }
 }

@@ -29,8 +29,13 @@ fn mutated(section: &str, key: &str, value: &str) -> String {
     let mut text = lines.join("\n");
     if !found {
         // Keys the smoke config leaves at their defaults are appended to their section.
+        // A section it lacks is appended whole.
         let header = format!("[{section}]\n");
-        text = text.replacen(&header, &format!("{header}{key} = {value}\n"), 1);
+        if text.contains(&header) {
+            text = text.replacen(&header, &format!("{header}{key} = {value}\n"), 1);
+        } else {
+            text = format!("{text}\n{header}{key} = {value}\n");
+        }
     }
     text
 }
@@ -81,6 +86,9 @@ fn every_bad_config_value_is_refused_by_key_and_nothing_is_written() {
         ("routing", "top_k", "0", "routing.top_k"),
         ("routing", "top_k", "9", "routing.top_k"),
         ("routing", "lambda_aux", "nan", "routing.lambda_aux"),
+        ("routing", "router_lr_scale", "0.0", "routing.router_lr_scale"),
+        ("routing", "router_lr_scale", "nan", "routing.router_lr_scale"),
+        ("mosaic", "router_warmup_steps", "-1", "router_warmup_steps"),
         ("fedmoe", "client_experts", "9", "fedmoe.client_experts"),
         ("", "model", "\"no-such-model\"", "no-such-model"),
         ("", "manifest", "\"no-such-manifest\"", "no-such-manifest"),
@@ -140,6 +148,9 @@ fn every_bad_flag_is_refused_by_name() {
         (&["server", "--method", "robofl", "--insecure", "--deadline", "0"], "--deadline"),
         (&["server", "--method", "robofl", "--insecure", "--min-participants", "0"], "--min-participants"),
         (&["server", "--method", "robofl", "--insecure", "--min-participants", "9"], "--min-participants"),
+        (&["probe", &none, "--episodes", "0"], "--episodes"),
+        (&["probe", &none, "--stride", "0"], "--stride"),
+        (&["probe", &none], &none),
     ];
     for (args, flag) in cases {
         refused(args, &[flag]);

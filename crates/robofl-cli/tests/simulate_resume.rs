@@ -83,4 +83,36 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(stderr.contains("config.json") && stderr.contains("different config"), "{stderr}");
+
+    // The finished run's server routers can be probed; a method without them is refused.
+    let probe = |extra: &[&str]| robofl().arg("probe").arg(&whole).args(extra).output().unwrap();
+    let report_dir = dir.path().join("probe");
+    let o = probe(&["--episodes", "1", "--stride", "8", "--out", &report_dir.display().to_string()]);
+    let report = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(report.contains("mosaic-fard-pcea, round 3: routing by owner"), "{report}");
+    for row in [
+        "| layers.1.act |",
+        "| client 0 ",
+        "| server: ",
+        "Action loss with every bank forced",
+        "| instruction-swap |",
+        "| uniform-action-router |",
+        "| scrambled-action-router |",
+        "| 3 |",
+        "PCEA's per-module weights",
+    ] {
+        assert!(report.contains(row), "no '{row}' in {report}");
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report_dir.join("probe.json")).unwrap()).unwrap();
+    assert_eq!(json["mosaic-fard-pcea"]["rounds"].as_array().unwrap().len(), 3, "one entry per round");
+    let png = image::open(report_dir.join("routing_mosaic-fard-pcea.png")).unwrap();
+    assert!(png.width() > 0 && png.height() > 0);
+    assert!(std::fs::read_to_string(report_dir.join("probe.md"))
+        .unwrap()
+        .contains("routing_mosaic-fard-pcea.png"));
+    let o = probe(&["--methods", "fedavg"]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("--methods") && stderr.contains("fedavg"), "{stderr}");
 }

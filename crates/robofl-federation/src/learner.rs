@@ -164,6 +164,20 @@ impl Learner {
         Ok(())
     }
 
+    /// `steps` optimizer steps that update the selection routers alone (experts, head and
+    /// their moments untouched); otherwise as [`Learner::train`].
+    pub fn train_routers(
+        &mut self,
+        steps: usize,
+        seed: u64,
+        objective: &mut dyn Objective,
+    ) -> Result<Vec<StepLog>, NonFinite> {
+        self.optimizer.routers_only = true;
+        let logs = self.train(steps, seed, objective);
+        self.optimizer.routers_only = false;
+        logs
+    }
+
     /// `steps` optimizer steps; a non-finite loss, gradient or learning rate stops them.
     pub fn train(
         &mut self,

@@ -44,6 +44,11 @@ pub struct MosaicConfig {
     pub lambda_fard: f32,
     /// Rounds of λ_FARD warm-up.
     pub fard_warmup_rounds: usize,
+    /// Of each round's server steps, how many first train the routers alone (experts and
+    /// head held): the routers learn which installed expert serves which tokens before
+    /// the joint refinement can blur the experts' task identity. 0 is the paper's
+    /// schedule.
+    pub router_warmup_steps: usize,
 }
 
 impl Default for MosaicConfig {
@@ -55,6 +60,7 @@ impl Default for MosaicConfig {
             lambda_aux: LAMBDA_AUX,
             lambda_fard: LAMBDA_FARD,
             fard_warmup_rounds: FARD_WARMUP_ROUNDS,
+            router_warmup_steps: 0,
         }
     }
 }
@@ -157,11 +163,17 @@ impl Strategy for Mosaic {
             usage: None,
             routing: Some(RoutingStats::default()),
         };
+        let failed =
+            |source| FederationError::Training { who: format!("round {round} server refinement"), source };
+        let warmup = self.config.router_warmup_steps.min(self.server_steps);
+        if warmup > 0 {
+            let seed = derive_seed(self.seed, &format!("server/round{round}/routers"));
+            report.server_logs = self.server.train_routers(warmup, seed, &mut objective).map_err(failed)?;
+        }
         let seed = derive_seed(self.seed, &format!("server/round{round}"));
-        report.server_logs =
-            self.server.train(self.server_steps, seed, &mut objective).map_err(|source| {
-                FederationError::Training { who: format!("round {round} server refinement"), source }
-            })?;
+        report
+            .server_logs
+            .extend(self.server.train(self.server_steps - warmup, seed, &mut objective).map_err(failed)?);
         if let Some(stats) = objective.routing.take() {
             let summary = stats.summary();
             let entropy: BTreeMap<&String, f64> = summary.iter().map(|(k, (_, h))| (k, *h)).collect();

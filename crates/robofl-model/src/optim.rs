@@ -55,6 +55,9 @@ pub struct OptimConfig {
     /// Step at which the cosine decay reaches `final_lr` (counted from step 0, warmup
     /// included).
     pub decay_steps: usize,
+    /// Learning-rate multiplier of the selection routers (parameters under a `router`
+    /// module): 1 trains them at the experts' rate.
+    pub router_lr_scale: f64,
 }
 
 impl Default for OptimConfig {
@@ -69,6 +72,7 @@ impl Default for OptimConfig {
             max_grad_norm: Some(1.0),
             warmup_steps: 2_500,
             decay_steps: 50_000,
+            router_lr_scale: 1.0,
         }
     }
 }
@@ -103,6 +107,9 @@ pub struct AdamW {
     pub config: OptimConfig,
     /// Completed optimizer steps (drives the schedule).
     pub step: usize,
+    /// While set, steps update the selection routers alone: every other parameter and its
+    /// moments stay as they are (the MoSAIC server's router warm-up).
+    pub routers_only: bool,
     state: BTreeMap<String, Moments>,
 }
 
@@ -162,7 +169,7 @@ impl OptimConfig {
 
 impl AdamW {
     pub fn new(config: OptimConfig) -> Self {
-        AdamW { config, step: 0, state: BTreeMap::new() }
+        AdamW { config, step: 0, routers_only: false, state: BTreeMap::new() }
     }
 
     /// One step on every parameter of `module` that has a gradient: global-norm clip,
@@ -237,7 +244,7 @@ impl AdamW {
                 Moments { step: param_step, exp_avg: m.to_tensor(device), exp_avg_sq: v.to_tensor(device) },
             );
         }
-        Ok(AdamW { config, step, state })
+        Ok(AdamW { config, step, routers_only: false, state })
     }
 }
 
@@ -276,8 +283,13 @@ impl ModuleMapper for Updater<'_> {
     }
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let Some(grad) = self.grads.remove::<D>(param.id) else { return param };
+        let is_router = self.path.0.iter().any(|m| m == "router");
+        if self.opt.routers_only && !is_router {
+            return param;
+        }
         let (id, tensor, mapper) = param.consume();
         let c = &self.opt.config;
+        let lr = if is_router { self.lr * c.router_lr_scale } else { self.lr };
         let shape = tensor.dims();
         let n: usize = shape.iter().product();
         let updated = replace_leaf(tensor, |value| {
@@ -299,9 +311,9 @@ impl ModuleMapper for Updater<'_> {
             let bc1 = 1.0 - b1.powi(entry.step as i32);
             let bc2 = 1.0 - b2.powi(entry.step as i32);
             // p ← p − lr·wd·p, then p ← p − (lr / bc1) · m / (√v / √bc2 + eps)
-            let decayed = p.mul_scalar(1.0 - self.lr * c.weight_decay);
+            let decayed = p.mul_scalar(1.0 - lr * c.weight_decay);
             let denom = entry.exp_avg_sq.clone().sqrt().div_scalar(bc2.sqrt()).add_scalar(c.eps);
-            let updated = decayed - (entry.exp_avg.clone() / denom).mul_scalar(self.lr / bc1);
+            let updated = decayed - (entry.exp_avg.clone() / denom).mul_scalar(lr / bc1);
             updated.reshape(shape).cast(stored)
         });
         Param::from_mapped_value(id, updated, mapper)

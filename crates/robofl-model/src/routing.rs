@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 use burn::tensor::{Tensor, TensorData};
 use robofl_adapters::fard::TripletRoutes;
 use robofl_adapters::load_balance;
-use robofl_adapters::RouteRecord;
+use robofl_adapters::{ModulePath, RouteRecord};
 
 use crate::batch::ObservationBatch;
 
@@ -51,6 +51,15 @@ impl PoolingMasks {
 
     fn pooling(&self, path: usize) -> &[bool] {
         [&self.und, &self.gen, &self.act][path]
+    }
+
+    /// The tokens a route of `module` is pooled over (paper masks; the state projection's
+    /// one token per sample).
+    pub fn pooled_tokens(&self, module: ModulePath) -> Vec<bool> {
+        match module.triplet() {
+            Some((_, path)) => self.pooling(path.index()).to_vec(),
+            None => vec![true; self.batch],
+        }
     }
 
     fn load_balance(&self, path: Option<usize>) -> Vec<bool> {

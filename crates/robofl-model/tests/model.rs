@@ -381,3 +381,54 @@ fn every_adapted_module_names_real_parameters() {
         assert!(ModulePath::is_adapter_key(key), "{key}");
     }
 }
+
+/// `router_lr_scale` multiplies the routers' step alone, and `routers_only` steps leave
+/// every other parameter and its moments untouched.
+#[test]
+fn router_learning_rate_scale_and_router_only_steps() {
+    let f = fixture();
+    let d = Device::flex().autodiff();
+    let kind = AdapterKind::Experts {
+        lora: LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 },
+        experts: 3,
+        top_k: 2,
+        gating: Gating::TopK,
+    };
+    let model = f.model(&kind, &d).with_scope(TrainScope::AdaptersAndHead);
+    let frames: Vec<robofl_data::TrainingFrame> = (0..4).map(|t| f.spec.frame(&f.demos[0], t)).collect();
+    let refs: Vec<&robofl_data::TrainingFrame> = frames.iter().collect();
+    let batch = f.batcher.training(&refs, &d);
+    let step = |config: OptimConfig, routers_only: bool| {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let loss = model.loss(&batch, &mut rng, &mut ForwardContext::eval()).total;
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let mut opt = AdamW::new(config);
+        opt.routers_only = routers_only;
+        let (next, _) = opt.step(model.clone(), grads);
+        (tensor_store::collect(&next, |_| true), opt.state_tensors().0)
+    };
+    let before = tensor_store::collect(&model, |_| true);
+    let config = OptimConfig { lr: 1e-3, warmup_steps: 0, max_grad_norm: None, ..Default::default() };
+    let (plain, _) = step(config.clone(), false);
+    let (scaled, _) = step(OptimConfig { router_lr_scale: 3.0, ..config.clone() }, false);
+    let (routers, moments) = step(config, true);
+    let moved = |after: &tensor_store::TensorMap, key: &str| -> Vec<f64> {
+        let (a, b) = (&after[key].data, &before[key].data);
+        a.iter().zip(b).map(|(x, y)| (*x - *y) as f64).collect()
+    };
+    let router = "layers.1.act.mlp.up_proj.experts.router.weight";
+    let expert = "layers.1.act.mlp.up_proj.experts.lora_a";
+    let (one, three) = (moved(&plain, router), moved(&scaled, router));
+    assert!(one.iter().any(|v| v.abs() > 1e-6), "the router moves");
+    for (a, b) in one.iter().zip(&three) {
+        assert!((b - 3.0 * a).abs() <= 1e-6 + 1e-3 * b.abs(), "router step {b} is not 3 x {a}");
+    }
+    assert_eq!(moved(&plain, expert), moved(&scaled, expert), "experts keep their rate");
+    assert!(moved(&routers, router).iter().any(|v| v.abs() > 1e-6));
+    for (key, value) in &routers {
+        if !key.contains("router") {
+            assert_eq!(value, &before[key], "{key} changed in a router-only step");
+        }
+    }
+    assert!(moments.keys().all(|k| k.contains("router")), "moments only for routers");
+}

@@ -18,6 +18,15 @@ use crate::corpus::Corpus;
 use crate::driver::Progress;
 use crate::{RunConfig, RunError};
 
+/// Where a run's base lives: `config.base.checkpoint`, or `<run>/base/` when it is empty.
+pub fn base_dir(config: &RunConfig, run_dir: &Path) -> PathBuf {
+    if config.base.checkpoint.is_empty() {
+        run_dir.join("base")
+    } else {
+        PathBuf::from(&config.base.checkpoint)
+    }
+}
+
 /// The base model: loaded from `config.base.checkpoint`, or from `<run>/base/` if an
 /// earlier run pretrained it there, or pretrained there now.
 pub fn base_model(
@@ -27,11 +36,7 @@ pub fn base_model(
     device: &Device,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<WorldActionModel, RunError> {
-    let dir = if config.base.checkpoint.is_empty() {
-        run_dir.join("base")
-    } else {
-        PathBuf::from(&config.base.checkpoint)
-    };
+    let dir = base_dir(config, run_dir);
     let file = dir.join(BASE_FILE);
     if file.exists() {
         progress(Progress::Stage(format!("base: loading {}", file.display())));

@@ -39,6 +39,9 @@ pub struct RoutingConfig {
     pub top_k: usize,
     /// λ_aux, the load-balancing weight.
     pub lambda_aux: f32,
+    /// Learning-rate multiplier of the selection routers relative to the experts (the
+    /// paper trains both at one rate: 1).
+    pub router_lr_scale: f64,
 }
 
 /// `[mosaic]`: what only the MoSAIC server reads.
@@ -49,20 +52,26 @@ pub struct MosaicSection {
     pub lambda_fard: f32,
     /// Rounds of λ_FARD's linear warm-up.
     pub fard_warmup_rounds: usize,
+    /// Of each round's server steps, how many first train the routers alone.
+    pub router_warmup_steps: usize,
 }
 
 /// The paper's values, as MoSAIC's own defaults.
 impl Default for RoutingConfig {
     fn default() -> Self {
         let m = MosaicConfig::default();
-        RoutingConfig { top_k: m.top_k, lambda_aux: m.lambda_aux }
+        RoutingConfig { top_k: m.top_k, lambda_aux: m.lambda_aux, router_lr_scale: 1.0 }
     }
 }
 
 impl Default for MosaicSection {
     fn default() -> Self {
         let m = MosaicConfig::default();
-        MosaicSection { lambda_fard: m.lambda_fard, fard_warmup_rounds: m.fard_warmup_rounds }
+        MosaicSection {
+            lambda_fard: m.lambda_fard,
+            fard_warmup_rounds: m.fard_warmup_rounds,
+            router_warmup_steps: m.router_warmup_steps,
+        }
     }
 }
 
@@ -189,6 +198,10 @@ impl RunConfig {
             );
         }
         self.optim(1).check().map_err(|e| e.to_string())?;
+        let scale = self.routing.router_lr_scale;
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(format!("routing.router_lr_scale: {scale} must be finite and greater than 0"));
+        }
         if !(0.0..1.0).contains(&self.warmup_fraction) {
             return Err(format!("warmup_fraction: {} must be in [0, 1)", self.warmup_fraction));
         }
@@ -248,6 +261,7 @@ impl RunConfig {
             final_lr: self.final_lr,
             warmup_steps: (self.warmup_fraction * total_steps as f64).round() as usize,
             decay_steps: total_steps,
+            router_lr_scale: self.routing.router_lr_scale,
             ..OptimConfig::default()
         }
     }
@@ -261,6 +275,7 @@ impl RunConfig {
             lambda_aux: self.routing.lambda_aux,
             lambda_fard: self.mosaic.lambda_fard,
             fard_warmup_rounds: self.mosaic.fard_warmup_rounds,
+            router_warmup_steps: self.mosaic.router_warmup_steps,
         }
     }
 }

@@ -12,7 +12,8 @@
 //!   transport;
 //! - [`federation`]: [`run_federation`], the one round loop of `robofl simulate` (in
 //!   memory) and `robofl server` (over gRPC);
-//! - [`driver`]: [`simulate`], every configured method side by side.
+//! - [`driver`]: [`simulate`], every configured method side by side;
+//! - [`probe`]: what a finished run's server routers do (`robofl probe`).
 
 use std::path::PathBuf;
 
@@ -26,6 +27,7 @@ pub mod driver;
 pub mod evaluation;
 pub mod federation;
 pub mod parts;
+pub mod probe;
 pub mod run_dir;
 
 pub use config::RunConfig;

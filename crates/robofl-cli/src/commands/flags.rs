@@ -53,6 +53,17 @@ pub fn tolerance_seconds(text: &str) -> Result<f64, String> {
     }
 }
 
+/// `--methods a,b`: method names, comma-separated (empty items skipped), each named in
+/// the error if it is not one.
+pub fn methods(spec: &str) -> anyhow::Result<Vec<robofl_federation::method::Method>> {
+    use anyhow::Context;
+    spec.split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().with_context(|| "--methods".to_string()))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

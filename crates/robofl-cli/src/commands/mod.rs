@@ -10,6 +10,7 @@ pub mod flags;
 pub mod parity;
 pub mod peer;
 pub mod peft;
+pub mod probe;
 pub mod serve;
 pub mod server;
 pub mod simulation;

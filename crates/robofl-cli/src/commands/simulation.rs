@@ -5,7 +5,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use robofl_federation::method::Method;
 use robofl_run::{Progress, RunConfig, SimulationReport};
 
 /// Run a whole federation in one process — every method side by side — and print
@@ -40,12 +39,7 @@ pub struct SimulateArgs {
 pub fn simulate(args: SimulateArgs) -> Result<()> {
     let mut config = RunConfig::load_or_default(args.config.as_ref())?;
     if let Some(m) = &args.methods {
-        config.methods = m
-            .split(',')
-            .map(str::trim)
-            .filter(|s| !s.is_empty())
-            .map(|s| s.parse::<Method>().with_context(|| "--methods".to_string()))
-            .collect::<Result<_>>()?;
+        config.methods = super::flags::methods(m)?;
     }
     if let Some(r) = args.rounds {
         config.rounds = r;

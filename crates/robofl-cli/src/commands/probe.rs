@@ -1,0 +1,234 @@
+//! `robofl probe`: what a run's server MoE routers do.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use robofl_adapters::init::derive_seed;
+use robofl_adapters::pcea::pcea_weights;
+use robofl_data::atomic_file::write_atomically;
+use robofl_federation::method::Method;
+use robofl_run::probe::{
+    coupling_probes, expert_fit, fard_reliability, moe_model, routing_profile, usage_heatmap, Coupling,
+    ExpertFit, ProbedRun, RoutingProfile,
+};
+
+/// Probe a run directory's server MoE routing: expert usage by task owner per layer and
+/// path, forced-expert losses, the coupling probes, FARD reliability and PCEA weights over
+/// the rounds.
+#[derive(clap::Args)]
+pub struct ProbeArgs {
+    /// Run directory of `robofl simulate` or `robofl server`.
+    run_dir: PathBuf,
+    /// MoSAIC methods to probe (comma-separated); default: every MoSAIC method of the run.
+    #[arg(long)]
+    methods: Option<String>,
+    /// Probe episodes per task (built-in suite).
+    #[arg(long, default_value_t = 4, value_parser = super::flags::at_least_one)]
+    episodes: usize,
+    /// Every n-th frame of each probe episode.
+    #[arg(long, default_value_t = 4, value_parser = super::flags::at_least_one)]
+    stride: usize,
+    /// Also write the report here: `probe.md`, `probe.json` and one `routing_<method>.png`
+    /// heatmap per method.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+const BATCH: usize = 32;
+
+pub fn probe(args: ProbeArgs) -> Result<()> {
+    let run = ProbedRun::open(&args.run_dir)?;
+    let methods: Vec<Method> = match &args.methods {
+        Some(m) => super::flags::methods(m)?,
+        None => run.config.methods.iter().copied().filter(|m| m.is_mosaic()).collect(),
+    };
+    if let Some(m) = methods.iter().find(|m| !m.is_mosaic()) {
+        bail!("--methods: {m} has no server routers to probe (only the MoSAIC methods route on the server)");
+    }
+    if methods.is_empty() {
+        bail!("{}: the run has no MoSAIC method to probe", args.run_dir.display());
+    }
+    let owners = run.owner_frames(args.episodes, args.stride)?;
+    let batcher = run.batcher();
+    let seed = |what: &str| derive_seed(run.config.seed, what);
+    let mut report = String::new();
+    let mut json = serde_json::Map::new();
+    let mut images = Vec::new();
+    for method in methods.iter().map(|m| m.name()) {
+        let Some(last) = run.last_moe_round(method) else {
+            bail!("{}: method '{method}' saved no server MoE checkpoint", args.run_dir.display());
+        };
+        let moe = run.moe(method, last)?;
+        let model = moe_model(&run.base, &moe)?;
+        let profile = routing_profile(&model, &batcher, &owners, BATCH, seed("probe/routing"));
+        let fit = expert_fit(&model, &batcher, &owners, profile.experts, BATCH, seed("probe/fit"));
+        let coupling = coupling_probes(
+            &model,
+            &batcher,
+            &owners,
+            batcher.real_action_dims,
+            profile.experts,
+            BATCH,
+            seed("probe/coupling"),
+        );
+        let mut rounds = Vec::new();
+        for round in 1..=last {
+            let moe = run.moe(method, round)?;
+            let model = moe_model(&run.base, &moe)?;
+            let top_k = run.config.routing.top_k.min(profile.experts.max(1));
+            let reliability = fard_reliability(&model, &batcher, &owners, top_k, BATCH, seed("probe/fard"));
+            let pcea = match &moe.evidence {
+                Some(ev) => {
+                    Some(pcea_weights(ev).with_context(|| format!("{method} round {round}: PCEA evidence"))?)
+                }
+                None => None,
+            };
+            rounds.push((round, reliability, pcea));
+        }
+        let _ = write!(report, "{}", routing_markdown(method, last, &profile));
+        let _ = write!(report, "{}", fit_markdown(&fit));
+        let _ = write!(report, "{}", coupling_markdown(&coupling));
+        let _ = write!(report, "{}", rounds_markdown(&rounds));
+        images.push((format!("routing_{method}.png"), usage_heatmap(&profile)));
+        json.insert(
+            method.to_string(),
+            serde_json::json!({
+                "round": last,
+                "routing": profile,
+                "expert_fit": fit,
+                "coupling": coupling,
+                "rounds": rounds.iter().map(|(r, rel, pcea)| serde_json::json!({
+                    "round": r, "fard_reliability": rel, "pcea": pcea,
+                })).collect::<Vec<_>>(),
+            }),
+        );
+    }
+    print!("{report}");
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        let write = |name: &str, bytes: &[u8]| {
+            let file = out.join(name);
+            write_atomically(&file, bytes).with_context(|| format!("writing {}", file.display()))
+        };
+        let mut md = report.clone();
+        for (name, _) in &images {
+            let _ = write!(
+                md,
+                "\n![{name}]({name})\n\n`{name}`: one block per layer and path (alphabetical, as the \
+                 tables), rows the owners in table order, columns the expert slots; white 0 → dark blue 1.\n"
+            );
+        }
+        write("probe.md", md.as_bytes())?;
+        write("probe.json", serde_json::to_string_pretty(&json)?.as_bytes())?;
+        for (name, img) in &images {
+            let mut png = Vec::new();
+            img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+                .with_context(|| format!("encoding {name}"))?;
+            write(name, &png)?;
+        }
+        println!("report: {}", out.join("probe.md").display());
+    }
+    Ok(())
+}
+
+fn routing_markdown(method: &str, round: usize, p: &RoutingProfile) -> String {
+    let mut out = String::new();
+    let _ = writeln!(out, "\n## {method}, round {round}: routing by owner\n");
+    let _ = writeln!(out, "| group | entropy | owner top-1 | owner prob |");
+    let _ = writeln!(out, "|---|---|---|---|");
+    for (group, rows) in &p.groups {
+        let h: f64 = rows.iter().map(|r| r.entropy).sum::<f64>() / rows.len().max(1) as f64;
+        let (top1, prob) = p.owner_affinity(group).unwrap_or((f64::NAN, f64::NAN));
+        let _ = writeln!(out, "| {group} | {h:.3} | {top1:.3} | {prob:.3} |");
+    }
+    for (group, rows) in &p.groups {
+        let _ = writeln!(out, "\n{group} (mean dense probability per expert slot):\n");
+        let header: String = (0..p.experts).map(|e| format!(" e{e} |")).collect();
+        let _ = writeln!(out, "| owner |{header} entropy |");
+        let _ = writeln!(out, "|---|{}---|", "---|".repeat(p.experts));
+        for ((name, slot), r) in p.owners.iter().zip(&p.slots).zip(rows) {
+            let cells: String = r.usage.iter().map(|u| format!(" {u:.3} |")).collect();
+            let label = match slot {
+                Some(s) => format!("{name} (e{s})"),
+                None => name.clone(),
+            };
+            let _ = writeln!(out, "| {label} |{cells} {:.3} |", r.entropy);
+        }
+    }
+    out
+}
+
+fn fit_markdown(f: &ExpertFit) -> String {
+    let mut out = String::new();
+    let e = f.forced.first().map(Vec::len).unwrap_or(0);
+    let _ =
+        writeln!(out, "\nAction loss with every bank forced to one expert (routed: the routers' choice):\n");
+    let _ = writeln!(out, "| owner | routed |{}", (0..e).map(|j| format!(" e{j} |")).collect::<String>());
+    let _ = writeln!(out, "|---|---|{}", "---|".repeat(e));
+    for ((name, routed), row) in f.owners.iter().zip(&f.routed).zip(&f.forced) {
+        let cells: String = row.iter().map(|v| format!(" {v:.4} |")).collect();
+        let _ = writeln!(out, "| {name} | {routed:.4} |{cells}");
+    }
+    out
+}
+
+fn coupling_markdown(probes: &[Coupling]) -> String {
+    let mut out = String::new();
+    let Some(first) = probes.first() else { return out };
+    let _ = writeln!(
+        out,
+        "\nRoute-to-action coupling: route displacement (mean TV distance of the mixing weights) per \
+         layer and path, and action displacement (RMS chunk difference, same noise):\n"
+    );
+    let groups: Vec<&String> = first.route.keys().collect();
+    let header: String = groups.iter().map(|g| format!(" {g} |")).collect();
+    let _ = writeln!(out, "| probe | action |{header}");
+    let _ = writeln!(out, "|---|---|{}", "---|".repeat(groups.len()));
+    for p in probes {
+        let cells: String =
+            groups.iter().map(|g| format!(" {:.3} |", p.route.get(*g).copied().unwrap_or(0.0))).collect();
+        let _ = writeln!(out, "| {} | {:.4} |{cells}", p.probe, p.action);
+    }
+    out
+}
+
+type RoundEvidence =
+    (usize, std::collections::BTreeMap<String, f64>, Option<robofl_adapters::pcea::PceaWeights>);
+
+fn rounds_markdown(rounds: &[RoundEvidence]) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\nFARD's teacher reliability on the probe frames (mean over valid samples; mean, min, max over \
+         module triplets) and PCEA's global weights w̄, per round:\n"
+    );
+    let _ = writeln!(out, "| round | reliability mean | min | max | PCEA w̄ |");
+    let _ = writeln!(out, "|---|---|---|---|---|");
+    for (round, rel, pcea) in rounds {
+        let v: Vec<f64> = rel.values().copied().collect();
+        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+        let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let w = match pcea {
+            Some(p) => p.global.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" "),
+            None => "— (no evidence: PCEA off)".into(),
+        };
+        let _ = writeln!(out, "| {round} | {mean:.4} | {min:.4} | {max:.4} | {w} |");
+    }
+    if let Some((round, _, Some(p))) = rounds.last() {
+        let _ = writeln!(out, "\nPCEA's per-module weights w̃_m, round {round}:\n");
+        let e = p.global.len();
+        let _ = writeln!(
+            out,
+            "| module | agreement ā |{}",
+            (0..e).map(|j| format!(" e{j} |")).collect::<String>()
+        );
+        let _ = writeln!(out, "|---|---|{}", "---|".repeat(e));
+        for (name, w) in &p.triplets {
+            let cells: String = w.iter().map(|x| format!(" {x:.3} |")).collect();
+            let _ = writeln!(out, "| {name} | {:.4} |{cells}", p.agreement.get(name).copied().unwrap_or(0.0));
+        }
+    }
+    out
+}

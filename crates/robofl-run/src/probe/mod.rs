@@ -1,0 +1,431 @@
+//! What a run's server MoE routers do, measured after the fact from its run directory
+//! (`robofl probe`): expert usage by task owner per layer and path, how well each expert
+//! alone fits each owner, the paper's route-to-action coupling probes (instruction
+//! substitution; uniformized and scrambled action routers), and FARD's reliability and
+//! PCEA's weights over the rounds.
+//!
+//! Every owner's tasks (each client's family, then each task of the server's group) are
+//! recorded afresh from a probe seed of their own (never the training seed: the routers
+//! meet these episodes for the first time), cut into frames, and passed through the
+//! training forward of the server MoE at seeded flow times and noise. Each expert bank's
+//! dense pre-top-k probabilities are read over the tokens the paper pools for its path
+//! (U: valid observation and language tokens; G: valid latents; A: action tokens, not the
+//! state token; the state projection: its one token) and averaged per layer and path.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::tensor::Tensor;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use robofl_adapters::init::derive_seed;
+use robofl_adapters::{tensor_store, ForwardContext, RouteIntervention};
+use robofl_data::frames::FrameSpec;
+use robofl_data::{Demonstration, TrainingFrame};
+use robofl_federation::moe_checkpoint::MoeCheckpoint;
+use robofl_federation::strategy::FederationError;
+use robofl_model::batch::{Batcher, TrainingBatch};
+use robofl_model::flow_matching;
+use robofl_model::model::{is_action_head_path, is_adapter_path};
+use robofl_model::routing::PoolingMasks;
+use robofl_model::WorldActionModel;
+use serde::Serialize;
+
+use robofl_data::manifest::Manifest;
+use robofl_data::suite::{TaskId, ACTION_DIM};
+use robofl_federation::moe_checkpoint::MOE_FILE;
+use robofl_model::checkpoint::{load_base, BASE_FILE};
+use robofl_model::ModelConfig;
+
+use crate::corpus::{Corpus, Silos};
+use crate::run_dir::read_json;
+use crate::{RunConfig, RunError};
+
+mod coupling;
+pub use coupling::{coupling_probes, fard_reliability, Coupling};
+
+/// One probed owner: its name, its expert slot (`None`: a server task) and its episodes or
+/// frames.
+pub type Owner<T> = (String, Option<usize>, Vec<T>);
+
+/// How one owner's tokens spread over the experts of one layer and path.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct OwnerRouting {
+    /// Mean dense probability of each expert slot.
+    pub usage: Vec<f64>,
+    /// Share of tokens whose most probable expert is each slot.
+    pub top1: Vec<f64>,
+    /// Mean token entropy over ln E (1: uniform, 0: one expert).
+    pub entropy: f64,
+    /// Tokens measured (summed over the layer and path's expert banks).
+    pub tokens: usize,
+}
+
+/// Expert usage by owner: `groups[layer.path][owner]`, owners in [`RoutingProfile::owners`]
+/// order.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RoutingProfile {
+    pub owners: Vec<String>,
+    /// Expert slot of each owner (`None`: the server group, which has no slot).
+    pub slots: Vec<Option<usize>>,
+    pub experts: usize,
+    pub groups: BTreeMap<String, Vec<OwnerRouting>>,
+}
+
+impl RoutingProfile {
+    /// For the clients' families of `group`: the mean share of tokens whose most probable
+    /// expert is their owner's slot (1/E when routing ignores the owner), and the mean
+    /// dense probability of the owner's slot.
+    pub fn owner_affinity(&self, group: &str) -> Option<(f64, f64)> {
+        let rows = self.groups.get(group)?;
+        let owned: Vec<(usize, &OwnerRouting)> =
+            self.slots.iter().zip(rows).filter_map(|(s, r)| s.map(|s| (s, r))).collect();
+        if owned.is_empty() {
+            return None;
+        }
+        let n = owned.len() as f64;
+        Some((
+            owned.iter().map(|(s, r)| r.top1[*s]).sum::<f64>() / n,
+            owned.iter().map(|(s, r)| r.usage[*s]).sum::<f64>() / n,
+        ))
+    }
+}
+
+/// A base with the checkpoint's experts, routers and action head installed, for inference.
+pub fn moe_model(base: &WorldActionModel, moe: &MoeCheckpoint) -> Result<WorldActionModel, RunError> {
+    let model = base.clone().with_adapters(&moe.adapter_kind, 0);
+    let model = tensor_store::apply(model, &moe.tensors, |p| is_adapter_path(p) || is_action_head_path(p))
+        .map_err(FederationError::from)?;
+    Ok(model.valid())
+}
+
+/// Frames of `demos` at every `stride`-th step, in order.
+pub fn probe_frames(spec: &FrameSpec, demos: &[Demonstration], stride: usize) -> Vec<TrainingFrame> {
+    demos.iter().flat_map(|d| (0..d.len()).step_by(stride.max(1)).map(move |t| spec.frame(d, t))).collect()
+}
+
+/// Accumulates probabilities of one owner per group.
+#[derive(Default)]
+struct Accumulator {
+    usage: Vec<f64>,
+    top1: Vec<f64>,
+    entropy: f64,
+    tokens: usize,
+}
+
+impl Accumulator {
+    fn add(&mut self, row: &[f32]) {
+        let e = row.len();
+        if self.usage.is_empty() {
+            (self.usage, self.top1) = (vec![0.0; e], vec![0.0; e]);
+        }
+        let ln_e = (e as f64).ln().max(f64::MIN_POSITIVE);
+        let mut best = 0;
+        for (j, p) in row.iter().enumerate() {
+            self.usage[j] += *p as f64;
+            if *p > row[best] {
+                best = j;
+            }
+            if *p > 0.0 {
+                self.entropy -= (*p as f64) * (*p as f64).ln() / ln_e;
+            }
+        }
+        self.top1[best] += 1.0;
+        self.tokens += 1;
+    }
+
+    fn finish(self) -> OwnerRouting {
+        let n = self.tokens.max(1) as f64;
+        OwnerRouting {
+            usage: self.usage.iter().map(|v| v / n).collect(),
+            top1: self.top1.iter().map(|v| v / n).collect(),
+            entropy: self.entropy / n,
+            tokens: self.tokens,
+        }
+    }
+}
+
+/// One probe batch at seeded flow times: the batch, `t`, `x_t` and the target velocity.
+struct FlowBatch {
+    batch: TrainingBatch,
+    t: Vec<f32>,
+    x_t: Tensor<3>,
+    target: Tensor<3>,
+}
+
+/// `frames` in batches of `batch_size`, flow times and noise drawn from `seed`: the same
+/// seed gives the same batches, so interventions compare like with like.
+fn flow_batches(
+    model: &WorldActionModel,
+    batcher: &Batcher,
+    frames: &[TrainingFrame],
+    batch_size: usize,
+    seed: u64,
+) -> Vec<FlowBatch> {
+    let device = model.und_token_embed.val().device();
+    let (h, a) = (model.config.chunk_size, model.config.action_dim);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    frames
+        .chunks(batch_size.max(1))
+        .map(|chunk| {
+            let refs: Vec<&TrainingFrame> = chunk.iter().collect();
+            let batch = batcher.training(&refs, &device);
+            let b = chunk.len();
+            let t = flow_matching::sample_time(b, &mut rng);
+            let noise = flow_matching::sample_noise([b, h, a], &mut rng, &device);
+            let t_tensor = Tensor::<1>::from_floats(t.as_slice(), &device);
+            let x_t = flow_matching::interpolate(batch.actions.clone(), noise.clone(), t_tensor);
+            let target = flow_matching::target_velocity(batch.actions.clone(), noise);
+            FlowBatch { batch, t, x_t, target }
+        })
+        .collect()
+}
+
+/// Expert usage of `model` (carrying expert banks) on each owner's frames, in batches of
+/// `batch_size`, flow times and noise drawn from `seed`.
+pub fn routing_profile(
+    model: &WorldActionModel,
+    batcher: &Batcher,
+    owners: &[Owner<TrainingFrame>],
+    batch_size: usize,
+    seed: u64,
+) -> RoutingProfile {
+    let h = model.config.chunk_size;
+    let mut per_group: BTreeMap<String, Vec<Accumulator>> = BTreeMap::new();
+    let mut experts = 0;
+    for (index, (name, _, frames)) in owners.iter().enumerate() {
+        for fb in flow_batches(model, batcher, frames, batch_size, derive_seed(seed, name)) {
+            let mut ctx = ForwardContext::eval();
+            model.forward(&fb.batch.obs, fb.x_t, &fb.t, &mut ctx);
+            let masks = PoolingMasks::new(&fb.batch.obs, h);
+            for route in &ctx.routes {
+                let [_, _, e] = route.probs.dims();
+                experts = e;
+                let keep = masks.pooled_tokens(route.module);
+                let probs: Vec<f32> = route
+                    .probs
+                    .clone()
+                    .into_data()
+                    .convert::<f32>()
+                    .try_to_vec::<f32>()
+                    .expect("f32 probabilities");
+                let accs = per_group
+                    .entry(route.module.routing_group())
+                    .or_insert_with(|| (0..owners.len()).map(|_| Accumulator::default()).collect());
+                for (row, kept) in probs.chunks(e).zip(&keep) {
+                    if *kept {
+                        accs[index].add(row);
+                    }
+                }
+            }
+        }
+    }
+    RoutingProfile {
+        owners: owners.iter().map(|(n, _, _)| n.clone()).collect(),
+        slots: owners.iter().map(|(_, s, _)| *s).collect(),
+        experts,
+        groups: per_group
+            .into_iter()
+            .map(|(g, accs)| (g, accs.into_iter().map(Accumulator::finish).collect()))
+            .collect(),
+    }
+}
+
+/// How well each expert alone fits each owner's data: the flow-matching action loss with
+/// every expert bank of every path forced to one slot, next to the loss under the
+/// routers' own choice. A diagonal that is not clearly lower than the rest of its row
+/// means the experts are not specialized enough for any routing to matter.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ExpertFit {
+    pub owners: Vec<String>,
+    pub slots: Vec<Option<usize>>,
+    /// `routed[owner]`: action loss under the routers.
+    pub routed: Vec<f64>,
+    /// `forced[owner][slot]`: action loss with every token on `slot`.
+    pub forced: Vec<Vec<f64>>,
+}
+
+pub fn expert_fit(
+    model: &WorldActionModel,
+    batcher: &Batcher,
+    owners: &[Owner<TrainingFrame>],
+    experts: usize,
+    batch_size: usize,
+    seed: u64,
+) -> ExpertFit {
+    let loss = |batches: &[FlowBatch], intervention: Option<RouteIntervention>| {
+        let (mut sum, mut n) = (0.0, 0.0);
+        for fb in batches {
+            let mut ctx = ForwardContext::eval();
+            ctx.intervention = intervention.map(|i| (None, i));
+            let pred = model.forward(&fb.batch.obs, fb.x_t.clone(), &fb.t, &mut ctx);
+            let mse =
+                flow_matching::masked_mse(pred.velocity, fb.target.clone(), fb.batch.action_mask.clone());
+            let b = fb.t.len() as f64;
+            sum += mse.into_scalar::<f32>() as f64 * b;
+            n += b;
+        }
+        sum / f64::max(n, 1.0)
+    };
+    let mut fit = ExpertFit {
+        owners: owners.iter().map(|(n, _, _)| n.clone()).collect(),
+        slots: owners.iter().map(|(_, s, _)| *s).collect(),
+        routed: Vec::new(),
+        forced: Vec::new(),
+    };
+    for (name, _, frames) in owners {
+        let batches = flow_batches(model, batcher, frames, batch_size, derive_seed(seed, name));
+        fit.routed.push(loss(&batches, None));
+        fit.forced.push((0..experts).map(|e| loss(&batches, Some(RouteIntervention::Expert(e)))).collect());
+    }
+    fit
+}
+
+/// A finished (or interrupted) run directory opened for probing: its config, data, silos
+/// and base.
+pub struct ProbedRun {
+    pub dir: PathBuf,
+    pub config: RunConfig,
+    pub corpus: Corpus,
+    pub silos: Silos,
+    pub base: WorldActionModel,
+}
+
+impl ProbedRun {
+    pub fn open(dir: &Path) -> Result<Self, RunError> {
+        let file = dir.join("config.json");
+        let config: RunConfig = read_json(&file)?.ok_or_else(|| RunError::Io {
+            file: file.clone(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "not a run directory (no config.json)"),
+        })?;
+        let config = config.recheck(&file.display().to_string())?;
+        let model_config = ModelConfig::load(&config.model)?;
+        let corpus = Corpus::load(&config, &model_config)?;
+        let manifest = Manifest::load(&config.manifest)?;
+        let silos = Silos::new(&manifest, &corpus.task_names())?;
+        let base_file = crate::base::base_dir(&config, dir).join(BASE_FILE);
+        if !base_file.exists() {
+            return Err(RunError::Io {
+                file: base_file,
+                source: std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "the run's base checkpoint is missing",
+                ),
+            });
+        }
+        let base = load_base(&base_file, &robofl_model::default_device())?;
+        Ok(ProbedRun { dir: dir.to_path_buf(), config, corpus, silos, base })
+    }
+
+    /// The server MoE checkpoint `method` saved after `round`.
+    pub fn moe(&self, method: &str, round: usize) -> Result<MoeCheckpoint, RunError> {
+        let file = self.dir.join(method).join(format!("round_{round:03}")).join(MOE_FILE);
+        if !file.exists() {
+            return Err(RunError::Io {
+                file,
+                source: std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "no server MoE checkpoint (only MoSAIC methods save one, after each finished round)",
+                ),
+            });
+        }
+        let moe = MoeCheckpoint::load(&file)
+            .map_err(|e| RunError::Config { file: file.display().to_string(), message: e.to_string() })?;
+        if moe.model_config != self.base.config {
+            return Err(RunError::Config {
+                file: file.display().to_string(),
+                message: format!("was trained on model '{}', not on this run's base", moe.model_config.name),
+            });
+        }
+        Ok(moe)
+    }
+
+    /// The highest round with a server MoE checkpoint of `method`.
+    pub fn last_moe_round(&self, method: &str) -> Option<usize> {
+        (1..=self.config.rounds)
+            .rev()
+            .find(|r| self.dir.join(method).join(format!("round_{r:03}")).join(MOE_FILE).exists())
+    }
+
+    pub fn batcher(&self) -> Batcher {
+        let dims = match self.corpus.io() {
+            Some(io) => io.action_dim,
+            None => ACTION_DIM,
+        };
+        Batcher::new(&self.base.config, dims)
+    }
+
+    fn frame_spec(&self) -> Result<FrameSpec, RunError> {
+        Ok(match self.corpus {
+            Corpus::Suite(_) => self.base.config.frame_spec()?,
+            Corpus::Dataset { .. } => self.base.config.frame_spec_for_dataset(),
+        })
+    }
+
+    /// Each client's family (by slot), then each task of the server's group apart, with
+    /// its probe episodes: on the built-in suite `episodes` fresh ones per task from the
+    /// probe seed, on a dataset its held-out episodes.
+    pub fn owner_demos(&self, episodes: usize) -> Vec<Owner<Demonstration>> {
+        let seed = derive_seed(self.config.seed, "probe/episodes");
+        let names = self.corpus.task_names();
+        let demos_of = |tasks: &[TaskId]| match &self.corpus {
+            Corpus::Suite(_) => self.corpus.training(tasks, episodes, seed, 0.0),
+            Corpus::Dataset { held_out, .. } => {
+                held_out.iter().filter(|d| tasks.contains(&d.task)).cloned().collect()
+            }
+        };
+        let clients = self
+            .silos
+            .clients
+            .iter()
+            .enumerate()
+            .map(|(k, (name, tasks))| (name.clone(), Some(k), demos_of(tasks)));
+        let server =
+            self.silos.server.iter().map(|t| (format!("server: {}", names[*t]), None, demos_of(&[*t])));
+        clients.chain(server).collect()
+    }
+
+    pub fn owner_frames(
+        &self,
+        episodes: usize,
+        stride: usize,
+    ) -> Result<Vec<Owner<TrainingFrame>>, RunError> {
+        let spec = self.frame_spec()?;
+        Ok(self
+            .owner_demos(episodes)
+            .into_iter()
+            .map(|(name, slot, demos)| (name, slot, probe_frames(&spec, &demos, stride)))
+            .collect())
+    }
+}
+
+/// Expert usage of one routing profile as a heatmap PNG: one block per layer and path
+/// (in the profile's group order, left to right), owners as rows (the profile's order),
+/// expert slots as columns, white (0) to dark blue (1), 16-pixel cells, 8-pixel gaps.
+pub fn usage_heatmap(profile: &RoutingProfile) -> image::RgbImage {
+    const CELL: u32 = 16;
+    const GAP: u32 = 8;
+    let rows = profile.owners.len() as u32;
+    let cols = profile.experts as u32;
+    let blocks = profile.groups.len() as u32;
+    let width = (blocks * (cols * CELL + GAP) + GAP).max(1);
+    let height = (rows * CELL + 2 * GAP).max(1);
+    let mut img = image::RgbImage::from_pixel(width, height, image::Rgb([255, 255, 255]));
+    for (b, rows_of) in profile.groups.values().enumerate() {
+        let x0 = GAP + b as u32 * (cols * CELL + GAP);
+        for (r, owner) in rows_of.iter().enumerate() {
+            for (c, u) in owner.usage.iter().enumerate() {
+                let v = u.clamp(0.0, 1.0);
+                let shade = |white: f64, full: f64| (white + (full - white) * v).round() as u8;
+                let color = image::Rgb([shade(255.0, 8.0), shade(255.0, 48.0), shade(255.0, 107.0)]);
+                for dy in 0..CELL - 1 {
+                    for dx in 0..CELL - 1 {
+                        img.put_pixel(x0 + c as u32 * CELL + dx, GAP + r as u32 * CELL + dy, color);
+                    }
+                }
+            }
+        }
+    }
+    img
+}
