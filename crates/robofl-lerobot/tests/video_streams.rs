@@ -128,6 +128,28 @@ fn truncated_streams_are_refused_naming_the_file() {
     }
 }
 
+/// A box smaller than its own header made the demuxer (re_mp4 0.5) read the same header
+/// forever; now the file is refused, naming it.
+#[test]
+fn a_box_smaller_than_its_header_is_refused_not_looped_on() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, _) in STREAMS {
+        let bytes = std::fs::read(streams().join(format!("{name}.mp4"))).unwrap();
+        let stbl = bytes.windows(4).position(|w| w == b"stbl").expect("a sample table") - 4;
+        for claimed in [0u32, 4] {
+            let mut damaged = bytes.clone();
+            // The sample table's first child becomes a box of a type the demuxer skips,
+            // claiming 0 or 4 bytes.
+            damaged[stbl + 8..stbl + 12].copy_from_slice(&claimed.to_be_bytes());
+            damaged[stbl + 12..stbl + 16].copy_from_slice(b"junk");
+            let file = dir.path().join(format!("{name}-{claimed}.mp4"));
+            std::fs::write(&file, &damaged).unwrap();
+            let Err(err) = VideoStream::open(&file) else { panic!("{name}: a damaged index opens") };
+            assert!(err.to_string().contains(&file.display().to_string()), "{err}");
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 48, failure_persistence: None, ..ProptestConfig::default() })]
 

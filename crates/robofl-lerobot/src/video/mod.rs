@@ -85,6 +85,41 @@ pub struct VideoStream {
     decode_index: Vec<usize>,
 }
 
+/// A reader that refuses to read more than a few times its file. re_mp4 0.5 seeks back
+/// onto the header it has just read when a box claims fewer bytes than that header, and
+/// then reads it again forever; reading an index costs at most about the file once (the
+/// frames are skipped, not read), so a parse past the budget is that loop.
+struct ReadBudget<R> {
+    inner: R,
+    left: u64,
+}
+
+impl<R> ReadBudget<R> {
+    fn for_index_of(inner: R, file_size: u64) -> Self {
+        ReadBudget { inner, left: file_size.saturating_mul(4).saturating_add(1 << 20) }
+    }
+}
+
+impl<R: Read> Read for ReadBudget<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        if self.left == 0 {
+            return Err(std::io::Error::other(
+                "the box index does not end (a box smaller than its own header)",
+            ));
+        }
+        let cap = buf.len().min(usize::try_from(self.left).unwrap_or(usize::MAX));
+        let n = self.inner.read(&mut buf[..cap])?;
+        self.left -= n as u64;
+        Ok(n)
+    }
+}
+
+impl<R: Seek> Seek for ReadBudget<R> {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.inner.seek(to)
+    }
+}
+
 /// Frames larger than any camera: a header claiming more is damage.
 const MAX_SIDE: usize = 16384;
 
@@ -98,7 +133,7 @@ impl VideoStream {
         // The demuxer is outside code parsing outside bytes: a panic in it is a damaged
         // file to us, not a crash.
         let parsed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            re_mp4::Mp4::read(BufReader::new(handle), size)
+            re_mp4::Mp4::read(BufReader::new(ReadBudget::for_index_of(handle, size)), size)
         }));
         let mp4 = match parsed {
             Ok(Ok(mp4)) => mp4,
