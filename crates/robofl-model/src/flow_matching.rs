@@ -36,9 +36,13 @@ pub fn sample_time(n: usize, rng: &mut impl Rng) -> Vec<f32> {
 
 /// Standard-normal noise of the given shape, from the host RNG (seeded runs).
 pub fn sample_noise<const D: usize>(shape: [usize; D], rng: &mut impl Rng, device: &Device) -> Tensor<D> {
-    let n = shape.iter().product();
-    let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
-    Tensor::from_data(TensorData::new(v, shape), device)
+    Tensor::from_data(TensorData::new(sample_noise_values(shape.iter().product(), rng), shape), device)
+}
+
+/// `n` standard-normal values, the ones [`sample_noise`] would draw from `rng` (so noise
+/// drawn per request and stacked equals noise drawn for each alone).
+pub fn sample_noise_values(n: usize, rng: &mut impl Rng) -> Vec<f32> {
+    (0..n).map(|_| StandardNormal.sample(rng)).collect()
 }
 
 /// Sinusoidal embedding of the flow time (π0's `create_sinusoidal_pos_embedding`):

@@ -98,13 +98,19 @@ impl NdArray {
 
     /// An f32 array value, as openpi-client decodes it.
     pub fn f32_value(shape: &[usize], values: &[f32]) -> Value {
+        Self::value("<f4", shape, values.iter().flat_map(|v| v.to_le_bytes()).collect())
+    }
+
+    /// A uint8 array value (an image), as openpi-client encodes it.
+    pub fn u8_value(shape: &[usize], data: Vec<u8>) -> Value {
+        Self::value("|u1", shape, data)
+    }
+
+    fn value(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
         Value::Map(vec![
             (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-            (
-                Value::Binary(b"data".to_vec()),
-                Value::Binary(values.iter().flat_map(|v| v.to_le_bytes()).collect()),
-            ),
-            (Value::Binary(b"dtype".to_vec()), Value::String("<f4".into())),
+            (Value::Binary(b"data".to_vec()), Value::Binary(data)),
+            (Value::Binary(b"dtype".to_vec()), Value::String(dtype.into())),
             (
                 Value::Binary(b"shape".to_vec()),
                 Value::Array(shape.iter().map(|&s| Value::from(s as u64)).collect()),

@@ -3,7 +3,6 @@
 //! models: the stand-in ([`WorldActionModel`], a robofl base checkpoint) and the real
 //! InternVLA-A1 ([`InternVlaA1`], an upstream checkpoint directory).
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
@@ -14,13 +13,14 @@ use robofl_data::io::PolicyIo;
 use robofl_data::{FrameSpec, Observation};
 use robofl_model::batch::Batcher;
 use robofl_model::checkpoint::{self, ADAPTER_FILE, BASE_FILE};
-use robofl_model::flow_matching::sample_noise;
+use robofl_model::flow_matching::sample_noise_values;
 use robofl_model::internvla::observation::observe;
 use robofl_model::internvla::prompt::PromptTokenizer;
 use robofl_model::internvla::{checkpoint as upstream, peft, InternVlaA1};
 use robofl_model::{ModelConfig, WorldActionModel};
 
-use crate::msgpack_numpy::{map, NdArray};
+use crate::msgpack_numpy::map;
+use crate::request::{past_key, ParsedRequest, RequestError, RequestReader, ViewHistory, ViewImage};
 
 pub use robofl_data::io::POLICY_IO_FILE;
 
@@ -44,10 +44,8 @@ pub enum PolicyError {
     Model(String),
 }
 
-/// Why one request could not be answered (sent back to the client).
-#[derive(Debug, PartialEq, thiserror::Error)]
-#[error("{0}")]
-pub struct RequestError(pub String);
+/// An action chunk: its shape `[H, action_dim]` and its values, row-major, robot units.
+pub type ActionChunk = (Vec<usize>, Vec<f32>);
 
 enum Backend {
     StandIn { model: Box<WorldActionModel>, spec: Box<FrameSpec>, batcher: Box<Batcher> },
@@ -62,21 +60,9 @@ pub struct ServedPolicy {
     pub checkpoint: String,
 }
 
-/// One camera image as received: `height × width × 3` bytes.
-#[derive(Clone, Debug, PartialEq)]
-pub struct ViewImage {
-    pub height: usize,
-    pub width: usize,
-    pub data: Vec<u8>,
-}
-
-/// The images a connection saw on its previous request (the generation path's past frame
-/// when the client sends none).
-pub type ViewHistory = Vec<Option<ViewImage>>;
-
 /// A contract read from a file must fit the model it is served with: one image key per
 /// view slot, widths no wider than the model's (a mismatch would otherwise reach the
-/// model's shape checks while the serving lock is held). The stand-in also needs the
+/// model's shape checks inside the inference thread). The stand-in also needs the
 /// model's image size; InternVLA-A1 resizes any image but reuses the first view for
 /// missing ones, so that slot needs a key.
 fn check_contract(io: &PolicyIo, model: &ModelConfig, internvla: bool) -> Result<(), String> {
@@ -198,11 +184,6 @@ impl ServedPolicy {
         }
     }
 
-    /// Key of the optional past image of a view (`history_stride` steps earlier).
-    pub fn past_key(image_key: &str) -> String {
-        format!("{image_key}_past")
-    }
-
     /// The metadata frame: everything a client needs to build observations.
     pub fn metadata(&self) -> Value {
         let io = &self.io;
@@ -211,7 +192,7 @@ impl ServedPolicy {
                 io.image_keys
                     .iter()
                     .flatten()
-                    .map(|k| Value::String(if past { Self::past_key(k) } else { k.clone() }.into()))
+                    .map(|k| Value::String(if past { past_key(k) } else { k.clone() }.into()))
                     .collect(),
             )
         };
@@ -235,154 +216,140 @@ impl ServedPolicy {
         ])
     }
 
+    /// How requests are read under this policy's contract.
+    pub fn reader(&self) -> RequestReader {
+        RequestReader {
+            io: self.io.clone(),
+            any_image_size: matches!(self.backend, Backend::InternVla { .. }),
+        }
+    }
+
+    /// A second copy to serve from another thread: the stand-in's weights are shared
+    /// read-only tensors; InternVLA-A1 has none (its weights fill memory once).
+    pub fn replica(&self) -> Option<ServedPolicy> {
+        match &self.backend {
+            Backend::StandIn { model, spec, .. } => {
+                let batcher = Batcher::new(&model.config, self.io.action_dim);
+                let backend =
+                    Backend::StandIn { model: model.clone(), spec: spec.clone(), batcher: Box::new(batcher) };
+                Some(ServedPolicy {
+                    backend,
+                    io: self.io.clone(),
+                    device: self.device.clone(),
+                    checkpoint: self.checkpoint.clone(),
+                })
+            }
+            Backend::InternVla { .. } => None,
+        }
+    }
+
+    /// Requests answered together at most (the stand-in samples a batch in one forward;
+    /// InternVLA-A1 one request at a time).
+    pub fn batch_capacity(&self) -> usize {
+        match self.backend {
+            Backend::StandIn { .. } => usize::MAX,
+            Backend::InternVla { .. } => 1,
+        }
+    }
+
     /// One observation in, one action chunk (`H × action_dim`, robot units) out.
     pub fn infer(
         &self,
         request: &Value,
         history: &mut ViewHistory,
         rng: &mut ChaCha8Rng,
-    ) -> Result<(Vec<usize>, Vec<f32>), RequestError> {
-        let bad = |m: String| RequestError(m);
-        let Value::Map(entries) = request else {
-            return Err(bad("the observation must be a map of keys to values".into()));
-        };
-        let fields: BTreeMap<String, &Value> =
-            entries.iter().filter_map(|(k, v)| k.as_str().map(|k| (k.to_string(), v))).collect();
-        let io = &self.io;
-        let get =
-            |k: &str| fields.get(k).copied().ok_or_else(|| bad(format!("observation key '{k}' is missing")));
-        let array = |k: &str| -> Result<NdArray, RequestError> {
-            NdArray::from_value(get(k)?)
-                .ok_or_else(|| bad(format!("'{k}' must be a numpy array")))?
-                .map_err(|e| bad(format!("'{k}': {e}")))
-        };
-        let prompt = match get(&io.prompt_key)? {
-            Value::String(s) => s.as_str().unwrap_or_default().to_string(),
-            _ => return Err(bad(format!("'{}' must be a string", io.prompt_key))),
-        };
-        let state = array(&io.state_key)?.to_f32().map_err(|e| bad(format!("'{}': {e}", io.state_key)))?;
-        if state.len() != io.state_dim {
-            return Err(bad(format!(
-                "'{}' has {} values, the policy expects {}",
-                io.state_key,
-                state.len(),
-                io.state_dim
-            )));
+    ) -> Result<ActionChunk, RequestError> {
+        let parsed = self.reader().read(request, history)?;
+        let mut answers = self.infer_batch(&[&parsed], std::slice::from_mut(rng));
+        answers.pop().unwrap_or_else(|| Err(RequestError("no answer was produced".into())))
+    }
+
+    /// Read requests in, one action chunk (`H × action_dim`, robot units) out per request,
+    /// in order. Request `i`'s flow-matching noise comes from `rngs[i]`, drawn as if it
+    /// were sampled alone: a request's actions do not depend on what it was batched with.
+    pub fn infer_batch(
+        &self,
+        requests: &[&ParsedRequest],
+        rngs: &mut [ChaCha8Rng],
+    ) -> Vec<Result<ActionChunk, RequestError>> {
+        if requests.is_empty() || requests.len() != rngs.len() {
+            let reason = format!("{} requests with {} noise generators", requests.len(), rngs.len());
+            return requests.iter().map(|_| Err(RequestError(reason.clone()))).collect();
         }
-        if state.iter().any(|v| !v.is_finite()) {
-            return Err(bad(format!("'{}' holds a non-finite value", io.state_key)));
-        }
-        let any_size = matches!(self.backend, Backend::InternVla { .. });
-        let mut views = Vec::with_capacity(io.image_keys.len());
-        let mut past = Vec::with_capacity(io.image_keys.len());
-        for (slot, key) in io.image_keys.iter().enumerate() {
-            let Some(key) = key else {
-                views.push(None);
-                past.push(None);
-                continue;
-            };
-            let now = self.image(&array(key)?, key, any_size)?;
-            let before = match fields.get(&Self::past_key(key)) {
-                Some(_) => self.image(&array(&Self::past_key(key))?, &Self::past_key(key), any_size)?,
-                None => history.get(slot).cloned().flatten().unwrap_or_else(|| now.clone()),
-            };
-            views.push(Some(now));
-            past.push(Some(before));
-        }
-        *history = views.clone();
-        let normalized = io.normalize_state(&state);
-        let (chunk, h, a) = match &self.backend {
+        let (h, a) = (self.model_config().chunk_size, self.model_config().action_dim);
+        let chunks: Vec<Result<Vec<f32>, RequestError>> = match &self.backend {
             Backend::StandIn { model, spec, batcher } => {
                 let bytes =
                     |v: &[Option<ViewImage>]| v.iter().map(|i| i.as_ref().map(|i| i.data.clone())).collect();
-                let observation = Observation {
-                    instruction: prompt,
-                    views: bytes(&views),
-                    past_views: bytes(&past),
-                    state: spec.pad(&normalized),
-                };
-                let (h, a) = (model.config.chunk_size, model.config.action_dim);
-                let batch = batcher.observations(&[&observation], &self.device);
-                let noise = sample_noise([1, h, a], rng, &self.device);
-                (model.sample_actions(&batch, noise, &mut ForwardContext::eval()), h, a)
-            }
-            Backend::InternVla { model, tokenizer } => {
-                let frames: Vec<_> = views
+                let observations: Vec<Observation> = requests
                     .iter()
-                    .zip(&past)
-                    .map(|(now, before)| match (now, before) {
-                        (Some(now), Some(before)) => {
-                            if (now.height, now.width) != (before.height, before.width) {
-                                return Err(bad("a view's past and current images differ in size".into()));
-                            }
-                            Ok(Some(frames_tensor(&[before, now], &self.device)))
-                        }
-                        _ => Ok(None),
+                    .map(|r| Observation {
+                        instruction: r.prompt.clone(),
+                        views: bytes(&r.views),
+                        past_views: bytes(&r.past_views),
+                        state: spec.pad(&r.state),
                     })
-                    .collect::<Result<_, _>>()?;
-                let (h, a) = (model.config.chunk_size, model.config.action_dim);
-                let mut state = normalized;
-                state.resize(model.config.state_dim, 0.0);
-                let state = burn::tensor::Tensor::<1>::from_floats(state.as_slice(), &self.device);
-                let observed = observe(model, tokenizer, &frames, &prompt, state, &self.device)
-                    .map_err(|e| bad(e.to_string()))?;
-                let noise = sample_noise([1, h, a], rng, &self.device);
-                let steps = model.config.inference_steps;
-                let sampled = model
-                    .sample_actions(&observed.observation, noise, steps, &mut ForwardContext::eval())
-                    .map_err(|e| bad(e.to_string()))?;
-                (sampled.actions, h, a)
+                    .collect();
+                let batch = batcher.observations(&observations.iter().collect::<Vec<_>>(), &self.device);
+                let noise: Vec<f32> =
+                    rngs.iter_mut().flat_map(|rng| sample_noise_values(h * a, rng)).collect();
+                let noise = burn::tensor::Tensor::from_data(
+                    burn::tensor::TensorData::new(noise, [requests.len(), h, a]),
+                    &self.device,
+                );
+                let sampled = model.sample_actions(&batch, noise, &mut ForwardContext::eval());
+                let values = f32_values(sampled);
+                values.chunks(h * a).map(|c| Ok(c.to_vec())).collect()
             }
+            Backend::InternVla { model, tokenizer } => requests
+                .iter()
+                .zip(rngs.iter_mut())
+                .map(|(r, rng)| {
+                    let frames: Vec<_> = r
+                        .views
+                        .iter()
+                        .zip(&r.past_views)
+                        .map(|(now, before)| match (now, before) {
+                            (Some(now), Some(before)) => Some(frames_tensor(&[before, now], &self.device)),
+                            _ => None,
+                        })
+                        .collect();
+                    let mut state = r.state.clone();
+                    state.resize(model.config.state_dim, 0.0);
+                    let state = burn::tensor::Tensor::<1>::from_floats(state.as_slice(), &self.device);
+                    let observed = observe(model, tokenizer, &frames, &r.prompt, state, &self.device)
+                        .map_err(|e| RequestError(e.to_string()))?;
+                    let noise = burn::tensor::Tensor::from_data(
+                        burn::tensor::TensorData::new(sample_noise_values(h * a, rng), [1, h, a]),
+                        &self.device,
+                    );
+                    let steps = model.config.inference_steps;
+                    let sampled = model
+                        .sample_actions(&observed.observation, noise, steps, &mut ForwardContext::eval())
+                        .map_err(|e| RequestError(e.to_string()))?;
+                    Ok(f32_values(sampled.actions))
+                })
+                .collect(),
         };
-        let chunk: Vec<f32> = chunk.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 actions");
-        let real = io.action_dim.min(a);
-        let mut out = Vec::with_capacity(h * real);
-        for step in 0..h {
-            out.extend(io.action_to_robot(&chunk[step * a..step * a + real], &state));
-        }
-        Ok((vec![h, real], out))
-    }
-
-    /// A uint8 image, HWC or CHW (as LeRobot stores video frames): `image_size` square for
-    /// the stand-in, any size up to 4096 for InternVLA-A1 (which resizes with pad).
-    fn image(&self, a: &NdArray, key: &str, any_size: bool) -> Result<ViewImage, RequestError> {
-        let s = self.io.image_size;
-        if a.dtype != "|u1" {
-            return Err(RequestError(format!("'{key}' has dtype {}, images must be uint8", a.dtype)));
-        }
-        let fits = |h: usize, w: usize| {
-            if any_size {
-                (1..=4096).contains(&h) && (1..=4096).contains(&w)
-            } else {
-                h == s && w == s
-            }
-        };
-        if let [h, w, 3] = a.shape[..] {
-            if fits(h, w) {
-                return Ok(ViewImage { height: h, width: w, data: a.data.clone() });
-            }
-        }
-        if let [3, h, w] = a.shape[..] {
-            if fits(h, w) {
-                let mut out = vec![0u8; h * w * 3];
-                for c in 0..3 {
-                    for p in 0..h * w {
-                        out[p * 3 + c] = a.data[c * h * w + p];
-                    }
+        let real = self.io.action_dim.min(a);
+        chunks
+            .into_iter()
+            .zip(requests)
+            .map(|(chunk, r)| {
+                let chunk = chunk?;
+                let mut out = Vec::with_capacity(h * real);
+                for step in 0..h {
+                    out.extend(self.io.action_to_robot(&chunk[step * a..step * a + real], &r.raw_state));
                 }
-                return Ok(ViewImage { height: h, width: w, data: out });
-            }
-        }
-        let expected = if any_size {
-            "[H, W, 3] or [3, H, W] with 1 ≤ H, W ≤ 4096".to_string()
-        } else {
-            format!("[{s}, {s}, 3]")
-        };
-        Err(RequestError(format!(
-            "'{key}' has shape {:?}, the policy expects {expected} (resize with openpi_client.image_tools.resize_with_pad)",
-            a.shape
-        )))
+                Ok((vec![h, real], out))
+            })
+            .collect()
     }
+}
+
+/// A tensor's values as f32 (the model's outputs are f32).
+fn f32_values(t: burn::tensor::Tensor<3>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
 }
 
 /// `(frames, 3, H, W)` in `[0, 1]` from HWC bytes.

@@ -4,6 +4,10 @@
 //! fails is answered as openpi does: a text frame with the error, then a close frame with
 //! code 1011. `GET /healthz` answers `200 OK` however many sessions are open.
 //!
+//! Requests of concurrent sessions are answered together ([`crate::batching`]); each
+//! reply's `server_timing` says how long it queued, how long its batch's forward took
+//! and how many requests that forward answered.
+//!
 //! Limits (see [`ServerConfig`]): a bounded number of connections may be in their HTTP
 //! upgrade at once, each for a bounded time; a bounded number of sessions at once (more
 //! are answered `503`); a session idle too long is closed with code 1001; a frame over
@@ -12,7 +16,7 @@
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use rand::SeedableRng;
@@ -22,8 +26,10 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::Message;
 
+use crate::batching::{BatchConfig, InferenceQueue};
 use crate::msgpack_numpy::{map, pack, unpack, NdArray};
-use crate::policy::{ServedPolicy, ViewHistory};
+use crate::policy::ServedPolicy;
+use crate::request::{RequestReader, ViewHistory};
 
 /// openpi's close reason after an error frame.
 pub const ERROR_CLOSE_REASON: &str = "Internal server error. Traceback included in previous frame.";
@@ -46,6 +52,8 @@ pub struct ServerConfig {
     /// Largest frame (and message) a client may send; a larger one is answered with the
     /// reason and close code 1009.
     pub max_frame_bytes: usize,
+    /// How concurrent requests are gathered into one forward.
+    pub batch: BatchConfig,
 }
 
 impl Default for ServerConfig {
@@ -57,6 +65,7 @@ impl Default for ServerConfig {
             handshake_timeout: Duration::from_secs(5),
             idle_timeout: Some(Duration::from_secs(600)),
             max_frame_bytes: 16 << 20,
+            batch: BatchConfig::default(),
         }
     }
 }
@@ -87,9 +96,13 @@ pub fn serve(
     config: ServerConfig,
     log: impl Fn(&str) + Send + Sync + 'static,
 ) -> std::io::Result<()> {
-    let policy = Arc::new(Mutex::new(policy));
     let log = Arc::new(log);
     let (sessions, handshakes) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let served = Arc::new(Served {
+        metadata: policy.metadata(),
+        reader: policy.reader(),
+        queue: InferenceQueue::start(policy, config.batch.clone(), sessions.clone()),
+    });
     for stream in listener.incoming() {
         let stream = match stream {
             Ok(s) => s,
@@ -100,10 +113,10 @@ pub fn serve(
         };
         // Dropping the stream closes it: past the cap a stranger gets nothing, not a thread.
         let Some(handshake) = Slot::take(&handshakes, config.max_handshakes) else { continue };
-        let (policy, log, sessions, config) = (policy.clone(), log.clone(), sessions.clone(), config.clone());
+        let (served, log, sessions, config) = (served.clone(), log.clone(), sessions.clone(), config.clone());
         std::thread::spawn(move || {
             let peer = stream.peer_addr().map(|a| a.to_string()).unwrap_or_else(|_| "?".into());
-            match handle(stream, handshake, &sessions, &policy, &config) {
+            match handle(stream, handshake, &sessions, &served, &config) {
                 Ok(Outcome::Closed(n)) => log(&format!("{peer}: closed after {n} requests")),
                 Ok(Outcome::Idle(n)) => log(&format!("{peer}: closed after {n} requests, idle too long")),
                 Ok(Outcome::Health) => log(&format!("{peer}: health check")),
@@ -115,6 +128,14 @@ pub fn serve(
         });
     }
     Ok(())
+}
+
+/// What every connection shares: the policy's metadata frame, its request reader and the
+/// door to its inference thread.
+struct Served {
+    metadata: Value,
+    reader: RequestReader,
+    queue: InferenceQueue,
 }
 
 /// How a connection ended without error.
@@ -152,7 +173,7 @@ fn handle(
     mut stream: TcpStream,
     handshake: Slot,
     sessions: &Arc<AtomicUsize>,
-    policy: &Mutex<ServedPolicy>,
+    served: &Served,
     config: &ServerConfig,
 ) -> Result<Outcome, ConnectionError> {
     stream.set_nodelay(true).ok();
@@ -179,9 +200,8 @@ fn handle(
     // Robots may pause between requests, but not forever.
     ws.get_ref().set_read_timeout(config.idle_timeout).ok();
     ws.get_ref().set_write_timeout(None).ok();
-    let metadata = policy.lock().unwrap_or_else(|e| e.into_inner()).metadata();
-    ws.send(Message::binary(pack(&metadata)))?;
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    ws.send(Message::binary(pack(&served.metadata)))?;
+    let mut rng = Some(ChaCha8Rng::seed_from_u64(config.seed));
     let mut history = ViewHistory::new();
     let mut requests = 0usize;
     let mut previous_total: Option<f64> = None;
@@ -220,18 +240,22 @@ fn handle(
             }
         };
         let result = unpack(&bytes).map_err(|e| e.to_string()).and_then(|obs| {
-            // Time spent waiting for another connection's inference is queueing, not
-            // inference: reported apart.
-            let queued = Instant::now();
-            let served = policy.lock().unwrap_or_else(|e| e.into_inner());
-            let queue_ms = queued.elapsed().as_secs_f64() * 1e3;
-            let infer_started = Instant::now();
-            let (shape, actions) = served.infer(&obs, &mut history, &mut rng).map_err(|e| e.0)?;
-            Ok((shape, actions, queue_ms, infer_started.elapsed().as_secs_f64() * 1e3))
+            let request = served.reader.read(&obs, &mut history).map_err(|e| e.0)?;
+            let generator = rng.take().ok_or("the connection's noise generator was lost")?;
+            let answer = served.queue.infer(request, generator).map_err(|e| e.0)?;
+            rng = Some(answer.rng);
+            let (shape, actions) = answer.result.map_err(|e| e.0)?;
+            Ok((shape, actions, answer.queue_ms, answer.infer_ms, answer.batch_size))
         });
         match result {
-            Ok((shape, actions, queue_ms, infer_ms)) => {
-                let mut timing = vec![("infer_ms", Value::F64(infer_ms)), ("queue_ms", Value::F64(queue_ms))];
+            Ok((shape, actions, queue_ms, infer_ms, batch_size)) => {
+                // Time spent waiting for other requests' inference is queueing, not
+                // inference: reported apart.
+                let mut timing = vec![
+                    ("infer_ms", Value::F64(infer_ms)),
+                    ("queue_ms", Value::F64(queue_ms)),
+                    ("batch_size", Value::from(batch_size as u64)),
+                ];
                 if let Some(p) = previous_total {
                     timing.push(("prev_total_ms", Value::F64(p)));
                 }

@@ -9,8 +9,8 @@ use rmpv::Value;
 use robofl_model::internvla::checkpoint::BaseStorage;
 use robofl_model::ModelConfig;
 use robofl_serve::msgpack_numpy::{map, NdArray};
-use robofl_serve::policy::ViewHistory;
 use robofl_serve::ServedPolicy;
+use robofl_serve::ViewHistory;
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/reference/internvla")
@@ -18,15 +18,7 @@ fn fixture() -> PathBuf {
 
 fn image(h: usize, w: usize, seed: u8) -> Value {
     let data: Vec<u8> = (0..h * w * 3).map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed)).collect();
-    Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), Value::String("|u1".into())),
-        (
-            Value::Binary(b"shape".to_vec()),
-            Value::Array(vec![(h as u64).into(), (w as u64).into(), 3u64.into()]),
-        ),
-    ])
+    NdArray::u8_value(&[h, w, 3], data)
 }
 
 fn policy() -> ServedPolicy {

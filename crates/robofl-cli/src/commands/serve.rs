@@ -49,9 +49,21 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 600)]
     idle_timeout: u64,
     /// Largest frame a client may send, in MiB (a larger one is answered with the reason
-    /// and close code 1009).
-    #[arg(long, default_value_t = 16, value_parser = super::flags::at_least_one)]
-    max_frame_mib: usize,
+    /// and close code 1009); at most 4096.
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=4096))]
+    max_frame_mib: u64,
+    /// Inference threads, each with its own copy of the policy (default: one per core; an
+    /// InternVLA-A1 checkpoint always gets one).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=256))]
+    inference_threads: Option<u64>,
+    /// Concurrent requests answered by one forward at most (1: one at a time; an
+    /// InternVLA-A1 checkpoint is always served one at a time).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=1024))]
+    max_batch: u64,
+    /// Milliseconds a request may wait for other open sessions' requests to share its
+    /// forward (0: only those already waiting). A lone session never waits.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(0..=1000))]
+    batch_window_ms: u64,
 }
 
 pub fn serve(args: ServeArgs) -> Result<()> {
@@ -68,6 +80,9 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         handshake_timeout,
         idle_timeout,
         max_frame_mib,
+        inference_threads,
+        max_batch,
+        batch_window_ms,
     } = args;
     let device = robofl_model::default_device();
     let upstream = !base.join(robofl_model::checkpoint::BASE_FILE).exists()
@@ -121,7 +136,13 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         max_handshakes: 2 * max_connections,
         handshake_timeout: std::time::Duration::from_secs(handshake_timeout),
         idle_timeout: (idle_timeout > 0).then(|| std::time::Duration::from_secs(idle_timeout)),
-        max_frame_bytes: max_frame_mib << 20,
+        max_frame_bytes: (max_frame_mib as usize) << 20,
+        batch: robofl_serve::batching::BatchConfig {
+            workers: inference_threads
+                .map_or(robofl_serve::batching::BatchConfig::default().workers, |n| n as usize),
+            max_batch: max_batch as usize,
+            window: std::time::Duration::from_millis(batch_window_ms),
+        },
     };
     robofl_serve::serve(listener, policy, config, |line| eprintln!("{line}"))?;
     Ok(())
