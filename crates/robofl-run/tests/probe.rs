@@ -8,7 +8,9 @@ use robofl_data::frames::collect_demonstrations;
 use robofl_data::suite::{TaskSuite, ACTION_DIM};
 use robofl_model::batch::Batcher;
 use robofl_model::{ModelConfig, WorldActionModel};
-use robofl_run::probe::{coupling_probes, expert_fit, probe_frames, routing_profile, usage_heatmap, Owner};
+use robofl_run::probe::{
+    coupling_probes, expert_fit, probe_frames, routing_profile, shade, usage_heatmap, Layout, Owner,
+};
 
 fn setup() -> (WorldActionModel, Batcher, Vec<Owner<robofl_data::TrainingFrame>>) {
     let config = ModelConfig::preset("tiny").unwrap();
@@ -73,7 +75,22 @@ fn routing_profile_rows_are_distributions() {
     }
     let (top1, prob) = profile.owner_affinity("layers.1.act").unwrap();
     assert!((0.0..=1.0).contains(&top1) && (0.0..=1.0).contains(&prob));
+    // Every cell shows its owner's usage of its expert; the labels are drawn in ink
+    // beside the cells, not over them.
     let img = usage_heatmap(&profile);
-    assert_eq!(img.height(), 2 * 16 + 2 * 8, "one 16-pixel row per owner");
-    assert_eq!(img.width(), profile.groups.len() as u32 * (3 * 16 + 8) + 8);
+    let layout = Layout::of(&profile);
+    assert_eq!((img.width(), img.height()), (layout.width, layout.height));
+    for (b, rows) in profile.groups.values().enumerate() {
+        for (r, row) in rows.iter().enumerate() {
+            for (c, u) in row.usage.iter().enumerate() {
+                let (x, y) = layout.cell(b, r, c);
+                assert_eq!(*img.get_pixel(x + 7, y + 7), shade(*u), "panel {b}, owner {r}, expert {c}");
+            }
+        }
+    }
+    let (grid_x, _) = layout.cell(0, 0, 0);
+    let ink =
+        |x0: u32, x1: u32| (x0..x1).any(|x| (0..img.height()).any(|y| img.get_pixel(x, y).0 == [0, 0, 0]));
+    assert!(ink(0, grid_x), "the owners' names are drawn left of the grid");
+    assert_ne!(shade(0.9), shade(0.1));
 }

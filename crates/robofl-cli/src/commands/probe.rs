@@ -115,8 +115,8 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         for (name, _) in &images {
             let _ = write!(
                 md,
-                "\n![{name}]({name})\n\n`{name}`: one block per layer and path (alphabetical, as the \
-                 tables), rows the owners in table order, columns the expert slots; white 0 → dark blue 1.\n"
+                "\n![{name}]({name})\n\n`{name}`: expert usage (mean dense router probability), one panel \
+                 per layer and path, a row per owner, a column per expert slot.\n"
             );
         }
         write("probe.md", md.as_bytes())?;

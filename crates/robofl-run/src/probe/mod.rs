@@ -43,7 +43,9 @@ use crate::run_dir::read_json;
 use crate::{RunConfig, RunError};
 
 mod coupling;
+mod heatmap;
 pub use coupling::{coupling_probes, fard_reliability, Coupling};
+pub use heatmap::{shade, usage_heatmap, Layout};
 
 /// One probed owner: its name, its expert slot (`None`: a server task) and its episodes or
 /// frames.
@@ -398,34 +400,4 @@ impl ProbedRun {
             .map(|(name, slot, demos)| (name, slot, probe_frames(&spec, &demos, stride)))
             .collect())
     }
-}
-
-/// Expert usage of one routing profile as a heatmap PNG: one block per layer and path
-/// (in the profile's group order, left to right), owners as rows (the profile's order),
-/// expert slots as columns, white (0) to dark blue (1), 16-pixel cells, 8-pixel gaps.
-pub fn usage_heatmap(profile: &RoutingProfile) -> image::RgbImage {
-    const CELL: u32 = 16;
-    const GAP: u32 = 8;
-    let rows = profile.owners.len() as u32;
-    let cols = profile.experts as u32;
-    let blocks = profile.groups.len() as u32;
-    let width = (blocks * (cols * CELL + GAP) + GAP).max(1);
-    let height = (rows * CELL + 2 * GAP).max(1);
-    let mut img = image::RgbImage::from_pixel(width, height, image::Rgb([255, 255, 255]));
-    for (b, rows_of) in profile.groups.values().enumerate() {
-        let x0 = GAP + b as u32 * (cols * CELL + GAP);
-        for (r, owner) in rows_of.iter().enumerate() {
-            for (c, u) in owner.usage.iter().enumerate() {
-                let v = u.clamp(0.0, 1.0);
-                let shade = |white: f64, full: f64| (white + (full - white) * v).round() as u8;
-                let color = image::Rgb([shade(255.0, 8.0), shade(255.0, 48.0), shade(255.0, 107.0)]);
-                for dy in 0..CELL - 1 {
-                    for dx in 0..CELL - 1 {
-                        img.put_pixel(x0 + c as u32 * CELL + dx, GAP + r as u32 * CELL + dy, color);
-                    }
-                }
-            }
-        }
-    }
-    img
 }
