@@ -116,6 +116,20 @@ fn every_bad_config_value_is_refused_by_key_and_nothing_is_written() {
         );
         assert!(!out.exists(), "dataset.tolerance_s = {value}: the run directory was written");
     }
+    // The server's share of client-task episodes is a study of the built-in suite: on a
+    // dataset it would be the clients' own episodes.
+    let config = dir.path().join("study-on-dataset.toml");
+    let text = "server_client_task_episodes = 3\n".to_string()
+        + &tiny_federation(0, &["fedavg"], 1, "")
+        + "\n[dataset]\npath = \"/nonexistent\"\n";
+    std::fs::write(&config, text).unwrap();
+    let out = dir.path().join("study-run");
+    let (config_arg, out_arg) = (config.display().to_string(), out.display().to_string());
+    refused(
+        &["simulate", "--config", &config_arg, "--out", &out_arg],
+        &[&config_arg, "server_client_task_episodes"],
+    );
+    assert!(!out.exists(), "server_client_task_episodes on a dataset: the run directory was written");
 }
 
 #[test]

@@ -124,6 +124,12 @@ pub struct RunConfig {
     pub dataset: Option<DatasetConfig>,
     #[serde(default = "default_holdout")]
     pub eval_holdout_episodes: usize,
+    /// A study knob, not the paper's protocol (0, the default, is the paper's): the
+    /// server also holds this many episodes of every *client* task, recorded from their
+    /// own seed (never a client's episodes), so that its data rewards routing each
+    /// family to its owner's expert. Built-in suite only.
+    #[serde(default)]
+    pub server_client_task_episodes: usize,
     /// Where this config came from (a file, or the embedded default), for errors.
     #[serde(skip)]
     pub origin: String,
@@ -223,6 +229,13 @@ impl RunConfig {
         self.lora.check(usize::MAX).map_err(|e| format!("lora.{e}"))?;
         if let Some(dataset) = &self.dataset {
             dataset.check().map_err(|e| format!("dataset.{e}"))?;
+            if self.server_client_task_episodes > 0 {
+                return Err(format!(
+                    "server_client_task_episodes: {} on a dataset would hand the server the clients' own \
+                     episodes; it is a study of the built-in suite only (set it to 0)",
+                    self.server_client_task_episodes
+                ));
+            }
         }
         let f = &self.fedmoe;
         if f.experts != 0 && f.client_experts > f.experts {

@@ -78,7 +78,7 @@ impl FederationParts {
         };
         let client_demos: Vec<Arc<[Demonstration]>> =
             silos.clients.iter().map(|(_, t)| demos_of(t)).collect();
-        let server_demos = demos_of(&silos.server);
+        let server_demos = server_demonstrations(config, &corpus, &silos, data_seed);
         Ok(FederationParts {
             config: config.clone(),
             corpus,
@@ -171,6 +171,24 @@ impl FederationParts {
 }
 
 /// E and E_c of FedMoE and FedVLA: the config's, or the client count and half of it.
+/// The server's demonstrations: its residual group's, plus (a study, see
+/// [`RunConfig::server_client_task_episodes`]) episodes of every client task recorded
+/// from the server's own seed.
+fn server_demonstrations(
+    config: &RunConfig,
+    corpus: &Corpus,
+    silos: &Silos,
+    data_seed: u64,
+) -> Arc<[Demonstration]> {
+    let mut demos = corpus.training(&silos.server, config.episodes_per_task, data_seed, 0.0);
+    if config.server_client_task_episodes > 0 {
+        let client_tasks: Vec<TaskId> = silos.clients.iter().flat_map(|(_, t)| t.iter().copied()).collect();
+        let own_seed = derive_seed(config.seed, "server client-task demonstrations");
+        demos.extend(corpus.training(&client_tasks, config.server_client_task_episodes, own_seed, 0.0));
+    }
+    demos.into()
+}
+
 fn expert_counts(config: &RunConfig, clients: usize) -> (usize, usize) {
     let experts = if config.fedmoe.experts == 0 { clients } else { config.fedmoe.experts };
     let client_experts =
