@@ -60,7 +60,7 @@ struct Job {
     reply: mpsc::Sender<Answer>,
 }
 
-/// The inference thread's door; cloned into every connection.
+/// The inference threads' door; cloned into every connection.
 #[derive(Clone)]
 pub struct InferenceQueue {
     jobs: mpsc::Sender<Job>,
