@@ -131,7 +131,7 @@ pub fn serve(
 }
 
 /// What every connection shares: the policy's metadata frame, its request reader and the
-/// door to its inference thread.
+/// door to its inference threads.
 struct Served {
     metadata: Value,
     reader: RequestReader,
