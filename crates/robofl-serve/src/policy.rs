@@ -13,7 +13,7 @@ use robofl_data::io::PolicyIo;
 use robofl_data::{FrameSpec, Observation};
 use robofl_model::batch::Batcher;
 use robofl_model::checkpoint::{self, ADAPTER_FILE, BASE_FILE};
-use robofl_model::flow_matching::sample_noise_values;
+use robofl_model::flow_matching::{sample_noise, sample_noise_values};
 use robofl_model::internvla::observation::observe;
 use robofl_model::internvla::prompt::PromptTokenizer;
 use robofl_model::internvla::{checkpoint as upstream, peft, InternVlaA1};
@@ -319,10 +319,7 @@ impl ServedPolicy {
                     let state = burn::tensor::Tensor::<1>::from_floats(state.as_slice(), &self.device);
                     let observed = observe(model, tokenizer, &frames, &r.prompt, state, &self.device)
                         .map_err(|e| RequestError(e.to_string()))?;
-                    let noise = burn::tensor::Tensor::from_data(
-                        burn::tensor::TensorData::new(sample_noise_values(h * a, rng), [1, h, a]),
-                        &self.device,
-                    );
+                    let noise = sample_noise([1, h, a], rng, &self.device);
                     let steps = model.config.inference_steps;
                     let sampled = model
                         .sample_actions(&observed.observation, noise, steps, &mut ForwardContext::eval())
