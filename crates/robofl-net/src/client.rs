@@ -7,17 +7,16 @@
 //! stopped) instead of training again; every call that fails because the server is
 //! unreachable is retried with backoff.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use robofl_federation::client::Client;
-use robofl_federation::state::StateBlob;
-use serde::{Deserialize, Serialize};
 use tonic::metadata::MetadataValue;
 use tonic::transport::{Channel, ClientTlsConfig};
 use tonic::{Code, Request, Status};
 use tracing::{info, warn};
 
+use crate::client_store::{ClientStore, Progress, Resumed};
 use crate::proto::federation_client::FederationClient;
 use crate::proto::{AwaitRequest, Chunk, DownloadRequest, RegisterRequest, UploadStatusRequest};
 use crate::retry::{certificate_refused, transient, Backoff, FIRST_BACKOFF};
@@ -61,76 +60,6 @@ impl Default for ClientOptions {
             patience: Duration::from_secs(120),
             exit_after_upload_chunks: None,
         }
-    }
-}
-
-/// `progress.json` in the state directory: the commit point of the client's progress.
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-struct Progress {
-    client: usize,
-    method: String,
-    /// The last round trained (its state and upload are on disk).
-    round: u32,
-    /// Whether the server acknowledged that round's upload (or refused it for good).
-    settled: bool,
-}
-
-struct StateDir {
-    dir: PathBuf,
-}
-
-impl StateDir {
-    fn error(file: &Path, e: impl std::fmt::Display) -> NetClientError {
-        NetClientError::State { file: file.to_path_buf(), message: e.to_string() }
-    }
-
-    fn progress_file(&self) -> PathBuf {
-        self.dir.join("progress.json")
-    }
-
-    fn learner_file(&self, round: u32) -> PathBuf {
-        self.dir.join(format!("learner_round_{round:03}.safetensors"))
-    }
-
-    fn upload_file(&self, round: u32) -> PathBuf {
-        self.dir.join(format!("upload_round_{round:03}.safetensors"))
-    }
-
-    fn read(&self) -> Result<Option<Progress>, NetClientError> {
-        let file = self.progress_file();
-        match std::fs::read_to_string(&file) {
-            Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| Self::error(&file, e)),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(Self::error(&file, e)),
-        }
-    }
-
-    fn commit(&self, progress: &Progress) -> Result<(), NetClientError> {
-        let file = self.progress_file();
-        let text = serde_json::to_string_pretty(progress).expect("serializable");
-        robofl_data::atomic_file::write_atomically(&file, text.as_bytes()).map_err(|e| Self::error(&file, e))
-    }
-
-    /// The learner after training `round` and that round's upload, then the commit point,
-    /// then older rounds' files go.
-    fn save_round(&self, progress: &Progress, client: &Client, object: &[u8]) -> Result<(), NetClientError> {
-        std::fs::create_dir_all(&self.dir).map_err(|e| Self::error(&self.dir, e))?;
-        client
-            .save_state()
-            .save(&self.learner_file(progress.round))
-            .map_err(|e| Self::error(&self.dir, e))?;
-        let upload = self.upload_file(progress.round);
-        robofl_data::atomic_file::write_atomically(&upload, object).map_err(|e| Self::error(&upload, e))?;
-        self.commit(progress)?;
-        let keep = [self.learner_file(progress.round), upload, self.progress_file()];
-        for path in
-            std::fs::read_dir(&self.dir).map_err(|e| Self::error(&self.dir, e))?.flatten().map(|e| e.path())
-        {
-            if !keep.contains(&path) && path.extension().is_some_and(|x| x == "safetensors") {
-                std::fs::remove_file(&path).map_err(|e| Self::error(&path, e))?;
-            }
-        }
-        Ok(())
     }
 }
 
@@ -340,37 +269,24 @@ pub async fn run_client(
     options: &ClientOptions,
 ) -> Result<usize, NetClientError> {
     let id = client.id;
-    let store = options.state_dir.clone().map(|dir| StateDir { dir });
+    let store = options.state_dir.clone().map(ClientStore::new);
     let mut pending: Option<Pending> = None;
     let mut last = 0u32;
     if let Some(store) = &store {
-        if let Some(p) = store.read()? {
-            if p.client != id || p.method != method {
-                return Err(NetClientError::State {
-                    file: store.progress_file(),
-                    message: format!(
-                        "this state directory belongs to client {} of '{}', not client {id} of '{method}'",
-                        p.client, p.method
-                    ),
-                });
+        let resumed_at = match store.resume(&mut client, method)? {
+            Resumed::Fresh => None,
+            Resumed::Settled { round } => {
+                last = round;
+                Some(round)
             }
-            let state = StateBlob::load(&store.learner_file(p.round)).map_err(|e| NetClientError::State {
-                file: store.learner_file(p.round),
-                message: e.to_string(),
-            })?;
-            client.restore_state(&state).map_err(|e| NetClientError::State {
-                file: store.learner_file(p.round),
-                message: e.to_string(),
-            })?;
-            if p.settled {
-                last = p.round;
-            } else {
-                let file = store.upload_file(p.round);
-                let object = std::fs::read(&file).map_err(|e| StateDir::error(&file, e))?;
-                pending = Some(Pending { round: p.round, object });
-                last = p.round - 1;
+            Resumed::Pending { round, object } => {
+                pending = Some(Pending { round, object });
+                last = round.saturating_sub(1);
+                Some(round)
             }
-            info!(client = id, round = p.round, dir = %store.dir.display(), "resuming");
+        };
+        if let Some(round) = resumed_at {
+            info!(client = id, round, dir = %store.dir.display(), "resuming");
         }
     }
     let channel = connect(url, options).await?;
@@ -390,7 +306,7 @@ pub async fn run_client(
     let mut accepted = 0usize;
     let settle = |round: u32| -> Result<(), NetClientError> {
         match &store {
-            Some(s) => s.commit(&Progress { client: id, method: method.to_string(), round, settled: true }),
+            Some(s) => s.settle(id, method, round),
             None => Ok(()),
         }
     };

@@ -13,6 +13,7 @@
 //! - Prometheus metrics ([`metrics`]).
 
 pub mod client;
+pub mod client_store;
 pub mod metrics;
 mod retry;
 pub mod server;

@@ -18,7 +18,8 @@ pub fn digest(bytes: &[u8]) -> Vec<u8> {
     Sha256::digest(bytes).to_vec()
 }
 
-fn blob_bytes(blob: &StateBlob) -> Vec<u8> {
+/// A state blob (a strategy's or a client's saved state) as one safetensors object.
+pub fn blob_bytes(blob: &StateBlob) -> Vec<u8> {
     tensor_store::to_bytes(&blob.tensors, &blob.meta).expect("tensors serialize")
 }
 
@@ -56,7 +57,8 @@ pub enum AssemblyError {
     NoDigest,
 }
 
-fn blob_of(bytes: &[u8], origin: &str) -> Result<StateBlob, ObjectError> {
+/// [`blob_bytes`] read back; `origin` names the object in errors.
+pub fn blob_of(bytes: &[u8], origin: &str) -> Result<StateBlob, ObjectError> {
     let (tensors, meta) = tensor_store::from_bytes(bytes, Path::new(origin))?;
     Ok(StateBlob { tensors, meta, source: origin.into() })
 }
