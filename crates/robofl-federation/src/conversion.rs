@@ -160,3 +160,71 @@ pub fn convert_experts(
         .collect::<Result<Vec<_>, _>>()?;
     Ok((global, personalized))
 }
+
+/// Which weights convert a saved server MoE checkpoint ([`convert_checkpoint`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CheckpointWeights {
+    /// PCEA's path-consensus weights from the checkpoint's evidence.
+    Pcea,
+    /// 1/E (vanilla MoSAIC).
+    Uniform,
+}
+
+/// A server MoE checkpoint converted offline: the global adapter and each slot's
+/// personalized one, all of kind `kind`, each to be deployed with the checkpoint's head.
+#[derive(Clone, Debug)]
+pub struct ConvertedCheckpoint {
+    pub rank: usize,
+    pub kind: robofl_adapters::AdapterKind,
+    pub global: TensorMap,
+    pub personalized: Vec<TensorMap>,
+    pub head: TensorMap,
+}
+
+#[derive(Debug, PartialEq, thiserror::Error)]
+pub enum CheckpointConversionError {
+    #[error("the checkpoint's adapter is not an expert bank")]
+    NotExperts,
+    #[error("rank {rank}: at most {narrowest} (the narrowest adapted module of the checkpoint's model)")]
+    Rank { rank: usize, narrowest: usize },
+    #[error("metadata 'evidence' is empty (the round ran without PCEA); convert with uniform weights")]
+    NoEvidence,
+    #[error(transparent)]
+    Pcea(#[from] robofl_adapters::pcea::PceaError),
+    #[error(transparent)]
+    Conversion(#[from] ConversionError),
+}
+
+/// Convert `checkpoint`'s expert banks at `rank` (default: the experts' rank). Converted
+/// factors of rank r keep the experts' `γ = α / r_expert`, so α scales with the rank.
+pub fn convert_checkpoint(
+    checkpoint: &crate::moe_checkpoint::MoeCheckpoint,
+    rank: Option<usize>,
+    weights: CheckpointWeights,
+) -> Result<ConvertedCheckpoint, CheckpointConversionError> {
+    use robofl_adapters::{AdapterKind, LoraConfig};
+    // `MoeCheckpoint::load` refuses any other kind; a checkpoint built in memory could not.
+    let AdapterKind::Experts { lora, .. } = &checkpoint.adapter_kind else {
+        return Err(CheckpointConversionError::NotExperts);
+    };
+    let rank = rank.unwrap_or(lora.rank);
+    let narrowest = checkpoint.model_config.narrowest_adapted_width();
+    if rank == 0 || rank > narrowest {
+        return Err(CheckpointConversionError::Rank { rank, narrowest });
+    }
+    let conversion = match weights {
+        CheckpointWeights::Uniform => ConversionWeights::Uniform,
+        CheckpointWeights::Pcea => match &checkpoint.evidence {
+            Some(ev) => ConversionWeights::Pcea(robofl_adapters::pcea::pcea_weights(ev)?),
+            None => return Err(CheckpointConversionError::NoEvidence),
+        },
+    };
+    let (experts_only, head) = checkpoint.split();
+    let (global, personalized) = convert_experts(&experts_only, lora.scale() as f64, rank, &conversion)?;
+    let kind = AdapterKind::Lora(LoraConfig {
+        rank,
+        alpha: lora.alpha * rank as f32 / lora.rank as f32,
+        dropout: lora.dropout,
+    });
+    Ok(ConvertedCheckpoint { rank, kind, global, personalized, head })
+}

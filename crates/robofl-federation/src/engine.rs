@@ -141,6 +141,50 @@ pub fn validate_upload(download: &Download, upload: &Upload) -> Result<(), Uploa
     same(&download.head, &upload.head, "head")
 }
 
+/// A round's results sorted: the uploads accepted (validated against their downloads, the
+/// first per client), the clients that failed, and the uploads refused with the reason.
+pub struct Accepted {
+    pub uploads: Vec<Upload>,
+    pub failures: Vec<PeerFailure>,
+    pub rejected: Vec<PeerFailure>,
+}
+
+/// Sort `results` of `round` against the `downloads` that were sent.
+pub fn accept_uploads(
+    round: usize,
+    downloads: &[Download],
+    results: Vec<Result<Upload, PeerFailure>>,
+) -> Accepted {
+    let mut uploads: Vec<Upload> = Vec::new();
+    let (mut failures, mut rejected) = (Vec::new(), Vec::new());
+    for result in results {
+        match result {
+            Err(f) => failures.push(f),
+            Ok(u) => {
+                let Some(d) = downloads.iter().find(|d| d.client == u.client) else {
+                    let refusal = UploadRejection::NotIncluded { round, client: u.client };
+                    rejected.push(PeerFailure { client: u.client, reason: refusal.to_string() });
+                    continue;
+                };
+                // The first accepted upload stands; a replay or a second attempt is
+                // refused without touching it.
+                let verdict = if uploads.iter().any(|x| x.client == u.client) {
+                    Err(UploadRejection::Replay { round })
+                } else {
+                    validate_upload(d, &u)
+                };
+                match verdict {
+                    Ok(()) => uploads.push(u),
+                    Err(refusal) => {
+                        rejected.push(PeerFailure { client: u.client, reason: refusal.to_string() })
+                    }
+                }
+            }
+        }
+    }
+    Accepted { uploads, failures, rejected }
+}
+
 /// Run rounds `config.completed_rounds + 1 ..= config.rounds` (1-based) of `strategy`
 /// over `transport`. After each round `on_round` sees its record and the strategy and
 /// transport as the round left them (logs, state checkpoints); its error stops the run.
@@ -157,33 +201,7 @@ pub fn run_rounds<T: Transport>(
         let started = Instant::now();
         let downloads = strategy.configure_round(round, &all)?;
         let results = transport.exchange(&downloads);
-        let mut uploads: Vec<Upload> = Vec::new();
-        let (mut failures, mut rejected) = (Vec::new(), Vec::new());
-        for result in results {
-            match result {
-                Err(f) => failures.push(f),
-                Ok(u) => {
-                    let Some(d) = downloads.iter().find(|d| d.client == u.client) else {
-                        let refusal = UploadRejection::NotIncluded { round, client: u.client };
-                        rejected.push(PeerFailure { client: u.client, reason: refusal.to_string() });
-                        continue;
-                    };
-                    // The first accepted upload stands; a replay or a second attempt is
-                    // refused without touching it.
-                    let verdict = if uploads.iter().any(|x| x.client == u.client) {
-                        Err(UploadRejection::Replay { round })
-                    } else {
-                        validate_upload(d, &u)
-                    };
-                    match verdict {
-                        Ok(()) => uploads.push(u),
-                        Err(refusal) => {
-                            rejected.push(PeerFailure { client: u.client, reason: refusal.to_string() })
-                        }
-                    }
-                }
-            }
-        }
+        let Accepted { uploads, failures, rejected } = accept_uploads(round, &downloads, results);
         if uploads.len() < config.min_participants {
             let mut failures = failures;
             failures.extend(rejected);

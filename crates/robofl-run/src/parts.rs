@@ -165,7 +165,7 @@ impl FederationParts {
 
     /// Write a deployment (and the data contract) under `method_dir/deployment/`.
     pub fn save_deployment(&self, method_dir: &Path, deployment: &Deployment) -> Result<(), RunError> {
-        save_deployment(method_dir, deployment, &self.base.config)?;
+        save_deployment(&method_dir.join("deployment"), deployment, &self.base.config)?;
         Ok(save_policy_io(&method_dir.join("deployment"), self.corpus.io())?)
     }
 }

@@ -197,14 +197,9 @@ pub fn restore_round_state(
     Ok(Some(latest))
 }
 
-/// Write what each task owner deploys to `<method>/deployment/` (`server.safetensors`,
+/// Write what each task owner deploys to `dir` (`server.safetensors`,
 /// `client_K.safetensors`), in the adapter-checkpoint layout `robofl eval --adapter` reads.
-pub fn save_deployment(
-    method_dir: &Path,
-    deployment: &Deployment,
-    config: &ModelConfig,
-) -> Result<(), RunError> {
-    let dir = method_dir.join("deployment");
+pub fn save_deployment(dir: &Path, deployment: &Deployment, config: &ModelConfig) -> Result<(), RunError> {
     let save = |name: String, a: &DeployedAdapter| {
         save_adapter_tensors(&dir.join(name), &tensor_store::merged(&a.adapter, &a.head), &a.kind, config)
     };

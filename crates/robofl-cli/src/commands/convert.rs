@@ -3,11 +3,10 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use clap::ValueEnum;
-use robofl_adapters::pcea::pcea_weights;
-use robofl_adapters::{AdapterKind, LoraConfig, TensorMap};
-use robofl_federation::conversion::{convert_experts, ConversionWeights};
+use robofl_adapters::TensorMap;
+use robofl_federation::conversion::{convert_checkpoint, CheckpointConversionError, CheckpointWeights};
 use robofl_federation::moe_checkpoint::MoeCheckpoint;
 use robofl_model::checkpoint::{save_adapter_tensors, ADAPTER_FILE};
 
@@ -40,43 +39,31 @@ pub struct ConvertArgs {
 pub fn convert(args: ConvertArgs) -> Result<()> {
     let ConvertArgs { moe, out, rank, weights } = args;
     let ckpt = MoeCheckpoint::load(&moe)?;
-    let AdapterKind::Experts { lora, .. } = &ckpt.adapter_kind else {
-        bail!("{}: not an expert-bank checkpoint", moe.display());
+    let choice = match weights {
+        WeightsChoice::Pcea => CheckpointWeights::Pcea,
+        WeightsChoice::Uniform => CheckpointWeights::Uniform,
     };
-    let rank = rank.unwrap_or(lora.rank);
-    let narrowest = ckpt.model_config.narrowest_adapted_width();
-    if rank > narrowest {
-        bail!("--rank {rank}: at most {narrowest} (the narrowest adapted module of {})", moe.display());
-    }
-    let conversion = match weights {
-        WeightsChoice::Uniform => ConversionWeights::Uniform,
-        WeightsChoice::Pcea => match &ckpt.evidence {
-            Some(ev) => ConversionWeights::Pcea(pcea_weights(ev).with_context(|| moe.display().to_string())?),
-            None => bail!(
-                "{}: metadata 'evidence' is empty (the round ran without PCEA); use --weights uniform",
-                moe.display()
-            ),
-        },
-    };
-    let (experts_only, head) = ckpt.split();
-    let (global, personalized) = convert_experts(&experts_only, lora.scale() as f64, rank, &conversion)
-        .with_context(|| moe.display().to_string())?;
-    // Converted factors of rank r keep the experts' γ = α / r_expert: scale α with the rank.
-    let kind = AdapterKind::Lora(LoraConfig {
-        rank,
-        alpha: lora.alpha * rank as f32 / lora.rank as f32,
-        dropout: lora.dropout,
-    });
+    let converted = convert_checkpoint(&ckpt, rank, choice).map_err(|e| match e {
+        CheckpointConversionError::Rank { rank, narrowest } => anyhow::anyhow!(
+            "--rank {rank}: at most {narrowest} (the narrowest adapted module of {})",
+            moe.display()
+        ),
+        CheckpointConversionError::NoEvidence => {
+            anyhow::anyhow!("{}: {e} (--weights uniform)", moe.display())
+        }
+        e => anyhow::anyhow!("{}: {e}", moe.display()),
+    })?;
     let write = |dir: PathBuf, adapter: &TensorMap| -> Result<()> {
-        let all = robofl_adapters::tensor_store::merged(adapter, &head);
-        save_adapter_tensors(&dir.join(ADAPTER_FILE), &all, &kind, &ckpt.model_config)?;
+        let all = robofl_adapters::tensor_store::merged(adapter, &converted.head);
+        save_adapter_tensors(&dir.join(ADAPTER_FILE), &all, &converted.kind, &ckpt.model_config)?;
         println!("wrote {}", dir.join(ADAPTER_FILE).display());
         Ok(())
     };
-    write(out.join("global"), &global)?;
-    for (k, personal) in personalized.iter().enumerate() {
+    write(out.join("global"), &converted.global)?;
+    for (k, personal) in converted.personalized.iter().enumerate() {
         write(out.join(format!("client_{k}")), personal)?;
     }
+    let rank = converted.rank;
     println!(
         "converted {} (method {}, round {}) with {} weights at rank {rank}",
         moe.display(),
