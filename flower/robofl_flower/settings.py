@@ -51,4 +51,4 @@ def slot_of_name(name: str) -> int | None:
     if not name.startswith(NAME_PREFIX):
         return None
     digits = name[len(NAME_PREFIX):]
-    return int(digits) if digits.isdigit() else None
+    return int(digits) if digits.isascii() and digits.isdigit() else None
