@@ -98,7 +98,9 @@ pub struct AggregateReport {
     pub notes: Vec<(String, String)>,
 }
 
-pub trait Strategy {
+/// `Send`: a strategy may run on another thread than the one that built it (the Python
+/// package runs it with the GIL released).
+pub trait Strategy: Send {
     fn name(&self) -> &str;
     /// The round's download for each of `clients`.
     fn configure_round(

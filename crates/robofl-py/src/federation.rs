@@ -2,11 +2,13 @@
 //! round, and `robofl server`'s whole round loop over an exchange function that another
 //! engine supplies.
 //!
-//! The classes hold burn models and strategies that never leave the thread that made them
-//! (`unsendable`); their calls hold the GIL.
+//! The classes stay on the thread that made them (`unsendable`). Their Rust work —
+//! opening a federation (which may pretrain a base), training a round, aggregating —
+//! runs with the GIL released, so the host's Python threads (Flower's heartbeats among
+//! them) keep running; `Federation.run` takes the GIL back only to call `exchange` and
+//! `progress`.
 
 use std::path::PathBuf;
-use std::rc::Rc;
 
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyString};
@@ -47,7 +49,7 @@ fn federated_method(name: &str) -> PyResult<Method> {
 /// `min_participants` overrides the config's quorum (as `robofl server --min-participants`).
 #[pyclass(unsendable, module = "robofl._core")]
 pub struct Federation {
-    parts: Rc<FederationParts>,
+    parts: FederationParts,
     run_dir: PathBuf,
 }
 
@@ -68,8 +70,10 @@ impl Federation {
         }
         robofl_run::parts::check_config(&run_config).map_err(robofl_error)?;
         let claim = || if client_side { Ok(()) } else { claim_run_dir(&run_config, &run_dir) };
-        let mut parts =
-            FederationParts::open(&run_config, &run_dir, claim, &mut |_| {}).map_err(robofl_error)?;
+        let mut parts = Python::attach(|py| {
+            py.detach(|| FederationParts::open(&run_config, &run_dir, claim, &mut |_| {}))
+        })
+        .map_err(robofl_error)?;
         if let Some(m) = min_participants {
             if m == 0 || m > parts.clients() {
                 return Err(robofl_error(format!(
@@ -80,7 +84,7 @@ impl Federation {
             }
             parts.config.min_participants = m;
         }
-        Ok(Federation { parts: Rc::new(parts), run_dir })
+        Ok(Federation { parts, run_dir })
     }
 
     /// Clients of the manifest (K): client k owns expert slot k.
@@ -159,7 +163,8 @@ impl Federation {
     fn strategy(&self, method: &str) -> PyResult<Strategy> {
         let method = federated_method(method)?;
         let inner = self.parts.strategy(method).map_err(robofl_error)?;
-        Ok(Strategy { inner, parts: self.parts.clone(), sent: None })
+        let (clients, model) = (self.parts.clients(), self.parts.base.config.clone());
+        Ok(Strategy { inner, clients, model, sent: None })
     }
 
     /// Client `client` of `method`: its silo's data and seeds, as `robofl simulate` builds it.
@@ -182,16 +187,16 @@ impl Federation {
         &self,
         py: Python<'_>,
         method: &str,
-        exchange: Bound<'_, PyAny>,
-        progress: Option<Bound<'_, PyAny>>,
+        exchange: Py<PyAny>,
+        progress: Option<Py<PyAny>>,
     ) -> PyResult<PathBuf> {
         let method = federated_method(method)?;
         let method_dir = self.run_dir.join(method.name());
-        let mut transport = ExchangeTransport { py, exchange, raised: None };
+        let mut transport = ExchangeTransport { exchange, raised: None };
         let say = |line: String| {
             if let Some(p) = &progress {
                 // A failing progress callback must not stop the federation.
-                let _ = p.call1((line,));
+                let _ = Python::attach(|py| p.call1(py, (line,)).map(drop));
             }
         };
         let mut on_progress = |p: Progress| match p {
@@ -199,8 +204,10 @@ impl Federation {
             Progress::Resumed { method, round } => say(format!("{method}: resuming after round {round}")),
             Progress::Round { method, record } => say(round_line(method, record)),
         };
-        let outcome =
-            run_federation(&self.parts, method, &mut transport, &method_dir, &mut on_progress, |_, _| Ok(()));
+        let parts = &self.parts;
+        let outcome = py.detach(|| {
+            run_federation(parts, method, &mut transport, &method_dir, &mut on_progress, |_, _| Ok(()))
+        });
         if let Some(raised) = transport.raised.take() {
             return Err(raised);
         }
@@ -225,14 +232,13 @@ fn round_line(method: Method, r: &RoundRecord) -> String {
 }
 
 /// The round engine's transport over a Python function (see [`Federation::run`]).
-struct ExchangeTransport<'py> {
-    py: Python<'py>,
-    exchange: Bound<'py, PyAny>,
+struct ExchangeTransport {
+    exchange: Py<PyAny>,
     /// The exception the function raised: the run stops and Python sees it.
     raised: Option<PyErr>,
 }
 
-impl Transport for ExchangeTransport<'_> {
+impl Transport for ExchangeTransport {
     fn exchange(&mut self, downloads: &[Download]) -> Vec<Result<Upload, PeerFailure>> {
         let fail_all = |reason: &str| {
             downloads
@@ -243,7 +249,7 @@ impl Transport for ExchangeTransport<'_> {
         if self.raised.is_some() {
             return fail_all("the exchange function failed in an earlier round");
         }
-        match self.call(downloads) {
+        match Python::attach(|py| self.call(py, downloads)) {
             Ok(results) => results,
             Err(e) => {
                 self.raised = Some(e);
@@ -253,14 +259,13 @@ impl Transport for ExchangeTransport<'_> {
     }
 }
 
-impl ExchangeTransport<'_> {
-    fn call(&self, downloads: &[Download]) -> PyResult<Vec<Result<Upload, PeerFailure>>> {
-        let py = self.py;
+impl ExchangeTransport {
+    fn call(&self, py: Python<'_>, downloads: &[Download]) -> PyResult<Vec<Result<Upload, PeerFailure>>> {
         let sent = PyDict::new(py);
         for d in downloads {
             sent.set_item(d.client, PyBytes::new(py, &encode_download(d)))?;
         }
-        let replies = self.exchange.call1((sent,))?;
+        let replies = self.exchange.bind(py).call1((sent,))?;
         let replies = replies.cast::<PyDict>().map_err(|_| {
             robofl_error("the exchange function must return a dict of client -> upload bytes or reason")
         })?;
@@ -291,7 +296,9 @@ impl ExchangeTransport<'_> {
 #[pyclass(unsendable, module = "robofl._core")]
 pub struct Strategy {
     inner: Box<dyn robofl_federation::strategy::Strategy>,
-    parts: Rc<FederationParts>,
+    /// K, and the model the deployment is written for.
+    clients: usize,
+    model: robofl_model::ModelConfig,
     /// The downloads of the round opened last, to check uploads against.
     sent: Option<Vec<Download>>,
 }
@@ -310,14 +317,15 @@ impl Strategy {
         round: usize,
         clients: Vec<usize>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let k = self.parts.clients();
+        let k = self.clients;
         if round == 0 {
             return Err(robofl_error("round: rounds are numbered from 1"));
         }
         if let Some(bad) = clients.iter().find(|&&c| c >= k) {
             return Err(robofl_error(format!("clients: there is no client {bad} (the manifest has {k})")));
         }
-        let downloads = self.inner.configure_round(round, &clients).map_err(robofl_error)?;
+        let inner = &mut self.inner;
+        let downloads = py.detach(|| inner.configure_round(round, &clients)).map_err(robofl_error)?;
         let out = PyDict::new(py);
         for d in &downloads {
             out.set_item(d.client, PyBytes::new(py, &encode_download(d)))?;
@@ -350,7 +358,9 @@ impl Strategy {
                 rejected.iter().map(|f| format!("client {}: {}", f.client, f.reason)).collect();
             return Err(robofl_error(format!("round {round}: no upload was accepted ({})", why.join("; "))));
         }
-        let report = self.inner.aggregate(round, &uploads, &mut NoArtifacts).map_err(robofl_error)?;
+        let inner = &mut self.inner;
+        let report =
+            py.detach(|| inner.aggregate(round, &uploads, &mut NoArtifacts)).map_err(robofl_error)?;
         self.sent = None;
         let out = PyDict::new(py);
         out.set_item("accepted", uploads.iter().map(|u| u.client).collect::<Vec<_>>())?;
@@ -384,7 +394,7 @@ impl Strategy {
     /// returns the files written.
     fn save_deployment(&self, dir: PathBuf) -> PyResult<Vec<PathBuf>> {
         let deployment = self.inner.deployment();
-        save_deployment(&dir, &deployment, &self.parts.base.config).map_err(robofl_error)?;
+        save_deployment(&dir, &deployment, &self.model).map_err(robofl_error)?;
         let mut files = vec![dir.join("server.safetensors")];
         files.extend((0..deployment.clients.len()).map(|k| dir.join(format!("client_{k}.safetensors"))));
         Ok(files)
@@ -419,7 +429,8 @@ impl Client {
     /// Train one round: a download object in, the upload object out.
     fn run_round<'py>(&mut self, py: Python<'py>, download: &[u8]) -> PyResult<Bound<'py, PyBytes>> {
         let d = robofl_net::wire::decode_download(download, "download").map_err(robofl_error)?;
-        let upload = self.inner.run_round(&d).map_err(robofl_error)?;
+        let inner = &mut self.inner;
+        let upload = py.detach(|| inner.run_round(&d)).map_err(robofl_error)?;
         Ok(PyBytes::new(py, &robofl_net::wire::encode_upload(&upload)))
     }
 

@@ -230,3 +230,39 @@ def test_server_and_clients_compare_fingerprints(server_dir, tmp_path):
     other_seed = smoke_with(tmp_path, seed="6")
     elsewhere = robofl.Federation(server_dir, config=other_seed, base=server_dir / "base")
     assert elsewhere.fingerprint() != server.fingerprint()
+
+
+def test_rust_work_releases_the_gil(server_dir):
+    """Flower's heartbeat threads must keep running while a round trains or aggregates."""
+    import threading
+    import time
+
+    federation = open_server(server_dir)
+    strategy = federation.strategy(METHOD)
+    downloads = strategy.configure_round(1, [0, 1, 2, 3])
+    clients = [federation.client(METHOD, k) for k in range(4)]
+    uploads = [clients[k].run_round(downloads[k]) for k in range(3)]
+    ticks, stop = [], threading.Event()
+
+    def tick():
+        while not stop.is_set():
+            ticks.append(time.monotonic())
+            time.sleep(0.001)
+
+    thread = threading.Thread(target=tick)
+    thread.start()
+    try:
+        time.sleep(0.2)  # the thread's own pace on this machine, now
+        calibration = len(ticks) / 0.2
+        calls = []
+        for work in (lambda: clients[3].run_round(downloads[3]), lambda: strategy.aggregate(1, uploads)):
+            start = time.monotonic()
+            work()
+            calls.append((start, time.monotonic()))
+    finally:
+        stop.set()
+        thread.join()
+    for start, end in calls:
+        during = sum(1 for t in ticks if start < t < end)
+        # Holding the GIL, the thread could tick only in an instant before the call began.
+        assert during > 0.25 * calibration * (end - start), (during, calibration, end - start)
