@@ -3,17 +3,20 @@
 import os
 import pathlib
 from collections.abc import Callable, Mapping
-from typing import Any, Literal
+from typing import Any, Literal, final
+
+__all__ = ["Client", "Federation", "RoboflError", "Strategy", "__version__", "convert_moe", "describe_download", "describe_upload", "federated_methods", "read_adapter", "read_base", "resources"]
 
 __version__: str
 
-StrPath = str | os.PathLike[str]
+_StrPath = str | os.PathLike[str]
 
 class RoboflError(Exception):
     """An error of robofl's core: bad input, a refused upload, a failed round."""
 
 def federated_methods() -> list[str]: ...
 
+@final
 class Federation:
     """A federation's data, task silos and frozen base, opened from a run config.
 
@@ -22,13 +25,13 @@ class Federation:
     client: the base must exist there and nothing is written.
     """
 
-    def __init__(
-        self,
-        run_dir: StrPath,
-        config: StrPath | None = None,
-        base: StrPath | None = None,
+    def __new__(
+        cls,
+        run_dir: _StrPath,
+        config: _StrPath | None = None,
+        base: _StrPath | None = None,
         min_participants: int | None = None,
-    ) -> None: ...
+    ) -> Federation: ...
     @property
     def clients(self) -> int: ...
     @property
@@ -54,6 +57,7 @@ class Federation:
         and returns each client's upload bytes, or a reason it has none. Returns the
         deployment directory."""
 
+@final
 class Strategy:
     @property
     def name(self) -> str: ...
@@ -62,8 +66,9 @@ class Strategy:
         """Report keys: accepted, rejected, server_steps, server_mean_loss, notes."""
     def save_state(self) -> bytes: ...
     def restore_state(self, state: bytes) -> None: ...
-    def save_deployment(self, dir: StrPath) -> list[pathlib.Path]: ...
+    def save_deployment(self, dir: _StrPath) -> list[pathlib.Path]: ...
 
+@final
 class Client:
     @property
     def id(self) -> int: ...
@@ -72,19 +77,19 @@ class Client:
     @property
     def frames(self) -> int: ...
     def run_round(self, download: bytes) -> bytes: ...
-    def answer(self, download: bytes, state_dir: StrPath) -> bytes:
+    def answer(self, download: bytes, state_dir: _StrPath) -> bytes:
         """Train the round once, committing learner and upload to ``state_dir``; the
         same round asked again returns the same upload."""
     def save_state(self) -> bytes: ...
     def restore_state(self, state: bytes) -> None: ...
 
-def read_base(path: StrPath) -> dict[str, Any]: ...
-def read_adapter(path: StrPath, base: StrPath | None = None) -> dict[str, Any]: ...
+def read_base(path: _StrPath) -> dict[str, Any]: ...
+def read_adapter(path: _StrPath, base: _StrPath | None = None) -> dict[str, Any]: ...
 def describe_download(download: bytes) -> dict[str, Any]: ...
 def describe_upload(upload: bytes) -> dict[str, Any]: ...
 def convert_moe(
-    moe: StrPath,
-    out: StrPath,
+    moe: _StrPath,
+    out: _StrPath,
     rank: int | None = None,
     weights: Literal["pcea", "uniform"] = "pcea",
 ) -> list[pathlib.Path]: ...
