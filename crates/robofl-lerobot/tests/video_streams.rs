@@ -8,6 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
+use proptest::test_runner::RngSeed;
 use robofl_lerobot::video::VideoStream;
 use safetensors::SafeTensors;
 
@@ -151,7 +152,7 @@ fn a_box_smaller_than_its_header_is_refused_not_looped_on() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 48, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { rng_seed: RngSeed::Fixed(48), failure_persistence: None, ..ProptestConfig::with_cases(48) })]
 
     #[test]
     fn damaged_bytes_never_panic_and_errors_name_the_file(
