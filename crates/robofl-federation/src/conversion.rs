@@ -203,7 +203,7 @@ pub fn convert_checkpoint(
     weights: CheckpointWeights,
 ) -> Result<ConvertedCheckpoint, CheckpointConversionError> {
     use robofl_adapters::{AdapterKind, LoraConfig};
-    // `MoeCheckpoint::load` refuses any other kind; a checkpoint built in memory could not.
+    // `MoeCheckpoint::load` refuses any other kind, but one built in memory may carry it.
     let AdapterKind::Experts { lora, .. } = &checkpoint.adapter_kind else {
         return Err(CheckpointConversionError::NotExperts);
     };
