@@ -36,6 +36,13 @@ pub struct UnknownMethod {
     pub given: String,
 }
 
+/// A name that is not one of the methods a server and its clients can run.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("'{given}' is not a federated method ({}, or {ROBOFL_ALIAS})", Method::federated().map(Method::name).collect::<Vec<_>>().join(", "))]
+pub struct NotFederated {
+    pub given: String,
+}
+
 impl Method {
     /// Every method, in the order reports list them.
     pub const ALL: [Method; 8] = [
@@ -97,6 +104,16 @@ impl Method {
     }
 }
 
+impl Method {
+    /// The federated method `name` names (`robofl` is mosaic-fard-pcea).
+    pub fn federated_by_name(name: &str) -> Result<Method, NotFederated> {
+        match name.parse::<Method>() {
+            Ok(m) if m.is_federated() => Ok(m),
+            _ => Err(NotFederated { given: name.to_string() }),
+        }
+    }
+}
+
 impl fmt::Display for Method {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
@@ -140,6 +157,13 @@ mod tests {
         assert_eq!("robofl".parse::<Method>(), Ok(Method::MosaicFardPcea));
         let err = "fedprox".parse::<Method>().unwrap_err().to_string();
         assert!(err.contains("'fedprox'") && err.contains("mosaic-fard-pcea"), "{err}");
+        assert_eq!(Method::federated_by_name("robofl"), Ok(Method::MosaicFardPcea));
+        let not = Method::federated_by_name("centralized").unwrap_err().to_string();
+        assert!(
+            not.starts_with("'centralized' is not a federated method (fedavg, ")
+                && not.ends_with(", or robofl)"),
+            "{not}"
+        );
     }
 
     #[test]

@@ -47,7 +47,7 @@ impl ClientStore {
         ClientStore { dir: dir.into() }
     }
 
-    pub(crate) fn error(file: &Path, e: impl std::fmt::Display) -> NetClientError {
+    fn error(file: &Path, e: impl std::fmt::Display) -> NetClientError {
         NetClientError::State { file: file.to_path_buf(), message: e.to_string() }
     }
 
@@ -86,24 +86,36 @@ impl ClientStore {
     /// Restore `client` from the last commit; the directory must belong to it and `method`.
     pub fn resume(&self, client: &mut Client, method: &str) -> Result<Resumed, NetClientError> {
         let Some(p) = self.read()? else { return Ok(Resumed::Fresh) };
-        if p.client != client.id || p.method != method {
-            return Err(NetClientError::State {
-                file: self.progress_file(),
-                message: format!(
-                    "this state directory belongs to client {} of '{}', not client {} of '{method}'",
-                    p.client, p.method, client.id
-                ),
-            });
-        }
-        let file = self.learner_file(p.round);
-        let state = StateBlob::load(&file).map_err(|e| Self::error(&file, e))?;
-        client.restore_state(&state).map_err(|e| Self::error(&file, e))?;
+        self.check_owner(&p, client.id, method)?;
+        self.restore_learner(&p, client)?;
         if p.settled {
             return Ok(Resumed::Settled { round: p.round });
         }
-        let file = self.upload_file(p.round);
-        let object = std::fs::read(&file).map_err(|e| Self::error(&file, e))?;
-        Ok(Resumed::Pending { round: p.round, object })
+        Ok(Resumed::Pending { round: p.round, object: self.read_upload(p.round)? })
+    }
+
+    fn check_owner(&self, p: &Progress, client: usize, method: &str) -> Result<(), NetClientError> {
+        if p.client != client || p.method != method {
+            return Err(NetClientError::State {
+                file: self.progress_file(),
+                message: format!(
+                    "this state directory belongs to client {} of '{}', not client {client} of '{method}'",
+                    p.client, p.method
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    fn restore_learner(&self, p: &Progress, client: &mut Client) -> Result<(), NetClientError> {
+        let file = self.learner_file(p.round);
+        let state = StateBlob::load(&file).map_err(|e| Self::error(&file, e))?;
+        client.restore_state(&state).map_err(|e| Self::error(&file, e))
+    }
+
+    fn read_upload(&self, round: u32) -> Result<Vec<u8>, NetClientError> {
+        let file = self.upload_file(round);
+        std::fs::read(&file).map_err(|e| Self::error(&file, e))
     }
 
     /// The learner after training `progress.round` and that round's upload, then the
@@ -150,23 +162,23 @@ impl ClientStore {
             message: e.to_string(),
         })?;
         let round = u32::try_from(download.round).unwrap_or(u32::MAX);
-        let last = match self.resume(client, method)? {
-            Resumed::Fresh => 0,
-            Resumed::Pending { round: pending, object } if pending == round => return Ok(object),
-            Resumed::Settled { round } | Resumed::Pending { round, .. } => round,
-        };
-        if round == last {
-            // Settled: the server has it; sending it again is harmless and keeps one answer.
-            let file = self.upload_file(round);
-            return std::fs::read(&file).map_err(|e| Self::error(&file, e));
-        }
-        if round < last {
-            return Err(NetClientError::State {
-                file: self.progress_file(),
-                message: format!(
-                    "round {round} was asked for, but this client already trained round {last} and cannot go back"
-                ),
-            });
+        if let Some(p) = self.read()? {
+            self.check_owner(&p, client.id, method)?;
+            if round == p.round {
+                // Settled or not, the committed upload is this round's one answer; the
+                // learner need not be restored to send it.
+                return self.read_upload(round);
+            }
+            if round < p.round {
+                return Err(NetClientError::State {
+                    file: self.progress_file(),
+                    message: format!(
+                        "round {round} was asked for, but this client already trained round {} and cannot go back",
+                        p.round
+                    ),
+                });
+            }
+            self.restore_learner(&p, client)?;
         }
         let upload = client
             .run_round(&download)

@@ -30,13 +30,7 @@ pub fn federated_methods() -> Vec<&'static str> {
 }
 
 fn federated_method(name: &str) -> PyResult<Method> {
-    match name.parse::<Method>() {
-        Ok(m) if m.is_federated() => Ok(m),
-        _ => Err(robofl_error(format!(
-            "method: '{name}' is not a federated method ({}, or robofl)",
-            federated_methods().join(", ")
-        ))),
-    }
+    Method::federated_by_name(name).map_err(|e| robofl_error(format!("method: {e}")))
 }
 
 /// Everything a federation is built from, opened from a run config: the data, the task

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use robofl_federation::method::Method;
 use robofl_net::tls;
 
@@ -40,13 +40,7 @@ impl TlsArgs {
 
 /// `--method` of a networked peer: any method but `centralized`.
 pub fn federated_method(method: &str) -> Result<Method> {
-    match method.parse::<Method>() {
-        Ok(m) if m.is_federated() => Ok(m),
-        _ => {
-            let names: Vec<&str> = Method::federated().map(Method::name).collect();
-            bail!("--method: '{method}' is not a federated method ({}, or robofl)", names.join(", "))
-        }
-    }
+    Method::federated_by_name(method).map_err(|e| anyhow::anyhow!("--method: {e}"))
 }
 
 /// Events of the server and clients go to stderr, as text or JSON lines.
