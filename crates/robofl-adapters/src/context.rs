@@ -58,6 +58,15 @@ impl ForwardContext {
         Self::new(seed, true)
     }
 
+    /// Shard `shard` of a data-parallel training step whose seed is `seed`: its own ChaCha
+    /// stream of that seed, so that shards draw independent dropout masks (shard 0 draws
+    /// what [`ForwardContext::train`] would).
+    pub fn train_shard(seed: u64, shard: u64) -> Self {
+        let mut ctx = Self::new(seed, true);
+        ctx.rng.set_stream(shard);
+        ctx
+    }
+
     pub fn eval() -> Self {
         Self::new(0, false)
     }

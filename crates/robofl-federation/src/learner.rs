@@ -186,7 +186,7 @@ impl Learner {
         objective: &mut dyn Objective,
     ) -> Result<Vec<StepLog>, NonFinite> {
         let model = self.model.take().expect("a learner always holds a model");
-        let config = TrainConfig { steps, batch_size: self.batch_size, seed };
+        let config = TrainConfig::new(steps, self.batch_size, seed);
         let (model, logs) = trainer::train(
             model,
             &mut self.loader,

@@ -46,7 +46,7 @@ fn main() {
         let mut model = WorldActionModel::new(&config, &kind, 0, &device).with_scope(scope);
         let mut loader = FrameLoader::new(demos.as_slice(), spec.clone(), 0);
         let mut opt = AdamW::new(OptimConfig::default());
-        let one = TrainConfig { steps: 1, batch_size, seed: 0 };
+        let one = TrainConfig::new(1, batch_size, 0);
         let mut times = Vec::new();
         for i in 0..reps + 3 {
             let start = Instant::now();

@@ -25,7 +25,9 @@ use robofl_data::frames::collect_demonstrations;
 use robofl_data::suite::{TaskSuite, ACTION_DIM};
 use robofl_data::TrainingFrame;
 use robofl_model::batch::{Batcher, TrainingBatch};
+use robofl_model::data_parallel::{self, ShardedBatch, DEFAULT_SHARDS};
 use robofl_model::flow_matching::{interpolate, masked_mse, sample_noise, sample_time};
+use robofl_model::model::FlowDraws;
 use robofl_model::optim::{AdamW, OptimConfig};
 use robofl_model::trainer::FrameLoader;
 use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
@@ -46,13 +48,16 @@ fn kind_of(case: &str) -> Option<(AdapterKind, TrainScope)> {
     })
 }
 
-fn batch(config: &ModelConfig, device: &Device) -> TrainingBatch {
+fn frames(config: &ModelConfig) -> Vec<TrainingFrame> {
     let suite = TaskSuite::builtin();
     let tasks: Vec<usize> = (0..suite.len()).collect();
     let demos = collect_demonstrations(&suite, &tasks, 4, 0, 0.0);
     let spec = config.frame_spec().expect("the tiny preset renders the built-in suite");
-    let mut loader = FrameLoader::new(demos.as_slice(), spec, 1);
-    let frames = loader.next_batch(BATCH);
+    FrameLoader::new(demos.as_slice(), spec, 1).next_batch(BATCH)
+}
+
+fn batch(config: &ModelConfig, device: &Device) -> TrainingBatch {
+    let frames = frames(config);
     let refs: Vec<&TrainingFrame> = frames.iter().collect();
     Batcher::new(config, ACTION_DIM).training(&refs, device)
 }
@@ -145,7 +150,7 @@ fn peak_rss_mib() -> f64 {
     kb / 1024.0
 }
 
-fn time(case: &str, reps: usize) {
+fn time(case: &str, reps: usize, shards: usize) {
     let config = ModelConfig::preset("tiny").expect("tiny preset");
     let mut times = Vec::with_capacity(reps);
     if case == "sample" {
@@ -157,7 +162,7 @@ fn time(case: &str, reps: usize) {
         for i in 0..reps + 3 {
             let x1 = sample_noise([BATCH, config.chunk_size, config.action_dim], &mut rng, &device);
             let start = Instant::now();
-            let _ = m.sample_actions(&b.obs, x1, &mut ForwardContext::eval()).into_data();
+            let _ = data_parallel::sample_actions(&m, &b.obs, x1, shards).into_data();
             if i >= 3 {
                 times.push(start.elapsed().as_secs_f64() * 1e3);
             }
@@ -168,15 +173,24 @@ fn time(case: &str, reps: usize) {
             std::process::exit(2);
         };
         let device = Device::flex().autodiff();
-        let b = batch(&config, &device);
+        let frames = frames(&config);
+        let refs: Vec<&TrainingFrame> = frames.iter().collect();
+        let b = ShardedBatch::new(&Batcher::new(&config, ACTION_DIM), &refs, shards, &device);
         let mut m = model(&config, &kind, &device).with_scope(scope);
         let mut optimizer = AdamW::new(OptimConfig { warmup_steps: 0, ..OptimConfig::default() });
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         for i in 0..reps + 3 {
             let start = Instant::now();
-            let mut ctx = ForwardContext::train(rng.gen());
-            let losses = m.loss(&b, &mut rng, &mut ctx);
-            let grads = GradientsParams::from_grads(losses.total.backward(), &m);
+            // The trainer's step (robofl_model::trainer::train) without its batch preparation.
+            let dropout_seed: u64 = rng.gen();
+            let draws = FlowDraws::draw(BATCH, config.chunk_size * config.action_dim, &mut rng);
+            let grads = if b.shards.len() > 1 {
+                data_parallel::gradients(&m, &b, &draws, dropout_seed).0
+            } else {
+                let mut ctx = ForwardContext::train(dropout_seed);
+                let losses = m.loss_on(&b.shards[0], &draws, None, &mut ctx);
+                GradientsParams::from_grads(losses.total.backward(), &m)
+            };
             m = optimizer.step(m, grads).0;
             // The step is done when its weights are (the engine may defer work).
             let _ = m.action_out_proj.weight.val().into_data();
@@ -197,14 +211,21 @@ fn main() {
     match args.iter().map(String::as_str).collect::<Vec<_>>().as_slice() {
         ["export", dir] => export(PathBuf::from(dir)),
         ["time", case, reps] => match reps.parse::<usize>() {
-            Ok(r) if r > 0 => time(case, r),
+            Ok(r) if r > 0 => time(case, r, DEFAULT_SHARDS),
             _ => {
                 eprintln!("torch_parity: REPS '{reps}' is not a positive count");
                 std::process::exit(2);
             }
         },
+        ["time", case, reps, shards] => match (reps.parse::<usize>(), shards.parse::<usize>()) {
+            (Ok(r), Ok(s)) if r > 0 && s > 0 => time(case, r, s),
+            _ => {
+                eprintln!("torch_parity: REPS '{reps}' and SHARDS '{shards}' must be positive counts");
+                std::process::exit(2);
+            }
+        },
         _ => {
-            eprintln!("usage: torch_parity export DIR | torch_parity time pretrain|lora|experts|sample REPS");
+            eprintln!("usage: torch_parity export DIR | torch_parity time pretrain|lora|experts|sample REPS [SHARDS]");
             std::process::exit(2);
         }
     }

@@ -92,6 +92,23 @@ pub struct ObservationBatch {
     pub view_valid: Vec<Vec<bool>>,
 }
 
+impl ObservationBatch {
+    /// Samples `range` of the batch (a shard).
+    pub fn rows(&self, range: std::ops::Range<usize>) -> ObservationBatch {
+        let (start, len) = (range.start, range.len());
+        ObservationBatch {
+            batch: len,
+            token_ids: self.token_ids.clone().narrow(0, start, len),
+            patches: self.patches.clone().narrow(0, start, len),
+            gen_latents: self.gen_latents.clone().narrow(0, start, len),
+            state: self.state.clone().narrow(0, start, len),
+            und_valid: self.und_valid[range.clone()].to_vec(),
+            gen_valid: self.gen_valid[range.clone()].to_vec(),
+            view_valid: self.view_valid[range].to_vec(),
+        }
+    }
+}
+
 /// Training targets on top of the observations.
 #[derive(Clone, Debug)]
 pub struct TrainingBatch {
@@ -104,6 +121,10 @@ pub struct TrainingBatch {
     pub future_latents: Tensor<3>,
     /// `(B, V·g², latent_dim)`: 1 on latents of valid views.
     pub future_mask: Tensor<3>,
+    /// How many entries of `action_mask` and of `future_mask` are 1 (known on the host, so
+    /// that a shard of a batch can be normalized by the whole batch's counts).
+    pub valid_actions: usize,
+    pub valid_future: usize,
 }
 
 pub struct Batcher {
@@ -223,12 +244,16 @@ impl Batcher {
             }
         }
         let g = c.num_views() * c.latents_per_view();
+        let ones = |m: &[f32]| m.iter().filter(|v| **v > 0.0).count();
+        let (valid_actions, valid_future) = (ones(&mask), ones(&future_mask));
         TrainingBatch {
             obs,
             actions: Tensor::from_data(TensorData::new(actions, [b, h, a]), device),
             action_mask: Tensor::from_data(TensorData::new(mask, [b, h, a]), device),
             future_latents: Tensor::from_data(TensorData::new(future, [b, g, c.latent_dim]), device),
             future_mask: Tensor::from_data(TensorData::new(future_mask, [b, g, c.latent_dim]), device),
+            valid_actions,
+            valid_future,
         }
     }
 }

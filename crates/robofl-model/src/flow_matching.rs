@@ -28,6 +28,13 @@ pub fn masked_mse(pred: Tensor<3>, target: Tensor<3>, mask: Tensor<3>) -> Tensor
     sq.sum() / mask.sum().clamp_min(1.0)
 }
 
+/// The squared error summed over the entries where `mask` is 1, divided by `count`, the
+/// number of such entries in the whole batch: a shard's term, so that the shards' terms
+/// add up to the whole batch's [`masked_mse`].
+pub fn masked_mse_share(pred: Tensor<3>, target: Tensor<3>, mask: Tensor<3>, count: usize) -> Tensor<1> {
+    ((pred - target).square() * mask).sum().div_scalar(count.max(1) as f32)
+}
+
 /// Draws of `t ~ Beta(1.5, 1) · 0.999 + 0.001`.
 pub fn sample_time(n: usize, rng: &mut impl Rng) -> Vec<f32> {
     let beta = Beta::new(1.5f64, 1.0).expect("valid Beta parameters");

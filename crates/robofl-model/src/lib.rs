@@ -1,6 +1,7 @@
 //! Model layer of robofl: the three-path world-action model (paper, Method
 //! "Preliminary").
 //!
+//! - [`activation`]: softmax and SiLU whose backward reuses the forward's values;
 //! - [`config`]: model presets and shapes, the list of adapted modules;
 //! - [`mot`]: the three-path Mixture-of-Transformers layer and block-causal mask;
 //! - [`flow_matching`]: interpolation, target, loss, time distribution, Euler sampler;
@@ -8,13 +9,16 @@
 //! - [`batch`]: host frames → tensors, and the frozen image tokenizer of path G;
 //! - [`optim`]: AdamW, global-norm clipping, warmup + cosine schedule;
 //! - [`checkpoint`]: safetensors checkpoints keyed by module path;
+//! - [`data_parallel`]: one training step's batch in shards on all cores, gradients summed;
 //! - [`trainer`]: the training loop shared by pretraining, centralized LoRA and clients;
 //! - [`policy`]: closed-loop evaluation on the built-in suite;
 //! - [`routing`]: pooled router distributions q^P per module triplet, load balancing.
 
+pub mod activation;
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
+pub mod data_parallel;
 pub mod flow_matching;
 pub mod internvla;
 pub mod model;

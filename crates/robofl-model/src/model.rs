@@ -2,10 +2,11 @@
 //! generation head and the flow-matching action head.
 
 use burn::module::{Module, ModuleMapper, Param};
-use burn::tensor::{activation, Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 use robofl_adapters::{init, AdaptedLinear, AdapterKind, Dense, ForwardContext, ModulePath, PathKind};
 
+use crate::activation;
 use crate::batch::{ObservationBatch, TrainingBatch};
 use crate::config::{ModelConfig, ACTION_HEAD};
 use crate::flow_matching;
@@ -56,6 +57,31 @@ pub struct Losses {
     pub total: Tensor<1>,
     pub action: Tensor<1>,
     pub gen: Tensor<1>,
+}
+
+/// The random draws of one flow-matching training step: `t` per sample and the noise ε,
+/// `(B, H, A)` values in row-major order, drawn in that order from the step's RNG.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FlowDraws {
+    pub t: Vec<f32>,
+    pub noise: Vec<f32>,
+}
+
+impl FlowDraws {
+    /// `samples` flow times, then `samples · per_sample` noise values.
+    pub fn draw(samples: usize, per_sample: usize, rng: &mut impl Rng) -> Self {
+        let t = flow_matching::sample_time(samples, rng);
+        FlowDraws { t, noise: flow_matching::sample_noise_values(samples * per_sample, rng) }
+    }
+
+    /// The draws of samples `range` (a shard of the batch).
+    pub fn rows(&self, range: std::ops::Range<usize>) -> Self {
+        let per_sample = self.noise.len() / self.t.len().max(1);
+        FlowDraws {
+            t: self.t[range.clone()].to_vec(),
+            noise: self.noise[range.start * per_sample..range.end * per_sample].to_vec(),
+        }
+    }
 }
 
 /// Which parameters a training run updates.
@@ -270,19 +296,39 @@ impl WorldActionModel {
     /// `L_action + λ_gen L_gen` on one batch; noise and flow times from `rng`.
     pub fn loss(&self, batch: &TrainingBatch, rng: &mut impl Rng, ctx: &mut ForwardContext) -> Losses {
         let [b, h, a] = batch.actions.dims();
+        let draws = FlowDraws::draw(b, h * a, rng);
+        self.loss_on(batch, &draws, None, ctx)
+    }
+
+    /// The objective on `batch` under given flow draws. With `whole`, the valid-entry
+    /// counts `(actions, future latents)` of the batch that `batch` is a shard of, the
+    /// losses are that shard's share: the shards' losses add up to the whole batch's.
+    pub fn loss_on(
+        &self,
+        batch: &TrainingBatch,
+        draws: &FlowDraws,
+        whole: Option<(usize, usize)>,
+        ctx: &mut ForwardContext,
+    ) -> Losses {
+        let dims = batch.actions.dims();
         let device = batch.actions.device();
-        let t = flow_matching::sample_time(b, rng);
-        let noise = flow_matching::sample_noise([b, h, a], rng, &device);
-        let t_tensor = Tensor::<1>::from_floats(t.as_slice(), &device);
+        let noise = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), dims), &device);
+        let t_tensor = Tensor::<1>::from_floats(draws.t.as_slice(), &device);
         let x_t = flow_matching::interpolate(batch.actions.clone(), noise.clone(), t_tensor);
         let u_t = flow_matching::target_velocity(batch.actions.clone(), noise);
-        let pred = self.forward(&batch.obs, x_t, &t, ctx);
-        let action = flow_matching::masked_mse(pred.velocity, u_t, batch.action_mask.clone());
-        let gen = flow_matching::masked_mse(
-            pred.future_latents,
-            batch.future_latents.clone(),
-            batch.future_mask.clone(),
-        );
+        let pred = self.forward(&batch.obs, x_t, &draws.t, ctx);
+        let mask = batch.action_mask.clone();
+        let (future, future_mask) = (batch.future_latents.clone(), batch.future_mask.clone());
+        let (action, gen) = match whole {
+            None => (
+                flow_matching::masked_mse(pred.velocity, u_t, mask),
+                flow_matching::masked_mse(pred.future_latents, future, future_mask),
+            ),
+            Some((actions, latents)) => (
+                flow_matching::masked_mse_share(pred.velocity, u_t, mask, actions),
+                flow_matching::masked_mse_share(pred.future_latents, future, future_mask, latents),
+            ),
+        };
         Losses { total: action.clone() + gen.clone().mul_scalar(LAMBDA_GEN), action, gen }
     }
 

@@ -7,9 +7,10 @@
 //! its own block and of preceding blocks; actions are bidirectional within the chunk.
 
 use burn::module::Module;
-use burn::tensor::{activation, Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use robofl_adapters::{AdaptedLinear, AdapterKind, ForwardContext, ModulePath, PathKind, Projection};
 
+use crate::activation;
 use crate::config::ModelConfig;
 use crate::norm::RmsNorm;
 

@@ -16,7 +16,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{Batcher, TrainingBatch};
 use crate::config::ConfigError;
-use crate::model::WorldActionModel;
+use crate::data_parallel::{self, ShardedBatch, DEFAULT_SHARDS};
+use crate::model::{FlowDraws, WorldActionModel};
 use crate::optim::{AdamW, OptimConfig};
 
 /// Training met a value that would make every later step meaningless; nothing is
@@ -137,11 +138,21 @@ pub struct TrainConfig {
     pub steps: usize,
     pub batch_size: usize,
     pub seed: u64,
+    /// Shards of each batch trained in parallel ([`crate::data_parallel`]); at most one
+    /// per sample. The count, not the machine's cores, fixes the result.
+    pub shards: usize,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 1000, batch_size: 32, seed: 0 }
+        TrainConfig { steps: 1000, batch_size: 32, seed: 0, shards: DEFAULT_SHARDS }
+    }
+}
+
+impl TrainConfig {
+    /// `steps` steps of `batch_size` samples with the default sharding.
+    pub fn new(steps: usize, batch_size: usize, seed: u64) -> Self {
+        TrainConfig { steps, batch_size, seed, shards: DEFAULT_SHARDS }
     }
 }
 
@@ -164,6 +175,13 @@ pub struct StepLog {
 pub trait Objective {
     /// The weighted extra loss and its unweighted parts for the log; `None` adds nothing.
     fn extra(&mut self, batch: &TrainingBatch, ctx: &ForwardContext) -> Option<ExtraLoss>;
+
+    /// Whether the objective is a sum over samples that [`crate::data_parallel`] may
+    /// split into shards. Terms computed from the whole batch's routing statistics are
+    /// not: such objectives train on the whole batch in one graph.
+    fn splits_across_shards(&self) -> bool {
+        false
+    }
 }
 
 pub struct ExtraLoss {
@@ -178,6 +196,17 @@ impl Objective for FlowMatchingOnly {
     fn extra(&mut self, _: &TrainingBatch, _: &ForwardContext) -> Option<ExtraLoss> {
         None
     }
+
+    fn splits_across_shards(&self) -> bool {
+        true
+    }
+}
+
+/// A step's gradients: computed already (the shards ran their backward passes), or
+/// still to come from the total loss's graph (after the loss was found finite).
+enum Gradients {
+    Ready(GradientsParams),
+    Pending(Box<Tensor<1>>),
 }
 
 /// Run `config.steps` optimizer steps. `model` must live on an autodiff device with its
@@ -195,23 +224,35 @@ pub fn train(
     let device = model.und_token_embed.val().device();
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x7247_a1e5);
     let mut logs = Vec::with_capacity(config.steps);
+    let shards = config.shards.clamp(1, config.batch_size.max(1));
+    let sharded = shards > 1 && objective.splits_across_shards();
     for _ in 0..config.steps {
         let frames = loader.next_batch(config.batch_size);
         let refs: Vec<&TrainingFrame> = frames.iter().collect();
-        let batch = batcher.training(&refs, &device);
-        let mut ctx = ForwardContext::train(rand::Rng::gen(&mut rng));
-        let losses = model.loss(&batch, &mut rng, &mut ctx);
-        let mut total = losses.total;
-        let mut terms = BTreeMap::new();
-        if let Some(extra) = objective.extra(&batch, &ctx) {
-            total = total + extra.weighted;
-            terms = extra.terms;
-        }
-        let log_values = (
-            total.clone().into_scalar::<f32>() as f64,
-            losses.action.into_scalar::<f32>() as f64,
-            losses.gen.into_scalar::<f32>() as f64,
-        );
+        let (log_values, terms, grads) = if sharded {
+            let batch = ShardedBatch::new(batcher, &refs, shards, &device);
+            let dropout_seed: u64 = rand::Rng::gen(&mut rng);
+            let [_, h, a] = batch.shards[0].actions.dims();
+            let draws = FlowDraws::draw(batch.samples(), h * a, &mut rng);
+            let (grads, losses) = data_parallel::gradients(&model, &batch, &draws, dropout_seed);
+            ((losses.total, losses.action, losses.gen), BTreeMap::new(), Gradients::Ready(grads))
+        } else {
+            let batch = batcher.training(&refs, &device);
+            let mut ctx = ForwardContext::train(rand::Rng::gen(&mut rng));
+            let losses = model.loss(&batch, &mut rng, &mut ctx);
+            let mut total = losses.total;
+            let mut terms = BTreeMap::new();
+            if let Some(extra) = objective.extra(&batch, &ctx) {
+                total = total + extra.weighted;
+                terms = extra.terms;
+            }
+            let log_values = (
+                total.clone().into_scalar::<f32>() as f64,
+                losses.action.into_scalar::<f32>() as f64,
+                losses.gen.into_scalar::<f32>() as f64,
+            );
+            (log_values, terms, Gradients::Pending(Box::new(total)))
+        };
         let step = optimizer.step + 1;
         let checked =
             [("loss", log_values.0), ("action loss", log_values.1), ("generation loss", log_values.2)];
@@ -219,7 +260,10 @@ pub fn train(
         if let Some((term, value)) = checked.into_iter().chain(extra).find(|(_, v)| !v.is_finite()) {
             return (model, Err(NonFinite { step, term: term.to_string(), value }));
         }
-        let grads = GradientsParams::from_grads(total.backward(), &model);
+        let grads = match grads {
+            Gradients::Ready(grads) => grads,
+            Gradients::Pending(total) => GradientsParams::from_grads(total.backward(), &model),
+        };
         let (next, report) = optimizer.step(model, grads);
         model = next;
         for (term, value) in [("gradient norm", report.grad_norm), ("learning rate", report.lr)] {

@@ -179,7 +179,7 @@ fn short_training_reduces_the_loss() {
     let mut loader = FrameLoader::new(f.demos.as_slice(), f.spec.clone(), 0);
     let mut opt =
         AdamW::new(OptimConfig { lr: 3e-3, warmup_steps: 2, decay_steps: 40, ..Default::default() });
-    let config = TrainConfig { steps: 40, batch_size: 8, seed: 0 };
+    let config = TrainConfig::new(40, 8, 0);
     let (_, logs) = train(model, &mut loader, &f.batcher, &mut opt, &config, &mut FlowMatchingOnly, |_| {});
     let logs = logs.unwrap();
     let first: f64 = logs[..5].iter().map(|l| l.action_loss).sum::<f64>() / 5.0;
@@ -194,7 +194,7 @@ fn short_training_reduces_the_loss() {
 fn training_stops_at_the_first_non_finite_value() {
     let f = fixture();
     let d = Device::flex().autodiff();
-    let config = TrainConfig { steps: 5, batch_size: 4, seed: 0 };
+    let config = TrainConfig::new(5, 4, 0);
     let model = f.model(&AdapterKind::None, &d).with_scope(TrainScope::Full);
     let before = tensor_store::collect(&model, |_| true);
     let mut loader = FrameLoader::new(f.demos.as_slice(), f.spec.clone(), 0);
@@ -223,7 +223,7 @@ fn training_is_deterministic_by_seed() {
         let model = f.model(&kind, &d).with_scope(TrainScope::AdaptersAndHead);
         let mut loader = FrameLoader::new(f.demos.as_slice(), f.spec.clone(), seed);
         let mut opt = AdamW::new(OptimConfig::default());
-        let config = TrainConfig { steps: 3, batch_size: 4, seed };
+        let config = TrainConfig::new(3, 4, seed);
         let (model, _) =
             train(model, &mut loader, &f.batcher, &mut opt, &config, &mut FlowMatchingOnly, |_| {});
         tensor_store::collect(&model, |p| p.contains(".lora."))
@@ -246,7 +246,7 @@ fn checkpoints_round_trip_base_adapter_and_optimizer() {
         &mut loader,
         &f.batcher,
         &mut opt,
-        &TrainConfig { steps: 2, batch_size: 4, seed: 0 },
+        &TrainConfig::new(2, 4, 0),
         &mut FlowMatchingOnly,
         |_| {},
     );

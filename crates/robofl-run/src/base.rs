@@ -65,7 +65,7 @@ pub fn base_model(
         decay_steps: b.pretrain_steps,
         ..OptimConfig::default()
     };
-    let train = TrainConfig { steps: b.pretrain_steps, batch_size: b.pretrain_batch_size, seed: config.seed };
+    let train = TrainConfig::new(b.pretrain_steps, b.pretrain_batch_size, config.seed);
     let (model, _, _) = fit(model, demos, optim, &train, |_| {})?;
     std::fs::create_dir_all(&dir).map_err(|source| RunError::Io { file: dir.clone(), source })?;
     save_base(&file, &model)?;

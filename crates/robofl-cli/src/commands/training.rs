@@ -326,7 +326,7 @@ fn run_training(
         decay_steps: schedule.steps,
         ..OptimConfig::default()
     };
-    let train = TrainConfig { steps: schedule.steps, batch_size: schedule.batch_size, seed: schedule.seed };
+    let train = TrainConfig::new(schedule.steps, schedule.batch_size, schedule.seed);
     let bar = progress_bar(train.steps, label);
     let out = trainer::fit(model, demos, optim, &train, |l| {
         bar.inc(1);

@@ -1,0 +1,178 @@
+//! Both cores for one training step: data parallelism over shards of the batch.
+//!
+//! The batch's frames split into contiguous shards. Each shard's forward and backward run
+//! on a rayon worker, on its own copy of the model's parameters: fresh autodiff leaves
+//! with the same parameter ids, so the engine records one graph per shard and runs the
+//! shards' backward passes concurrently (parameters shared between graphs would merge
+//! them into one graph under one lock). The shards' gradients are then summed in shard
+//! order, and the optimizer steps once.
+//!
+//! The sum is the whole batch's gradient up to float rounding: every shard's losses are
+//! divided by the whole batch's valid-entry counts ([`WorldActionModel::loss_on`]), and
+//! its flow times and noise are its rows of the whole batch's draws. Only dropout differs
+//! from one forward over the whole batch: shard `k` draws its masks from stream `k` of
+//! the step's seed. The shard count, never the thread count, fixes the numbers: the same
+//! config and seed give the same result on one core or on sixteen.
+//!
+//! Sampling splits the same way ([`sample_actions`]): each sample's chunk depends only on
+//! its own observation and noise, so the shards' chunks, stacked, are one call's chunk.
+//!
+//! Objectives whose extra terms are not sums over samples (MoSAIC's load balance and
+//! FARD read routing statistics of the whole batch) train on the whole batch in one
+//! graph instead; see [`crate::trainer::Objective::splits_across_shards`].
+
+use std::ops::Range;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
+use rayon::prelude::*;
+use robofl_adapters::ForwardContext;
+use robofl_data::TrainingFrame;
+
+use crate::batch::{Batcher, ObservationBatch, TrainingBatch};
+use crate::model::{FlowDraws, WorldActionModel};
+
+/// Two shards: both cores of the machine this was tuned on. On a GPU one graph does better.
+pub const DEFAULT_SHARDS: usize = if cfg!(feature = "cuda") { 1 } else { 2 };
+
+/// One step's batch, prepared shard by shard (the shards in parallel).
+pub struct ShardedBatch {
+    pub shards: Vec<TrainingBatch>,
+    /// Each shard's samples within the whole batch.
+    pub ranges: Vec<Range<usize>>,
+    /// The whole batch's valid action entries and valid future-latent entries.
+    pub valid_actions: usize,
+    pub valid_future: usize,
+}
+
+/// `n` samples in `shards` contiguous near-equal parts (the first `n mod shards` parts one
+/// sample longer); never an empty part.
+pub fn shard_ranges(n: usize, shards: usize) -> Vec<Range<usize>> {
+    let shards = shards.clamp(1, n.max(1));
+    let (base, extra) = (n / shards, n % shards);
+    let mut start = 0;
+    (0..shards)
+        .map(|k| {
+            let len = base + usize::from(k < extra);
+            let range = start..start + len;
+            start += len;
+            range
+        })
+        .collect()
+}
+
+impl ShardedBatch {
+    pub fn new(batcher: &Batcher, frames: &[&TrainingFrame], shards: usize, device: &Device) -> Self {
+        let ranges = shard_ranges(frames.len(), shards);
+        let shards: Vec<TrainingBatch> =
+            ranges.par_iter().map(|r| batcher.training(&frames[r.clone()], device)).collect();
+        let valid_actions = shards.iter().map(|s| s.valid_actions).sum();
+        let valid_future = shards.iter().map(|s| s.valid_future).sum();
+        ShardedBatch { shards, ranges, valid_actions, valid_future }
+    }
+
+    pub fn samples(&self) -> usize {
+        self.ranges.last().map_or(0, |r| r.end)
+    }
+}
+
+/// The whole batch's loss values, summed over the shards.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ShardedLosses {
+    pub total: f64,
+    pub action: f64,
+    pub gen: f64,
+}
+
+/// The whole batch's gradients of `L_action + λ_gen L_gen` for `model`'s trainable
+/// parameters, and its losses. `draws` are the whole batch's flow draws; shard `k`'s
+/// dropout comes from stream `k` of `dropout_seed`.
+pub fn gradients(
+    model: &WorldActionModel,
+    batch: &ShardedBatch,
+    draws: &FlowDraws,
+    dropout_seed: u64,
+) -> (GradientsParams, ShardedLosses) {
+    let whole = (batch.valid_actions, batch.valid_future);
+    let device = model.und_token_embed.val().device();
+    let per_shard: Vec<(GradientsParams, [f64; 3])> = batch
+        .shards
+        .par_iter()
+        .zip(batch.ranges.par_iter())
+        .enumerate()
+        .map(|(k, (shard, range))| {
+            let local = model.clone().fork(&device);
+            let mut ctx = ForwardContext::train_shard(dropout_seed, k as u64);
+            let losses = local.loss_on(shard, &draws.rows(range.clone()), Some(whole), &mut ctx);
+            let values =
+                [&losses.total, &losses.action, &losses.gen].map(|t| t.clone().into_scalar::<f32>() as f64);
+            (GradientsParams::from_grads(losses.total.backward(), &local), values)
+        })
+        .collect();
+    let mut values = [0.0; 3];
+    let mut grads = Vec::with_capacity(per_shard.len());
+    for (g, v) in per_shard {
+        for (acc, x) in values.iter_mut().zip(v) {
+            *acc += x;
+        }
+        grads.push(g);
+    }
+    let summed = sum_gradients(model, grads);
+    (summed, ShardedLosses { total: values[0], action: values[1], gen: values[2] })
+}
+
+/// Per parameter of `module`, the sum of its gradients in `parts`, added in order.
+pub fn sum_gradients<M: Module>(module: &M, parts: Vec<GradientsParams>) -> GradientsParams {
+    struct Summer {
+        parts: Vec<GradientsParams>,
+        out: GradientsParams,
+    }
+    impl ModuleVisitor for Summer {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let sum = self.parts.iter_mut().filter_map(|g| g.remove::<D>(param.id)).reduce(|a, b| a + b);
+            if let Some(sum) = sum {
+                self.out.register::<D>(param.id, sum);
+            }
+        }
+    }
+    let mut summer = Summer { parts, out: GradientsParams::new() };
+    module.visit(&mut summer);
+    summer.out
+}
+
+/// [`WorldActionModel::sample_actions`] (prefix once, then the Euler steps) on `shards`
+/// shards of the batch in parallel, the chunks stacked in order. `x1`: `(B, H, A)`.
+pub fn sample_actions(
+    model: &WorldActionModel,
+    obs: &ObservationBatch,
+    x1: Tensor<3>,
+    shards: usize,
+) -> Tensor<3> {
+    let ranges = shard_ranges(obs.batch, shards);
+    if ranges.len() == 1 {
+        return model.sample_actions(obs, x1, &mut ForwardContext::eval());
+    }
+    let chunks: Vec<Tensor<3>> = ranges
+        .into_par_iter()
+        .map(|r| {
+            let noise = x1.clone().narrow(0, r.start, r.len());
+            model.sample_actions(&obs.rows(r), noise, &mut ForwardContext::eval())
+        })
+        .collect();
+    Tensor::cat(chunks, 0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shard_ranges_cover_the_batch_in_near_equal_contiguous_parts() {
+        assert_eq!(shard_ranges(32, 2), vec![0..16, 16..32]);
+        assert_eq!(shard_ranges(7, 3), vec![0..3, 3..5, 5..7]);
+        assert_eq!(shard_ranges(3, 8), vec![0..1, 1..2, 2..3]);
+        assert_eq!(shard_ranges(5, 0), vec![0..5]);
+        assert_eq!(shard_ranges(0, 2), vec![0..0]);
+    }
+}
