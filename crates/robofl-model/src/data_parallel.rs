@@ -23,7 +23,7 @@
 
 use std::ops::Range;
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
@@ -32,6 +32,7 @@ use robofl_data::TrainingFrame;
 
 use crate::batch::{Batcher, ObservationBatch, TrainingBatch};
 use crate::model::{FlowDraws, WorldActionModel};
+use crate::optim::replace_leaf;
 
 /// Two shards: both cores of the machine this was tuned on. On a GPU one graph does better.
 pub const DEFAULT_SHARDS: usize = if cfg!(feature = "cuda") { 1 } else { 2 };
@@ -95,14 +96,13 @@ pub fn gradients(
     dropout_seed: u64,
 ) -> (GradientsParams, ShardedLosses) {
     let whole = (batch.valid_actions, batch.valid_future);
-    let device = model.und_token_embed.val().device();
     let per_shard: Vec<(GradientsParams, [f64; 3])> = batch
         .shards
         .par_iter()
         .zip(batch.ranges.par_iter())
         .enumerate()
         .map(|(k, (shard, range))| {
-            let local = model.clone().fork(&device);
+            let local = fresh_leaves(model.clone());
             let mut ctx = ForwardContext::train_shard(dropout_seed, k as u64);
             let losses = local.loss_on(shard, &draws.rows(range.clone()), Some(whole), &mut ctx);
             let values =
@@ -120,6 +120,20 @@ pub fn gradients(
     }
     let summed = sum_gradients(model, grads);
     (summed, ShardedLosses { total: values[0], action: values[1], gen: values[2] })
+}
+
+/// `module` with every parameter a new autodiff leaf of the same value, id and gradient
+/// requirement. (`Module::fork` would record a device move on each original leaf: graphs
+/// that no backward ever consumes, which the engine's sweep then walks at every step.)
+fn fresh_leaves<M: Module>(module: M) -> M {
+    struct Fresh;
+    impl ModuleMapper for Fresh {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (id, tensor, mapper) = param.consume();
+            Param::from_mapped_value(id, replace_leaf(tensor, |value| value), mapper)
+        }
+    }
+    module.map(&mut Fresh)
 }
 
 /// Per parameter of `module`, the sum of its gradients in `parts`, added in order.

@@ -4,13 +4,13 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use robofl_adapters::ForwardContext;
 use robofl_data::frames::{episode_seed, Split};
 use robofl_data::suite::{TaskId, TaskSuite, World, ACTION_DIM};
 use robofl_data::{FrameSpec, Observation};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::Batcher;
+use crate::data_parallel::{self, DEFAULT_SHARDS};
 use crate::flow_matching::sample_noise;
 use crate::model::WorldActionModel;
 
@@ -101,8 +101,7 @@ pub fn evaluate(
         let refs: Vec<&Observation> = observations.iter().collect();
         let obs = batcher.observations(&refs, &device);
         let noise = sample_noise([live.len(), h, a], &mut rng, &device);
-        let mut ctx = ForwardContext::eval();
-        let chunk = model.sample_actions(&obs, noise, &mut ctx);
+        let chunk = data_parallel::sample_actions(model, &obs, noise, DEFAULT_SHARDS);
         let chunk: Vec<f32> = chunk.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 actions");
         for (row, &i) in live.iter().enumerate() {
             let ep = &mut episodes[i];
@@ -161,7 +160,7 @@ pub fn held_out_action_error(
         let observations: Vec<&Observation> = frames.iter().map(|f| &f.observation).collect();
         let obs = batcher.observations(&observations, &device);
         let noise = sample_noise([frames.len(), h, a], &mut rng, &device);
-        let chunk = model.sample_actions(&obs, noise, &mut ForwardContext::eval());
+        let chunk = data_parallel::sample_actions(model, &obs, noise, DEFAULT_SHARDS);
         let chunk: Vec<f32> = chunk.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 actions");
         let real = demo.action_width().min(a);
         let (mut sum, mut count) = (0f64, 0usize);
