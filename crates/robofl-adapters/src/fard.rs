@@ -33,6 +33,13 @@ pub struct TripletRoutes {
     pub valid: Vec<bool>,
 }
 
+impl TripletRoutes {
+    /// `|V_m|`, the samples that count.
+    pub fn valid_samples(&self) -> usize {
+        self.valid.iter().filter(|v| **v).count()
+    }
+}
+
 /// λ_FARD^(τ) for 1-based round `round`: a linear ramp `λ · min(1, τ / W)`, so round 1
 /// distils at λ/W and round W onwards at the full λ.
 pub fn lambda_fard(round: usize, lambda: f32, warmup_rounds: usize) -> f32 {
@@ -83,19 +90,27 @@ pub fn fard_terms(routes: &TripletRoutes) -> Tensor<2> {
 /// `L_FARD` over the module triplets of one batch. Needs E ≥ 2 (log E normalises the
 /// entropy).
 pub fn fard_loss(triplets: &[TripletRoutes], device: &Device) -> Tensor<1> {
+    let totals: Vec<usize> = triplets.iter().map(TripletRoutes::valid_samples).collect();
+    fard_loss_share(triplets, &totals, device)
+}
+
+/// The share of one shard's samples in `L_FARD` (the mean over triplets of each
+/// triplet's mean over valid samples), where `totals[i]` counts triplet `i`'s valid
+/// samples in the whole batch. The shards' shares add up to the whole batch's loss.
+pub fn fard_loss_share(triplets: &[TripletRoutes], totals: &[usize], device: &Device) -> Tensor<1> {
+    assert_eq!(triplets.len(), totals.len(), "one whole-batch count per triplet");
+    let counted = totals.iter().filter(|n| **n > 0).count();
     let mut per_module = Vec::new();
-    for t in triplets {
-        let count = t.valid.iter().filter(|v| **v).count();
-        if count == 0 {
+    for (t, &total) in triplets.iter().zip(totals) {
+        if t.valid_samples() == 0 {
             continue;
         }
         let mask: Vec<f32> = t.valid.iter().map(|v| if *v { 1.0 } else { 0.0 }).collect();
         let mask = Tensor::<2>::from_data(TensorData::new(mask, [t.valid.len(), 1]), device);
-        per_module.push((fard_terms(t) * mask).sum().div_scalar(count as f32));
+        per_module.push((fard_terms(t) * mask).sum().div_scalar(total as f32));
     }
     if per_module.is_empty() {
         return Tensor::zeros([1], device);
     }
-    let n = per_module.len();
-    Tensor::cat(per_module, 0).sum().div_scalar(n as f32)
+    Tensor::cat(per_module, 0).sum().div_scalar(counted as f32)
 }

@@ -8,11 +8,11 @@
 use std::collections::BTreeMap;
 
 use burn::tensor::Tensor;
-use robofl_adapters::fard::fard_loss;
+use robofl_adapters::fard::fard_loss_share;
 use robofl_adapters::pcea::Evidence;
-use robofl_adapters::{ForwardContext, ModulePath};
+use robofl_adapters::{ForwardContext, ModulePath, RouteRecord};
 use robofl_model::batch::TrainingBatch;
-use robofl_model::routing::{summarize, PoolingMasks};
+use robofl_model::routing::{summarize_shards, PoolingMasks};
 use robofl_model::trainer::{ExtraLoss, Objective};
 
 pub struct RoutedObjective {
@@ -87,58 +87,97 @@ fn host_rows(t: &Tensor<2>) -> Vec<Vec<f64>> {
 }
 
 impl Objective for RoutedObjective {
-    fn extra(&mut self, batch: &TrainingBatch, ctx: &ForwardContext) -> Option<ExtraLoss> {
-        if ctx.routes.is_empty() {
+    fn extra(&mut self, shards: &[(&TrainingBatch, &ForwardContext)]) -> Option<ExtraLoss> {
+        if shards.is_empty() || shards.iter().any(|(_, ctx)| ctx.routes.is_empty()) {
             return None;
         }
-        let masks = PoolingMasks::new(&batch.obs, self.chunk);
+        let masks: Vec<PoolingMasks> =
+            shards.iter().map(|(b, _)| PoolingMasks::new(&b.obs, self.chunk)).collect();
         let pool_triplets = self.lambda_fard > 0.0 || self.evidence.is_some();
-        let summary = summarize(&ctx.routes, &masks, self.top_k, pool_triplets);
-        let device = batch.actions.device();
+        let views: Vec<(&[RouteRecord], &PoolingMasks)> =
+            shards.iter().zip(&masks).map(|((_, ctx), m)| (ctx.routes.as_slice(), m)).collect();
+        let summaries = summarize_shards(&views, self.top_k, pool_triplets);
         let mut terms = BTreeMap::new();
-        let aux = summary.load_balance.clone();
-        terms.insert("aux".to_string(), aux.clone().into_scalar::<f32>() as f64);
-        let mut weighted = aux.mul_scalar(self.lambda_aux);
+        let aux: Vec<Tensor<1>> = summaries.iter().map(|s| s.load_balance.clone()).collect();
+        terms.insert("aux".to_string(), scalar_sum(&aux));
+        let mut weighted: Vec<Tensor<1>> = aux.into_iter().map(|a| a.mul_scalar(self.lambda_aux)).collect();
         if self.lambda_fard > 0.0 {
-            let triplets: Vec<_> = summary.triplets.values().cloned().collect();
-            let fard = fard_loss(&triplets, &device);
-            terms.insert("fard".to_string(), fard.clone().into_scalar::<f32>() as f64);
-            weighted = weighted + fard.mul_scalar(self.lambda_fard);
+            // Whole-batch valid samples per triplet (every shard pools the same triplets).
+            let names: Vec<&String> = summaries[0].triplets.keys().collect();
+            let totals: Vec<usize> = names
+                .iter()
+                .map(|n| summaries.iter().filter_map(|s| s.triplets.get(*n)).map(|t| t.valid_samples()).sum())
+                .collect();
+            let fard: Vec<Tensor<1>> = summaries
+                .iter()
+                .zip(shards)
+                .map(|(s, (b, _))| {
+                    let triplets: Vec<_> = names.iter().filter_map(|n| s.triplets.get(*n).cloned()).collect();
+                    fard_loss_share(&triplets, &totals, &b.actions.device())
+                })
+                .collect();
+            terms.insert("fard".to_string(), scalar_sum(&fard));
+            for (w, f) in weighted.iter_mut().zip(fard) {
+                *w = w.clone() + f.mul_scalar(self.lambda_fard);
+            }
         }
         if let Some(evidence) = &mut self.evidence {
-            for (name, t) in &summary.triplets {
-                let (u, g, a) = (host_rows(&t.und), host_rows(&t.gen), host_rows(&t.act));
-                for (b, valid) in t.valid.iter().enumerate() {
-                    if *valid {
-                        evidence.add(name, &u[b], &g[b], &a[b]);
+            for summary in &summaries {
+                for (name, t) in &summary.triplets {
+                    let (u, g, a) = (host_rows(&t.und), host_rows(&t.gen), host_rows(&t.act));
+                    for (b, valid) in t.valid.iter().enumerate() {
+                        if *valid {
+                            evidence.add(name, &u[b], &g[b], &a[b]);
+                        }
                     }
                 }
             }
         }
+        // Per route record, the whole batch's token rows (the shards' rows in order).
+        let whole_rows = |of: fn(&RouteRecord) -> &Tensor<3>| -> Vec<(ModulePath, Vec<Vec<f64>>)> {
+            (0..shards[0].1.routes.len())
+                .map(|i| {
+                    let module = shards[0].1.routes[i].module;
+                    let rows = shards
+                        .iter()
+                        .flat_map(|(_, ctx)| {
+                            let t = of(&ctx.routes[i]);
+                            let [b, n, e] = t.dims();
+                            host_rows(&t.clone().reshape([b * n, e]))
+                        })
+                        .collect();
+                    (module, rows)
+                })
+                .collect()
+        };
         if let Some(stats) = &mut self.routing {
-            for r in &ctx.routes {
-                let [b, t, e] = r.probs.dims();
-                stats.add(r.module, &host_rows(&r.probs.clone().reshape([b * t, e])));
+            for (module, rows) in whole_rows(|r| &r.probs) {
+                stats.add(module, &rows);
             }
         }
         if let Some((sums, steps)) = &mut self.usage {
+            let records = whole_rows(|r| &r.active);
             let mut per_expert = vec![0.0; sums.len()];
-            let mut records = 0.0;
-            for r in &ctx.routes {
-                let [b, t, e] = r.active.dims();
-                let mean = r.active.clone().reshape([b * t, e]).mean_dim(0);
-                for (acc, v) in per_expert.iter_mut().zip(host_rows(&mean).remove(0)) {
-                    *acc += v;
+            for (_, rows) in &records {
+                let n = rows.len().max(1) as f64;
+                for row in rows {
+                    for (acc, v) in per_expert.iter_mut().zip(row) {
+                        *acc += v / n;
+                    }
                 }
-                records += 1.0;
             }
             for (s, v) in sums.iter_mut().zip(per_expert) {
-                *s += v / records;
+                *s += v / records.len().max(1) as f64;
             }
             *steps += 1;
         }
         Some(ExtraLoss { weighted, terms })
     }
+}
+
+/// The sum of one-element tensors, on the host.
+fn scalar_sum(parts: &[Tensor<1>]) -> f64 {
+    parts.iter().map(|t| t.clone().into_scalar::<f32>() as f64).sum()
 }
 
 #[cfg(test)]

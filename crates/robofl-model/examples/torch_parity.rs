@@ -16,7 +16,6 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -29,7 +28,7 @@ use robofl_model::data_parallel::{self, ShardedBatch, DEFAULT_SHARDS};
 use robofl_model::flow_matching::{interpolate, masked_mse, sample_noise, sample_time};
 use robofl_model::model::FlowDraws;
 use robofl_model::optim::{AdamW, OptimConfig};
-use robofl_model::trainer::FrameLoader;
+use robofl_model::trainer::{FlowMatchingOnly, FrameLoader};
 use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
 
 const BATCH: usize = 32;
@@ -184,13 +183,8 @@ fn time(case: &str, reps: usize, shards: usize) {
             // The trainer's step (robofl_model::trainer::train) without its batch preparation.
             let dropout_seed: u64 = rng.gen();
             let draws = FlowDraws::draw(BATCH, config.chunk_size * config.action_dim, &mut rng);
-            let grads = if b.shards.len() > 1 {
-                data_parallel::gradients(&m, &b, &draws, dropout_seed).0
-            } else {
-                let mut ctx = ForwardContext::train(dropout_seed);
-                let losses = m.loss_on(&b.shards[0], &draws, None, &mut ctx);
-                GradientsParams::from_grads(losses.total.backward(), &m)
-            };
+            let grads =
+                data_parallel::forward(&m, &b, &draws, dropout_seed, &mut FlowMatchingOnly).backward(&m);
             m = optimizer.step(m, grads).0;
             // The step is done when its weights are (the engine may defer work).
             let _ = m.action_out_proj.weight.val().into_data();

@@ -17,10 +17,12 @@
 //! Sampling splits the same way ([`sample_actions`]): each sample's chunk depends only on
 //! its own observation and noise, so the shards' chunks, stacked, are one call's chunk.
 //!
-//! Objectives whose extra terms are not sums over samples (MoSAIC's load balance and
-//! FARD read routing statistics of the whole batch) train on the whole batch in one
-//! graph instead; see [`crate::trainer::Objective::splits_across_shards`].
+//! An objective's extra terms are split the same way ([`crate::trainer::Objective`]):
+//! MoSAIC's load balance takes the experts' assignment shares of the whole batch and each
+//! shard's probabilities over the whole batch's token count; FARD divides each shard's
+//! per-sample terms by the whole batch's valid samples.
 
+use std::collections::BTreeMap;
 use std::ops::Range;
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
@@ -31,8 +33,9 @@ use robofl_adapters::ForwardContext;
 use robofl_data::TrainingFrame;
 
 use crate::batch::{Batcher, ObservationBatch, TrainingBatch};
-use crate::model::{FlowDraws, WorldActionModel};
+use crate::model::{FlowDraws, Losses, WorldActionModel};
 use crate::optim::replace_leaf;
+use crate::trainer::Objective;
 
 /// Two shards: both cores of the machine this was tuned on. On a GPU one graph does better.
 pub const DEFAULT_SHARDS: usize = if cfg!(feature = "cuda") { 1 } else { 2 };
@@ -86,40 +89,70 @@ pub struct ShardedLosses {
     pub gen: f64,
 }
 
-/// The whole batch's gradients of `L_action + λ_gen L_gen` for `model`'s trainable
-/// parameters, and its losses. `draws` are the whole batch's flow draws; shard `k`'s
-/// dropout comes from stream `k` of `dropout_seed`.
-pub fn gradients(
+/// One step after its forward passes: the whole batch's loss values and extra terms, and
+/// each shard's graph, waiting for [`ShardedStep::backward`].
+pub struct ShardedStep {
+    pub losses: ShardedLosses,
+    /// The objective's extra terms of the whole batch, unweighted (empty for none).
+    pub terms: BTreeMap<String, f64>,
+    graphs: Vec<(WorldActionModel, Tensor<1>)>,
+}
+
+/// The forward passes of one training step: `L_action + λ_gen L_gen` plus `objective`'s
+/// extra terms on every shard of `batch`, in parallel. `draws` are the whole batch's
+/// flow draws; shard `k`'s dropout comes from stream `k` of `dropout_seed`. One shard
+/// runs on the calling thread on `model`'s own parameters.
+pub fn forward(
     model: &WorldActionModel,
     batch: &ShardedBatch,
     draws: &FlowDraws,
     dropout_seed: u64,
-) -> (GradientsParams, ShardedLosses) {
+    objective: &mut dyn Objective,
+) -> ShardedStep {
     let whole = (batch.valid_actions, batch.valid_future);
-    let per_shard: Vec<(GradientsParams, [f64; 3])> = batch
-        .shards
-        .par_iter()
-        .zip(batch.ranges.par_iter())
-        .enumerate()
-        .map(|(k, (shard, range))| {
-            let local = fresh_leaves(model.clone());
-            let mut ctx = ForwardContext::train_shard(dropout_seed, k as u64);
-            let losses = local.loss_on(shard, &draws.rows(range.clone()), Some(whole), &mut ctx);
-            let values =
-                [&losses.total, &losses.action, &losses.gen].map(|t| t.clone().into_scalar::<f32>() as f64);
-            (GradientsParams::from_grads(losses.total.backward(), &local), values)
-        })
-        .collect();
-    let mut values = [0.0; 3];
-    let mut grads = Vec::with_capacity(per_shard.len());
-    for (g, v) in per_shard {
-        for (acc, x) in values.iter_mut().zip(v) {
-            *acc += x;
-        }
-        grads.push(g);
+    let run = |k: usize, local: WorldActionModel| {
+        let mut ctx = ForwardContext::train_shard(dropout_seed, k as u64);
+        let range = batch.ranges[k].clone();
+        let losses = local.loss_on(&batch.shards[k], &draws.rows(range), Some(whole), &mut ctx);
+        (local, losses, ctx)
+    };
+    let passes: Vec<(WorldActionModel, Losses, ForwardContext)> = if batch.shards.len() == 1 {
+        vec![run(0, model.clone())]
+    } else {
+        (0..batch.shards.len()).into_par_iter().map(|k| run(k, fresh_leaves(model.clone()))).collect()
+    };
+    let mut losses = ShardedLosses { total: 0.0, action: 0.0, gen: 0.0 };
+    for (_, l, _) in &passes {
+        losses.action += l.action.clone().into_scalar::<f32>() as f64;
+        losses.gen += l.gen.clone().into_scalar::<f32>() as f64;
     }
-    let summed = sum_gradients(model, grads);
-    (summed, ShardedLosses { total: values[0], action: values[1], gen: values[2] })
+    let views: Vec<(&TrainingBatch, &ForwardContext)> =
+        batch.shards.iter().zip(&passes).map(|(b, (_, _, ctx))| (b, ctx)).collect();
+    let extra = objective.extra(&views);
+    let mut extra_shares = extra.as_ref().map(|e| e.weighted.clone().into_iter());
+    let mut graphs = Vec::with_capacity(passes.len());
+    for (local, l, _) in passes {
+        let mut total = l.total;
+        if let Some(share) = extra_shares.as_mut().and_then(Iterator::next) {
+            total = total + share;
+        }
+        losses.total += total.clone().into_scalar::<f32>() as f64;
+        graphs.push((local, total));
+    }
+    ShardedStep { losses, terms: extra.map(|e| e.terms).unwrap_or_default(), graphs }
+}
+
+impl ShardedStep {
+    /// The backward passes, in parallel; the shards' gradients summed per parameter of
+    /// `model`, in shard order.
+    pub fn backward(self, model: &WorldActionModel) -> GradientsParams {
+        let grads: Vec<GradientsParams> = self
+            .graphs
+            .into_par_iter()
+            .map(|(local, total)| GradientsParams::from_grads(total.backward(), &local))
+            .collect();
+        sum_gradients(model, grads)
+    }
 }
 
 /// `module` with every parameter a new autodiff leaf of the same value, id and gradient

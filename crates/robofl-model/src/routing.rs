@@ -14,7 +14,7 @@ use std::collections::BTreeMap;
 
 use burn::tensor::{Tensor, TensorData};
 use robofl_adapters::fard::TripletRoutes;
-use robofl_adapters::load_balance;
+use robofl_adapters::load_balance::{self, Assignments};
 use robofl_adapters::{ModulePath, RouteRecord};
 
 use crate::batch::ObservationBatch;
@@ -108,29 +108,62 @@ pub fn summarize(
     top_k: usize,
     pool_triplets: bool,
 ) -> RoutingSummary {
-    let mut parts: BTreeMap<String, [Option<Pooled>; 3]> = BTreeMap::new();
-    let mut balance = Vec::new();
-    let mut device = None;
-    for r in routes {
-        device.get_or_insert_with(|| r.probs.device());
-        let triplet = r.module.triplet().map(|(name, path)| (name, path.index()));
-        balance.push(load_balance::module_load_balance(
-            r.probs.clone(),
-            &masks.load_balance(triplet.as_ref().map(|t| t.1)),
-            top_k,
-        ));
-        if let Some((name, path)) = triplet.filter(|_| pool_triplets) {
-            let pooled = pool(r.probs.clone(), masks.pooling(path));
-            parts.entry(name).or_default()[path] = Some(pooled);
-        }
-    }
-    let device = device.unwrap_or_default();
-    let mut triplets = BTreeMap::new();
-    for (name, [u, g, a]) in parts {
-        if let (Some((und, vu)), Some((gen, vg)), Some((act, va))) = (u, g, a) {
-            let valid = vu.iter().zip(&vg).zip(&va).map(|((x, y), z)| *x && *y && *z).collect();
-            triplets.insert(name, TripletRoutes { und, gen, act, valid });
-        }
-    }
-    RoutingSummary { triplets, load_balance: load_balance::load_balance_loss(balance, &device) }
+    let mut one = summarize_shards(&[(routes, masks)], top_k, pool_triplets);
+    one.pop().expect("one summary per shard")
+}
+
+/// [`summarize`] for a batch in shards (`shards[k]`: the route records of shard `k`'s
+/// forward and its masks; every shard's forward went through the same modules). Each
+/// shard's `load_balance` is its share of the whole batch's `L_aux` (the experts'
+/// assignment shares come from all shards together), so the shares add up to the whole
+/// batch's loss; its triplets are its own samples'.
+pub fn summarize_shards(
+    shards: &[(&[RouteRecord], &PoolingMasks)],
+    top_k: usize,
+    pool_triplets: bool,
+) -> Vec<RoutingSummary> {
+    let valid = |r: &RouteRecord, masks: &PoolingMasks| {
+        masks.load_balance(r.module.triplet().map(|(_, path)| path.index()))
+    };
+    let records = shards.iter().map(|(routes, _)| routes.len()).min().unwrap_or(0);
+    let whole: Vec<Assignments> = (0..records)
+        .map(|i| {
+            let parts: Vec<Assignments> = shards
+                .iter()
+                .map(|(routes, masks)| Assignments::of(&routes[i].probs, &valid(&routes[i], masks), top_k))
+                .collect();
+            Assignments::sum(&parts).expect("at least one shard")
+        })
+        .collect();
+    shards
+        .iter()
+        .map(|(routes, masks)| {
+            let mut parts: BTreeMap<String, [Option<Pooled>; 3]> = BTreeMap::new();
+            let mut balance = Vec::new();
+            let mut device = None;
+            for (r, whole) in routes.iter().zip(&whole) {
+                device.get_or_insert_with(|| r.probs.device());
+                balance.push(load_balance::load_balance_share(
+                    r.probs.clone(),
+                    &valid(r, masks),
+                    whole,
+                    top_k,
+                ));
+                if let Some((name, path)) = r.module.triplet().filter(|_| pool_triplets) {
+                    let path = path.index();
+                    let pooled = pool(r.probs.clone(), masks.pooling(path));
+                    parts.entry(name).or_default()[path] = Some(pooled);
+                }
+            }
+            let device = device.unwrap_or_default();
+            let mut triplets = BTreeMap::new();
+            for (name, [u, g, a]) in parts {
+                if let (Some((und, vu)), Some((gen, vg)), Some((act, va))) = (u, g, a) {
+                    let valid = vu.iter().zip(&vg).zip(&va).map(|((x, y), z)| *x && *y && *z).collect();
+                    triplets.insert(name, TripletRoutes { und, gen, act, valid });
+                }
+            }
+            RoutingSummary { triplets, load_balance: load_balance::load_balance_loss(balance, &device) }
+        })
+        .collect()
 }

@@ -5,7 +5,6 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -171,21 +170,18 @@ pub struct StepLog {
 }
 
 /// Terms a training run adds to `L_action + λ_gen L_gen`, computed after the forward
-/// from the batch and the router probabilities the forward recorded in `ctx`.
+/// passes from the batch and the router probabilities each forward recorded.
 pub trait Objective {
-    /// The weighted extra loss and its unweighted parts for the log; `None` adds nothing.
-    fn extra(&mut self, batch: &TrainingBatch, ctx: &ForwardContext) -> Option<ExtraLoss>;
-
-    /// Whether the objective is a sum over samples that [`crate::data_parallel`] may
-    /// split into shards. Terms computed from the whole batch's routing statistics are
-    /// not: such objectives train on the whole batch in one graph.
-    fn splits_across_shards(&self) -> bool {
-        false
-    }
+    /// `shards[k]`: shard `k`'s batch and its forward's context (one shard when the
+    /// batch ran in one graph). The weighted extra loss as one share per shard, on that
+    /// shard's graph — the shares add up to what one forward over the whole batch would
+    /// give — and the whole batch's unweighted terms for the log; `None` adds nothing.
+    fn extra(&mut self, shards: &[(&TrainingBatch, &ForwardContext)]) -> Option<ExtraLoss>;
 }
 
 pub struct ExtraLoss {
-    pub weighted: Tensor<1>,
+    /// One weighted share per shard.
+    pub weighted: Vec<Tensor<1>>,
     pub terms: BTreeMap<String, f64>,
 }
 
@@ -193,20 +189,9 @@ pub struct ExtraLoss {
 pub struct FlowMatchingOnly;
 
 impl Objective for FlowMatchingOnly {
-    fn extra(&mut self, _: &TrainingBatch, _: &ForwardContext) -> Option<ExtraLoss> {
+    fn extra(&mut self, _: &[(&TrainingBatch, &ForwardContext)]) -> Option<ExtraLoss> {
         None
     }
-
-    fn splits_across_shards(&self) -> bool {
-        true
-    }
-}
-
-/// A step's gradients: computed already (the shards ran their backward passes), or
-/// still to come from the total loss's graph (after the loss was found finite).
-enum Gradients {
-    Ready(GradientsParams),
-    Pending(Box<Tensor<1>>),
 }
 
 /// Run `config.steps` optimizer steps. `model` must live on an autodiff device with its
@@ -225,45 +210,24 @@ pub fn train(
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x7247_a1e5);
     let mut logs = Vec::with_capacity(config.steps);
     let shards = config.shards.clamp(1, config.batch_size.max(1));
-    let sharded = shards > 1 && objective.splits_across_shards();
     for _ in 0..config.steps {
         let frames = loader.next_batch(config.batch_size);
         let refs: Vec<&TrainingFrame> = frames.iter().collect();
-        let (log_values, terms, grads) = if sharded {
-            let batch = ShardedBatch::new(batcher, &refs, shards, &device);
-            let dropout_seed: u64 = rand::Rng::gen(&mut rng);
-            let [_, h, a] = batch.shards[0].actions.dims();
-            let draws = FlowDraws::draw(batch.samples(), h * a, &mut rng);
-            let (grads, losses) = data_parallel::gradients(&model, &batch, &draws, dropout_seed);
-            ((losses.total, losses.action, losses.gen), BTreeMap::new(), Gradients::Ready(grads))
-        } else {
-            let batch = batcher.training(&refs, &device);
-            let mut ctx = ForwardContext::train(rand::Rng::gen(&mut rng));
-            let losses = model.loss(&batch, &mut rng, &mut ctx);
-            let mut total = losses.total;
-            let mut terms = BTreeMap::new();
-            if let Some(extra) = objective.extra(&batch, &ctx) {
-                total = total + extra.weighted;
-                terms = extra.terms;
-            }
-            let log_values = (
-                total.clone().into_scalar::<f32>() as f64,
-                losses.action.into_scalar::<f32>() as f64,
-                losses.gen.into_scalar::<f32>() as f64,
-            );
-            (log_values, terms, Gradients::Pending(Box::new(total)))
-        };
+        let batch = ShardedBatch::new(batcher, &refs, shards, &device);
+        let dropout_seed: u64 = rand::Rng::gen(&mut rng);
+        let [_, h, a] = batch.shards[0].actions.dims();
+        let draws = FlowDraws::draw(batch.samples(), h * a, &mut rng);
+        let pending = data_parallel::forward(&model, &batch, &draws, dropout_seed, objective);
+        let (losses, terms) = (pending.losses, pending.terms.clone());
         let step = optimizer.step + 1;
         let checked =
-            [("loss", log_values.0), ("action loss", log_values.1), ("generation loss", log_values.2)];
+            [("loss", losses.total), ("action loss", losses.action), ("generation loss", losses.gen)];
         let extra = terms.iter().map(|(k, v)| (k.as_str(), *v));
+        // A non-finite loss stops before its backward.
         if let Some((term, value)) = checked.into_iter().chain(extra).find(|(_, v)| !v.is_finite()) {
             return (model, Err(NonFinite { step, term: term.to_string(), value }));
         }
-        let grads = match grads {
-            Gradients::Ready(grads) => grads,
-            Gradients::Pending(total) => GradientsParams::from_grads(total.backward(), &model),
-        };
+        let grads = pending.backward(&model);
         let (next, report) = optimizer.step(model, grads);
         model = next;
         for (term, value) in [("gradient norm", report.grad_norm), ("learning rate", report.lr)] {
@@ -273,9 +237,9 @@ pub fn train(
         }
         let log = StepLog {
             step: optimizer.step,
-            loss: log_values.0,
-            action_loss: log_values.1,
-            gen_loss: log_values.2,
+            loss: losses.total,
+            action_loss: losses.action,
+            gen_loss: losses.gen,
             grad_norm: report.grad_norm,
             lr: report.lr,
             terms,

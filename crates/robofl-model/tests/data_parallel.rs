@@ -64,9 +64,9 @@ fn summed_shard_gradients_equal_the_whole_batch_gradient() {
         for shards in [2, 3] {
             let batch = ShardedBatch::new(&f.batcher, &refs, shards, &d);
             assert_eq!(batch.shards.len(), shards);
-            let (grads, got_losses) = data_parallel::gradients(&model, &batch, &draws, 9);
-            assert!((got_losses.total - want_loss).abs() < 1e-5 * want_loss.abs().max(1.0));
-            let got = gradient_values(&model, &grads);
+            let step = data_parallel::forward(&model, &batch, &draws, 9, &mut FlowMatchingOnly);
+            assert!((step.losses.total - want_loss).abs() < 1e-5 * want_loss.abs().max(1.0));
+            let got = gradient_values(&model, &step.backward(&model));
             assert_eq!(got.len(), want.len());
             for (g, w) in got.iter().flatten().zip(want.iter().flatten()) {
                 assert!((g - w).abs() <= 1e-5 + 1e-4 * w.abs(), "{shards} shards: {g} vs {w}");
