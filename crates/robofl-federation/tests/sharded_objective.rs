@@ -4,9 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use robofl_adapters::pcea::Evidence;
@@ -19,23 +17,6 @@ use robofl_model::batch::Batcher;
 use robofl_model::data_parallel::{self, ShardedBatch};
 use robofl_model::model::FlowDraws;
 use robofl_model::{ModelConfig, TrainScope, WorldActionModel};
-
-fn gradient_values(model: &WorldActionModel, grads: &GradientsParams) -> Vec<Vec<f32>> {
-    struct Collect<'a> {
-        grads: &'a GradientsParams,
-        out: Vec<Vec<f32>>,
-    }
-    impl ModuleVisitor for Collect<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(g) = self.grads.get::<D>(param.id) {
-                self.out.push(g.into_data().convert::<f32>().try_to_vec::<f32>().unwrap());
-            }
-        }
-    }
-    let mut c = Collect { grads, out: Vec::new() };
-    model.visit(&mut c);
-    c.out
-}
 
 fn close(a: f64, b: f64, what: &str) {
     assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "{what}: {a} vs {b}");
@@ -79,7 +60,7 @@ fn routed_objective_shares_add_up_to_the_whole_batch() {
         let batch = ShardedBatch::new(&batcher, &refs, shards, &d);
         let step = data_parallel::forward(&model, &batch, &draws, 1, &mut objective);
         let (losses, terms) = (step.losses, step.terms.clone());
-        let grads = gradient_values(&model, &step.backward(&model));
+        let grads = data_parallel::host_gradients(&model, &step.backward(&model));
         (losses, terms, grads, objective)
     };
     let (want_losses, want_terms, want_grads, want) = run(1);

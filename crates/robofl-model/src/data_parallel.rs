@@ -210,6 +210,25 @@ pub fn sample_actions(
     Tensor::cat(chunks, 0)
 }
 
+/// Every gradient of `module`'s parameters present in `grads`, as host values, in the
+/// module's visiting order: what checks of one gradient against another compare.
+pub fn host_gradients<M: Module>(module: &M, grads: &GradientsParams) -> Vec<Vec<f32>> {
+    struct Collect<'a> {
+        grads: &'a GradientsParams,
+        out: Vec<Vec<f32>>,
+    }
+    impl ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                self.out.push(g.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default());
+            }
+        }
+    }
+    let mut collect = Collect { grads, out: Vec::new() };
+    module.visit(&mut collect);
+    collect.out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -4,9 +4,8 @@
 
 mod common;
 
-use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use common::{fixture, values};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -17,25 +16,7 @@ use robofl_model::flow_matching::sample_noise;
 use robofl_model::model::FlowDraws;
 use robofl_model::optim::{AdamW, OptimConfig};
 use robofl_model::trainer::{train, FlowMatchingOnly, FrameLoader, TrainConfig};
-use robofl_model::{TrainScope, WorldActionModel};
-
-/// Every gradient of `model`'s parameters in `grads`, in visiting order.
-fn gradient_values(model: &WorldActionModel, grads: &GradientsParams) -> Vec<Vec<f32>> {
-    struct Collect<'a> {
-        grads: &'a GradientsParams,
-        out: Vec<Vec<f32>>,
-    }
-    impl ModuleVisitor for Collect<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(g) = self.grads.get::<D>(param.id) {
-                self.out.push(values(g));
-            }
-        }
-    }
-    let mut c = Collect { grads, out: Vec::new() };
-    model.visit(&mut c);
-    c.out
-}
+use robofl_model::TrainScope;
 
 fn eight_frames() -> (common::Fixture, Vec<TrainingFrame>) {
     let f = fixture();
@@ -59,14 +40,17 @@ fn summed_shard_gradients_equal_the_whole_batch_gradient() {
         let draws = FlowDraws::draw(n, h * a, &mut ChaCha8Rng::seed_from_u64(3));
         let losses = model.loss_on(&whole, &draws, None, &mut ForwardContext::train(9));
         let want_loss = losses.total.clone().into_scalar::<f32>() as f64;
-        let want = gradient_values(&model, &GradientsParams::from_grads(losses.total.backward(), &model));
+        let want = data_parallel::host_gradients(
+            &model,
+            &GradientsParams::from_grads(losses.total.backward(), &model),
+        );
         assert!(want.len() > 4, "{} gradients", want.len());
         for shards in [2, 3] {
             let batch = ShardedBatch::new(&f.batcher, &refs, shards, &d);
             assert_eq!(batch.shards.len(), shards);
             let step = data_parallel::forward(&model, &batch, &draws, 9, &mut FlowMatchingOnly);
             assert!((step.losses.total - want_loss).abs() < 1e-5 * want_loss.abs().max(1.0));
-            let got = gradient_values(&model, &step.backward(&model));
+            let got = data_parallel::host_gradients(&model, &step.backward(&model));
             assert_eq!(got.len(), want.len());
             for (g, w) in got.iter().flatten().zip(want.iter().flatten()) {
                 assert!((g - w).abs() <= 1e-5 + 1e-4 * w.abs(), "{shards} shards: {g} vs {w}");
