@@ -37,7 +37,8 @@ use crate::model::{FlowDraws, Losses, WorldActionModel};
 use crate::optim::replace_leaf;
 use crate::trainer::Objective;
 
-/// Two shards: both cores of the machine this was tuned on. On a GPU one graph does better.
+/// Two shards: both cores of the machine this was tuned on. With the `cuda` feature one:
+/// the GPU is one device, and shards would only split its launches (not measured).
 pub const DEFAULT_SHARDS: usize = if cfg!(feature = "cuda") { 1 } else { 2 };
 
 /// One step's batch, prepared shard by shard (the shards in parallel).
