@@ -90,18 +90,18 @@ pub fn fard_terms(routes: &TripletRoutes) -> Tensor<2> {
 /// `L_FARD` over the module triplets of one batch. Needs E ≥ 2 (log E normalises the
 /// entropy).
 pub fn fard_loss(triplets: &[TripletRoutes], device: &Device) -> Tensor<1> {
-    let totals: Vec<usize> = triplets.iter().map(TripletRoutes::valid_samples).collect();
-    fard_loss_share(triplets, &totals, device)
+    let counted = triplets.iter().filter(|t| t.valid_samples() > 0).count();
+    let own: Vec<(&TripletRoutes, usize)> = triplets.iter().map(|t| (t, t.valid_samples())).collect();
+    fard_loss_share(&own, counted, device)
 }
 
 /// The share of one shard's samples in `L_FARD` (the mean over triplets of each
-/// triplet's mean over valid samples), where `totals[i]` counts triplet `i`'s valid
-/// samples in the whole batch. The shards' shares add up to the whole batch's loss.
-pub fn fard_loss_share(triplets: &[TripletRoutes], totals: &[usize], device: &Device) -> Tensor<1> {
-    assert_eq!(triplets.len(), totals.len(), "one whole-batch count per triplet");
-    let counted = totals.iter().filter(|n| **n > 0).count();
+/// triplet's mean over valid samples): each triplet of the shard with its valid samples
+/// in the whole batch, and `counted`, the whole batch's triplets with any. The shards'
+/// shares add up to the whole batch's loss.
+pub fn fard_loss_share(triplets: &[(&TripletRoutes, usize)], counted: usize, device: &Device) -> Tensor<1> {
     let mut per_module = Vec::new();
-    for (t, &total) in triplets.iter().zip(totals) {
+    for &(t, total) in triplets {
         if t.valid_samples() == 0 {
             continue;
         }

@@ -102,18 +102,18 @@ impl Objective for RoutedObjective {
         terms.insert("aux".to_string(), scalar_sum(&aux));
         let mut weighted: Vec<Tensor<1>> = aux.into_iter().map(|a| a.mul_scalar(self.lambda_aux)).collect();
         if self.lambda_fard > 0.0 {
-            // Whole-batch valid samples per triplet (every shard pools the same triplets).
-            let names: Vec<&String> = summaries[0].triplets.keys().collect();
-            let totals: Vec<usize> = names
-                .iter()
-                .map(|n| summaries.iter().filter_map(|s| s.triplets.get(*n)).map(|t| t.valid_samples()).sum())
-                .collect();
+            // Whole-batch valid samples per triplet, over every shard that pooled it.
+            let mut totals: BTreeMap<&String, usize> = BTreeMap::new();
+            for (name, t) in summaries.iter().flat_map(|s| &s.triplets) {
+                *totals.entry(name).or_default() += t.valid_samples();
+            }
+            let counted = totals.values().filter(|n| **n > 0).count();
             let fard: Vec<Tensor<1>> = summaries
                 .iter()
                 .zip(shards)
                 .map(|(s, (b, _))| {
-                    let triplets: Vec<_> = names.iter().filter_map(|n| s.triplets.get(*n).cloned()).collect();
-                    fard_loss_share(&triplets, &totals, &b.actions.device())
+                    let triplets: Vec<_> = s.triplets.iter().map(|(name, t)| (t, totals[name])).collect();
+                    fard_loss_share(&triplets, counted, &b.actions.device())
                 })
                 .collect();
             terms.insert("fard".to_string(), scalar_sum(&fard));

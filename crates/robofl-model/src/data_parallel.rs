@@ -46,9 +46,6 @@ pub struct ShardedBatch {
     pub shards: Vec<TrainingBatch>,
     /// Each shard's samples within the whole batch.
     pub ranges: Vec<Range<usize>>,
-    /// The whole batch's valid action entries and valid future-latent entries.
-    pub valid_actions: usize,
-    pub valid_future: usize,
 }
 
 /// `n` samples in `shards` contiguous near-equal parts (the first `n mod shards` parts one
@@ -72,9 +69,13 @@ impl ShardedBatch {
         let ranges = shard_ranges(frames.len(), shards);
         let shards: Vec<TrainingBatch> =
             ranges.par_iter().map(|r| batcher.training(&frames[r.clone()], device)).collect();
-        let valid_actions = shards.iter().map(|s| s.valid_actions).sum();
-        let valid_future = shards.iter().map(|s| s.valid_future).sum();
-        ShardedBatch { shards, ranges, valid_actions, valid_future }
+        ShardedBatch { shards, ranges }
+    }
+
+    /// The whole batch's valid action entries and valid future-latent entries.
+    pub fn valid_counts(&self) -> (usize, usize) {
+        let actions = self.shards.iter().map(|s| s.valid_actions).sum();
+        (actions, self.shards.iter().map(|s| s.valid_future).sum())
     }
 
     pub fn samples(&self) -> usize {
@@ -110,7 +111,7 @@ pub fn forward(
     dropout_seed: u64,
     objective: &mut dyn Objective,
 ) -> ShardedStep {
-    let whole = (batch.valid_actions, batch.valid_future);
+    let whole = batch.valid_counts();
     let run = |k: usize, local: WorldActionModel| {
         let mut ctx = ForwardContext::train_shard(dropout_seed, k as u64);
         let range = batch.ranges[k].clone();
@@ -129,18 +130,18 @@ pub fn forward(
     }
     let views: Vec<(&TrainingBatch, &ForwardContext)> =
         batch.shards.iter().zip(&passes).map(|(b, (_, _, ctx))| (b, ctx)).collect();
-    let extra = objective.extra(&views);
-    let mut extra_shares = extra.as_ref().map(|e| e.weighted.clone().into_iter());
+    let (shares, terms) = objective.extra(&views).map_or_else(Default::default, |e| (e.weighted, e.terms));
+    let mut shares = shares.into_iter();
     let mut graphs = Vec::with_capacity(passes.len());
     for (local, l, _) in passes {
-        let mut total = l.total;
-        if let Some(share) = extra_shares.as_mut().and_then(Iterator::next) {
-            total = total + share;
-        }
+        let total = match shares.next() {
+            Some(share) => l.total + share,
+            None => l.total,
+        };
         losses.total += total.clone().into_scalar::<f32>() as f64;
         graphs.push((local, total));
     }
-    ShardedStep { losses, terms: extra.map(|e| e.terms).unwrap_or_default(), graphs }
+    ShardedStep { losses, terms, graphs }
 }
 
 impl ShardedStep {

@@ -217,8 +217,8 @@ pub fn train(
         let dropout_seed: u64 = rand::Rng::gen(&mut rng);
         let [_, h, a] = batch.shards[0].actions.dims();
         let draws = FlowDraws::draw(batch.samples(), h * a, &mut rng);
-        let pending = data_parallel::forward(&model, &batch, &draws, dropout_seed, objective);
-        let (losses, terms) = (pending.losses, pending.terms.clone());
+        let mut pending = data_parallel::forward(&model, &batch, &draws, dropout_seed, objective);
+        let (losses, terms) = (pending.losses, std::mem::take(&mut pending.terms));
         let step = optimizer.step + 1;
         let checked =
             [("loss", losses.total), ("action loss", losses.action), ("generation loss", losses.gen)];
