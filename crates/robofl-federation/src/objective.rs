@@ -134,8 +134,9 @@ impl Objective for RoutedObjective {
             }
         }
         // Per route record, the whole batch's token rows (the shards' rows in order).
+        let records = shards.iter().map(|(_, ctx)| ctx.routes.len()).min().unwrap_or(0);
         let whole_rows = |of: fn(&RouteRecord) -> &Tensor<3>| -> Vec<(ModulePath, Vec<Vec<f64>>)> {
-            (0..shards[0].1.routes.len())
+            (0..records)
                 .map(|i| {
                     let module = shards[0].1.routes[i].module;
                     let rows = shards
