@@ -10,7 +10,11 @@ and fast mode), fitted to the server's announced image shape with
 `openpi_client.image_tools.resize_with_pad`, and sent with the raw 39-d state and the
 task's instruction; the view `history_stride` steps earlier goes as `<key>_past`. Each
 action chunk is executed open-loop for `--execute` steps (default: half the chunk). An
-episode succeeds if any step reports success. Prints one JSON line per task.
+episode succeeds if any step reports success. Trial i is variation i of the task's held-out
+variations; with `--reconnect` each trial opens its own connection, so the server's
+per-connection noise stream starts afresh and every policy meets the same noise on the same
+trial (paired evaluation). Prints one JSON line per task: successes, trials, and each
+trial's outcome (0/1) and steps.
 """
 
 import argparse
@@ -33,6 +37,7 @@ def main():
     ap.add_argument("--image", type=int, default=64)
     ap.add_argument("--max-steps", type=int, default=200)
     ap.add_argument("--execute", type=int, default=0)
+    ap.add_argument("--reconnect", action="store_true", help="one connection per trial (paired noise)")
     args = ap.parse_args()
     import metaworld
 
@@ -42,13 +47,24 @@ def main():
     keys = meta["image_keys"]
     cameras = [k.rsplit("/", 1)[-1] for k in keys]
     stride = int(meta["history_stride"])
-    execute = args.execute or max(1, int(meta["action_horizon"]) // 2)
+    horizon = int(meta["action_horizon"])
+    execute = min(args.execute or max(1, horizon // 2), horizon)
+
+    def needed(t):
+        # Inference happens every `execute` steps and reads the views of its own step and
+        # of `stride` steps earlier; rendering only those (about 1 step in `execute`)
+        # changes nothing the policy sees, and rendering is most of an episode's time.
+        return t % execute == 0 or (t + stride) % execute == 0
     for task in args.tasks.split(","):
         mt = metaworld.MT1(task, seed=args.seed)
         envs = {c: make_env(mt, task, c, args.image) for c in cameras}
         lead = envs[cameras[0]]
-        successes = 0
+        outcomes, lengths = [], []
         for trial in range(args.trials):
+            if args.reconnect and trial > 0:
+                # openpi-client 0.1.2 (pinned) has no close(); its connection is `_ws`.
+                client._ws.close()
+                client = websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port)
             variation = mt.train_tasks[trial % len(mt.train_tasks)]
             for env in envs.values():
                 env.set_task(variation)
@@ -59,7 +75,7 @@ def main():
             def views_now():
                 return {c: image_tools.resize_with_pad(render(envs[c], c), h, w) for c in cameras}
 
-            history = [views_now()]  # history[t]: the views at step t
+            history = {0: views_now()}  # history[t]: the views at step t, for the steps inference reads
             succeeded, steps = False, 0
             limit = min(args.max_steps, lead.max_path_length)
             while steps < limit and not succeeded:
@@ -80,9 +96,12 @@ def main():
                         succeeded = True
                     if succeeded or steps >= limit:
                         break
-                    history.append(views_now())
-            successes += succeeded
-        print(json.dumps({"task": task, "successes": successes, "trials": args.trials}))
+                    if needed(steps):
+                        history[steps] = views_now()
+            outcomes.append(int(succeeded))
+            lengths.append(steps)
+        print(json.dumps({"task": task, "successes": sum(outcomes), "trials": args.trials, "outcomes": outcomes,
+                          "steps": lengths}))
         sys.stdout.flush()
 
 

@@ -1,6 +1,6 @@
 """The Meta-World MT50 task-silo benchmark end to end, resumable stage by stage.
 
-    python run.py --out DIR [--quick] [--robofl target/release/robofl]
+    python run.py --out DIR [--profile full|quick|powered] [--rows base,fedavg,...] [--workers N]
 
 Stages (each skipped when its output is already in DIR, so an interrupted run loses at
 most the stage it was in; `robofl simulate` itself resumes per round):
@@ -14,8 +14,12 @@ most the stage it was in; `robofl simulate` itself resumes per round):
             tasks, held-out variations (seed 1000);
 5. report — DIR/results.md and DIR/success.png.
 
-`--quick` keeps one task per silo (9 tasks) and shrinks episodes, steps, rounds and trials
-to finish in minutes; the full settings are listed in DIR/results.md next to the results.
+`--profile quick` (or `--quick`) keeps one task per silo (9 tasks) and shrinks episodes,
+steps, rounds and trials to finish in minutes; `--profile powered` is the paired comparison
+with power (longer schedule, selective routers, 20 paired trials per task, bootstrap
+intervals; docs/results/metaworld-mt50-powered.md). The settings are listed in
+DIR/results.md next to the results. Evaluation runs one job per (method, task), one per
+core (`--workers`), and resumes at the first unfinished task (paired.py).
 """
 
 import argparse
@@ -28,6 +32,8 @@ import sys
 import time
 from pathlib import Path
 
+import paired
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
 METHODS = ["centralized", "fedavg", "fedmoe", "fedvla", "forgevla", "mosaic", "mosaic-fard", "mosaic-fard-pcea"]
@@ -37,6 +43,13 @@ FULL = dict(tasks_per_silo=None, episodes=10, noisy_episodes=3, pretrain_steps=2
             server_steps=40, trials=3, max_steps=150)
 QUICK = dict(tasks_per_silo=1, episodes=5, noisy_episodes=3, pretrain_steps=300, rounds=2, local_steps=20,
              server_steps=20, trials=2, max_steps=120)
+# The powered comparison (issue 18): experts trained long enough to differ, routers at 10x
+# the experts' rate with a router-only warmup (docs/results/routing.md), and 20 paired
+# trials per task; RoboFL (mosaic-fard-pcea) and the references first, the ablations last.
+POWERED = dict(tasks_per_silo=None, episodes=10, noisy_episodes=3, pretrain_steps=2000, rounds=3, local_steps=200,
+               server_steps=200, router_lr_scale=10.0, router_warmup_steps=100, trials=20, max_steps=150)
+POWERED_METHODS = ["centralized", "fedavg", "fedmoe", "mosaic-fard-pcea", "mosaic", "mosaic-fard"]
+PROFILES = {"full": (FULL, METHODS), "quick": (QUICK, METHODS), "powered": (POWERED, POWERED_METHODS)}
 
 
 def log(msg):
@@ -142,48 +155,23 @@ def subset_manifest(out, owners):
     return path
 
 
-def simulate_config(out, cfg):
+def simulate_config(out, cfg, methods):
     text = (ROOT / "configs" / "simulate" / "builtin.toml").read_text()
     model = ROOT / "configs" / "models" / "tiny-metaworld.toml"
     text = re.sub(r'^model = .*$', f'model = {json.dumps(str(model))}', text, flags=re.M)
-    text = re.sub(r'^methods = .*$', "methods = " + json.dumps(METHODS), text, flags=re.M)
+    text = re.sub(r'^methods = .*$', "methods = " + json.dumps(methods), text, flags=re.M)
     for key in ["rounds", "local_steps", "server_steps"]:
         text = re.sub(rf"^{key} = .*$", f"{key} = {cfg[key]}", text, flags=re.M)
+    # Keys builtin.toml leaves at their defaults, placed in their sections.
+    if "router_lr_scale" in cfg:
+        text = re.sub(r"^(lambda_aux = .*)$", rf"\1\nrouter_lr_scale = {cfg['router_lr_scale']}", text, flags=re.M)
+    if "router_warmup_steps" in cfg:
+        text = re.sub(r"^(fard_warmup_rounds = .*)$", rf"\1\nrouter_warmup_steps = {cfg['router_warmup_steps']}",
+                      text, flags=re.M)
     text = re.sub(r"^min_participants = .*$", "min_participants = 8", text, flags=re.M)
     path = out / "simulate.toml"
     path.write_text(text)
     return path
-
-
-def evaluate(out, robofl, python, env, row, owners, cfg):
-    target = out / "eval" / f"{row}.json"
-    if target.exists():
-        return json.loads(target.read_text())
-    results = []
-    for k, (name, tasks) in enumerate(owners):
-        adapter = []
-        if row != "base":
-            deployment = out / "run" / row / "deployment"
-            own = deployment / f"client_{k}.safetensors"
-            adapter = ["--adapter", own if name != "server" and own.exists() else deployment / "server.safetensors"]
-        port = free_port()
-        server = subprocess.Popen([str(robofl), "serve", "--base", str(out / "base"), *map(str, adapter),
-                                   "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        try:
-            server.stdout.readline()
-            proc = subprocess.run([str(python), str(HERE / "evaluate.py"), "--port", str(port), "--tasks",
-                                   ",".join(tasks), "--trials", str(cfg["trials"]), "--max-steps", str(cfg["max_steps"])],
-                                  check=True, capture_output=True, text=True, env=env, cwd=HERE)
-        finally:
-            server.kill()
-            server.wait()
-        for line in proc.stdout.splitlines():
-            r = json.loads(line)
-            r["owner"] = name
-            results.append(r)
-        log(f"{row} / {name}: " + ", ".join(f"{r['task']} {r['successes']}/{r['trials']}" for r in results[-len(tasks):]))
-    write_json(target, results)
-    return results
 
 
 def rounds_of(out, row):
@@ -213,7 +201,7 @@ def safetensors_arrays(path, suffix):
             for k, v in header.items() if k != "__metadata__" and k.endswith(suffix)}
 
 
-def report(out, cfg, rows, owners, quick, video=False):
+def report(out, cfg, rows, owners, profile, video=False):
     """DIR/results.md with success-coverage.png, success.png, curves.png, routing.png."""
     import matplotlib
 
@@ -228,7 +216,7 @@ def report(out, cfg, rows, owners, quick, video=False):
     commit, dirty = head_commit()
     provenance = read_json(out / "provenance.json", [])
     lines = ["# Meta-World MT50 under the task-silo protocol", ""]
-    flags = (" --quick" if quick else "") + (" --video" if video else "")
+    flags = (f" --profile {profile}" if profile != "full" else "") + (" --video" if video else "")
     lines += [f"Produced by `MUJOCO_GL=osmesa python bench/metaworld/run.py --out DIR{flags}` at "
               f"commit `{commit}`{' (with uncommitted changes)' if dirty else ''}; "
               f"wall time {sum(timings.values()) / 60:.1f} min (" +
@@ -271,6 +259,19 @@ def report(out, cfg, rows, owners, quick, video=False):
     lines += ["", f"Peak resident memory of the whole simulation process (every method, one after another): "
               f"{peak:.0f} MiB." if peak else "", "",
               "![success](success.png) ![coverage](success-coverage.png)", ""]
+    if len(rows) > 1 and all("outcomes" in r for res in rows.values() for r in res):
+        reference = "mosaic-fard-pcea" if "mosaic-fard-pcea" in rows else next(iter(rows))
+        lines += ["## Paired comparison", "", *paired.comparison_lines(rows, tasks, reference), ""]
+    if (out / "probe" / "probe.md").exists():
+        lines += ["## Routing probe", "", "`robofl probe` on the run's last server MoE checkpoints, on every task's "
+                  "held-out demonstrations: [probe.md](probe/probe.md).", ""]
+    held = paired.held_out_lines(sim, owners)
+    if held:
+        lines += ["## Held-out action error per silo (offline)", "",
+                  "Mean squared error of the sampled action chunk against the recorded one on each task's held-out "
+                  "clean demonstrations (training variations, never trained on), in normalized action units, with the "
+                  "adapter each owner is deployed; `robofl simulate --dataset`. Lower is better; no simulator noise.",
+                  "", *held, ""]
     ablation = [r for r in ["fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"] if r in rows]
     lines += ["## MoSAIC ablation", "", "| method | FARD | PCEA | overall | tasks ≥80 % |", "|---|---|---|---|---|"]
     for row in ablation:
@@ -395,31 +396,45 @@ def report(out, cfg, rows, owners, quick, video=False):
     fig.savefig(out / "success-coverage.png", dpi=120)
 
 
-def publish(out):
-    """Copy the report and its figures to docs/results/ (the full run's published results)."""
+def publish(out, profile):
+    """Copy the report and its figures to docs/results/ (a full or powered run's results)."""
     import shutil
 
     target = ROOT / "docs" / "results"
     target.mkdir(parents=True, exist_ok=True)
+    stem = "metaworld-mt50" if profile == "full" else f"metaworld-mt50-{profile}"
     text = (out / "results.md").read_text()
     for png in ["success.png", "success-coverage.png", "curves.png", "routing.png"]:
         if (out / png).exists():
-            shutil.copy(out / png, target / f"metaworld-mt50-{png}")
-            text = text.replace(f"({png})", f"(metaworld-mt50-{png})")
-    (target / "metaworld-mt50.md").write_text(text)
-    log(f"published {target / 'metaworld-mt50.md'}")
+            shutil.copy(out / png, target / f"{stem}-{png}")
+            text = text.replace(f"({png})", f"({stem}-{png})")
+    (target / f"{stem}.md").write_text(text)
+    log(f"published {target / f'{stem}.md'}")
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
-    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--profile", choices=sorted(PROFILES), default="full")
+    ap.add_argument("--quick", action="store_true", help="the same as --profile quick")
     ap.add_argument("--robofl", default=str(ROOT / "target" / "release" / "robofl"))
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help="evaluation jobs at a time (default: one per core)")
+    ap.add_argument("--rows", help="comma-separated rows to evaluate and report (default: base and every method)")
     ap.add_argument("--no-publish", action="store_true", help="do not copy a full run's report to docs/results/")
     ap.add_argument("--video", action="store_true",
                     help="write the clients' training data with AV1 video cameras (lerobot's default) and train from it")
     args = ap.parse_args()
-    cfg = QUICK if args.quick else FULL
+    profile = "quick" if args.quick else args.profile
+    cfg, methods = PROFILES[profile]
+    rows_wanted = ["base", *methods]
+    if args.rows:
+        rows_wanted = [r.strip() for r in args.rows.split(",") if r.strip()]
+        unknown = [r for r in rows_wanted if r not in ["base", *methods]]
+        if unknown:
+            ap.error(f"--rows: {', '.join(unknown)} not among base, {', '.join(methods)}")
+    if args.workers < 1:
+        ap.error("--workers must be at least 1")
     out = Path(args.out).resolve()
     (out / "eval").mkdir(parents=True, exist_ok=True)
     python = sys.executable
@@ -437,18 +452,21 @@ def main():
     log("stage train")
     manifest = subset_manifest(out, owners)
     if not (out / "run" / "report.json").exists():
-        untrained = [m for m in METHODS if not (out / "run" / m / "result.json").exists()]
-        timed(out, "train", lambda: run([args.robofl, "simulate", "--config", simulate_config(out, cfg), "--dataset",
-                                         out / "data" / "train", "--manifest", manifest, "--base", out / "base",
-                                         "--out", out / "run"]), ", ".join(untrained))
+        untrained = [m for m in methods if not (out / "run" / m / "result.json").exists()]
+        timed(out, "train", lambda: run([args.robofl, "simulate", "--config", simulate_config(out, cfg, methods),
+                                         "--dataset", out / "data" / "train", "--manifest", manifest, "--base",
+                                         out / "base", "--out", out / "run"]), ", ".join(untrained))
+    if any(m.startswith("mosaic") for m in methods) and not (out / "probe" / "probe.md").exists():
+        log("stage probe")
+        timed(out, "probe", lambda: run([args.robofl, "probe", out / "run", "--out", out / "probe"]), "probe")
     log("stage eval")
-    rows = {row: timed(out, "eval", lambda row=row: evaluate(out, args.robofl, python, env, row, owners, cfg),
-                       "" if (out / "eval" / f"{row}.json").exists() else row)
-            for row in ["base", *METHODS]}
+    pending = [r for r in rows_wanted if any(not (out / "eval" / r / f"{t}.json").exists() for t in tasks)]
+    rows = timed(out, "eval", lambda: paired.evaluate_rows(out, args.robofl, python, env, rows_wanted, owners, cfg,
+                                                           args.workers, log), ", ".join(pending))
     log("stage report")
-    report(out, cfg, rows, owners, args.quick, args.video)
-    if not args.quick and not args.no_publish:
-        publish(out)
+    report(out, cfg, rows, owners, profile, args.video)
+    if profile != "quick" and not args.no_publish and not args.rows:
+        publish(out, profile)
     print((out / "results.md").read_text())
 
 

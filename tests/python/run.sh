@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The Python suites: robofl's Python package (crates/robofl-py/tests) and the Flower app
-# (flower/tests, a real SuperLink and four SuperNodes on 127.0.0.1). Part of the README's
+# The Python suites: robofl's Python package (crates/robofl-py/tests), the Flower app
+# (flower/tests, a real SuperLink and four SuperNodes on 127.0.0.1) and the Meta-World
+# runner's statistics (bench/metaworld/tests, no simulator). Part of the README's
 # test command, after `cargo test --workspace` (whose build it reuses: the package builds
 # with the workspace's dev profile into the same target/).
 #
@@ -38,4 +39,4 @@ export PATH="$venv/bin:$PATH"
 # would unify other features and compile the engine again).
 cargo test --workspace --no-run --quiet
 export ROBOFL_BIN="$target/debug/robofl"
-"$venv/bin/python" -m pytest -q -p no:cacheprovider crates/robofl-py/tests flower/tests "$@"
+"$venv/bin/python" -m pytest -q -p no:cacheprovider crates/robofl-py/tests flower/tests bench/metaworld/tests "$@"

@@ -1,0 +1,162 @@
+"""Paired closed-loop evaluation on both cores, and the statistics that compare methods.
+
+Every method meets the same trials: trial i of a task is variation i of
+`MT1(task, seed=1000)`, and each trial opens a fresh connection to its own `robofl serve`,
+whose per-connection noise stream starts from the same seed — so two methods differ on a
+trial only through their weights. One job is one (method, task owner): a `robofl serve`
+with the adapter that owner is deployed and `evaluate.py` on the owner's tasks; each task's
+per-trial outcomes land in `DIR/eval/<method>/<task>.json` (written by rename) as soon as it
+ends, so an interrupted evaluation resumes at the first unfinished task. Jobs run `workers`
+at a time (one per core by default).
+
+Method comparisons are paired, stratified bootstrap intervals of the difference in overall
+success (the mean over tasks of per-task success): each replicate resamples, within every
+task, the trial indices with replacement and applies the same indices to both methods.
+"""
+
+import json
+import os
+import subprocess
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def adapter_for(out, row, owner_index, owner_name):
+    """The adapter `row` deploys to an owner: the client's own, the global for the server."""
+    if row == "base":
+        return []
+    deployment = out / "run" / row / "deployment"
+    own = deployment / f"client_{owner_index}.safetensors"
+    return ["--adapter", str(own if owner_name != "server" and own.exists() else deployment / "server.safetensors")]
+
+
+def write_json_atomic(path, value):
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(value))
+    os.replace(tmp, path)
+
+
+def run_job(out, robofl, python, env, row, owner_index, owner_name, tasks, cfg, finished):
+    """Serve `row`'s adapter for one owner and evaluate `tasks`; `finished(record)` is
+    called as each task's record arrives, so a killed job keeps the tasks it finished."""
+    server = subprocess.Popen([str(robofl), "serve", "--base", str(out / "base"),
+                               *adapter_for(out, row, owner_index, owner_name), "--port", "0"],
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        first = server.stdout.readline().strip()
+        if not first.startswith("listening on ws://"):
+            raise RuntimeError(f"robofl serve for {row} / {owner_name} did not start: {first!r}")
+        port = first.rsplit(":", 1)[1]
+        errors = out / "eval" / row / f"{owner_name.replace('/', '-')}.stderr"
+        with open(errors, "w") as err:
+            evaluation = subprocess.Popen([str(python), str(HERE / "evaluate.py"), "--port", port, "--tasks",
+                                           ",".join(tasks), "--trials", str(cfg["trials"]), "--max-steps",
+                                           str(cfg["max_steps"]), "--reconnect"],
+                                          stdout=subprocess.PIPE, stderr=err, text=True, env=env, cwd=HERE)
+            for line in evaluation.stdout:
+                record = json.loads(line)
+                record["owner"] = owner_name
+                finished(record)
+        if evaluation.wait() != 0:
+            raise RuntimeError(f"evaluate.py for {row} / {owner_name} failed; see {errors}")
+    finally:
+        server.kill()
+        server.wait()
+
+
+def evaluate_rows(out, robofl, python, env, rows, owners, cfg, workers, log):
+    """{row: [per-task record]} for every row, running only the tasks not yet on disk.
+
+    One job per (row, owner) with tasks left: one server start and one simulator import
+    for all of that owner's tasks."""
+    jobs = []
+    for row in rows:
+        (out / "eval" / row).mkdir(parents=True, exist_ok=True)
+        for k, (name, tasks) in enumerate(owners):
+            left = [t for t in tasks if not (out / "eval" / row / f"{t}.json").exists()]
+            if left:
+                jobs.append((row, k, name, left))
+    lock = threading.Lock()
+    total = sum(len(job[3]) for job in jobs)
+    done = [0]
+
+    def work(job):
+        row, k, name, left = job
+
+        def finished(record):
+            write_json_atomic(out / "eval" / row / f"{record['task']}.json", record)
+            with lock:
+                done[0] += 1
+                log(f"eval {done[0]}/{total}: {row} / {record['task']} {record['successes']}/{record['trials']}")
+
+        run_job(out, robofl, python, env, row, k, name, left, cfg, finished)
+
+    # Jobs start in row order, so the first rows finish (and can be compared) first.
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for _ in pool.map(work, jobs):
+            pass
+    return {row: [json.loads((out / "eval" / row / f"{t}.json").read_text()) for _, ts in owners for t in ts]
+            for row in rows}
+
+
+def outcome_matrix(records, tasks):
+    """tasks × trials array of 0/1 outcomes (every task must have the same trial count)."""
+    by_task = {r["task"]: r["outcomes"] for r in records}
+    return np.array([by_task[t] for t in tasks], dtype=float)
+
+
+def paired_bootstrap(a, b, replicates=10000, seed=0):
+    """(difference, low, high) of overall success a − b in points, 95 % percentile interval.
+
+    `a` and `b` are tasks × trials outcome arrays over the same trials."""
+    diff = a - b
+    tasks, trials = diff.shape
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, trials, size=(replicates, tasks, trials))
+    resampled = np.take_along_axis(np.broadcast_to(diff, (replicates, tasks, trials)), idx, axis=2)
+    stats = resampled.mean(axis=(1, 2)) * 100
+    low, high = np.percentile(stats, [2.5, 97.5])
+    return diff.mean() * 100, low, high
+
+
+def discordance(a, b):
+    """Share of trials on which exactly one of the two methods succeeded."""
+    return float(np.mean(a != b))
+
+
+def comparison_lines(results, tasks, reference, replicates=10000):
+    """Markdown: each method against `reference` and every other pair, with intervals."""
+    rows = [r for r in results]
+    mats = {r: outcome_matrix(results[r], tasks) for r in rows}
+    trials = next(iter(mats.values())).shape[1]
+    lines = [f"Paired over {len(tasks)} tasks × {trials} trials = {len(tasks) * trials} trials per method "
+             "(the same variations and noise for every method). Difference = row − column in points of overall "
+             f"success, 95 % paired stratified bootstrap interval ({replicates:,} replicates); **bold** where the "
+             "interval excludes 0. Discordant: share of trials on which exactly one of the two succeeded.", "",
+             "| method A | method B | A − B | 95 % interval | half-width | discordant |", "|---|---|---|---|---|---|"]
+    pairs = [(reference, r) for r in rows if r != reference]
+    pairs += [(a, b) for i, a in enumerate(rows) for b in rows[i + 1:] if reference not in (a, b)]
+    for a, b in pairs:
+        d, lo, hi = paired_bootstrap(mats[a], mats[b], replicates)
+        mark = "**" if lo > 0 or hi < 0 else ""
+        lines.append(f"| {a} | {b} | {mark}{d:+.1f}{mark} | [{lo:+.1f}, {hi:+.1f}] | {(hi - lo) / 2:.1f} | "
+                     f"{100 * discordance(mats[a], mats[b]):.1f} % |")
+    return lines
+
+
+def held_out_lines(report, owners):
+    """Markdown: each method's held-out action MSE per silo (from `robofl simulate`)."""
+    methods = [m for m in report["methods"] if m.get("metric") == "held_out_action_mse"]
+    if not methods:
+        return []
+    silos = [n for n, _ in owners if any(n in m["per_family"] for m in methods)]
+    lines = ["| method | mean | " + " | ".join(silos) + " |", "|---|---|" + "---|" * len(silos)]
+    for m in methods:
+        lines.append(f"| {m['method']} | {m['overall']:.4f} | " +
+                     " | ".join(f"{m['per_family'].get(s, float('nan')):.4f}" for s in silos) + " |")
+    return lines
