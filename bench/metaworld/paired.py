@@ -150,13 +150,16 @@ def comparison_lines(results, tasks, reference, replicates=10000):
 
 
 def held_out_lines(report, owners):
-    """Markdown: each method's held-out action MSE per silo (from `robofl simulate`)."""
-    methods = [m for m in report["methods"] if m.get("metric") == "held_out_action_mse"]
+    """Markdown: the base's and each method's held-out action MSE per silo (`robofl
+    simulate --dataset` names client k's silo `client k (name)`, the server's `server`)."""
+    methods = [m for m in [report.get("base"), *report["methods"]] if m and m.get("metric") == "held_out_action_mse"]
     if not methods:
         return []
-    silos = [n for n, _ in owners if any(n in m["per_family"] for m in methods)]
-    lines = ["| method | mean | " + " | ".join(silos) + " |", "|---|---|" + "---|" * len(silos)]
+    keys = [(name, "server" if name == "server" else f"client {k} ({name})") for k, (name, _) in enumerate(owners)]
+    keys = [(name, key) for name, key in keys if any(key in m["per_family"] for m in methods)]
+    lines = ["| method | mean over tasks | " + " | ".join(name for name, _ in keys) + " |",
+             "|---|---|" + "---|" * len(keys)]
     for m in methods:
         lines.append(f"| {m['method']} | {m['overall']:.4f} | " +
-                     " | ".join(f"{m['per_family'].get(s, float('nan')):.4f}" for s in silos) + " |")
+                     " | ".join(f"{m['per_family'].get(key, float('nan')):.4f}" for _, key in keys) + " |")
     return lines

@@ -83,3 +83,15 @@ def test_powered_config_sets_the_router_schedule(tmp_path):
     full, full_methods = run.PROFILES["full"]
     plain = tomllib.loads(run.simulate_config(tmp_path, full, full_methods).read_text())
     assert "router_lr_scale" not in plain["routing"] and "router_warmup_steps" not in plain["mosaic"]
+
+
+def test_held_out_table_reads_simulate_family_names():
+    owners = [("button", ["a-v3"]), ("push/sweep", ["b-v3"]), ("server", ["c-v3"])]
+    row = lambda name, v: {"method": name, "metric": "held_out_action_mse", "overall": v,  # noqa: E731
+                           "per_family": {"client 0 (button)": v, "client 1 (push/sweep)": 2 * v, "server": 3 * v}}
+    report = {"base": row("base", 0.5), "methods": [row("fedavg", 0.25)]}
+    lines = paired.held_out_lines(report, owners)
+    assert lines[0] == "| method | mean over tasks | button | push/sweep | server |"
+    assert lines[2] == "| base | 0.5000 | 0.5000 | 1.0000 | 1.5000 |"
+    assert lines[3] == "| fedavg | 0.2500 | 0.2500 | 0.5000 | 0.7500 |"
+    assert paired.held_out_lines({"methods": [{"method": "x", "metric": "success"}]}, owners) == []
