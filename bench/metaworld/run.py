@@ -32,6 +32,7 @@ import sys
 import time
 from pathlib import Path
 
+import coupling
 import paired
 
 HERE = Path(__file__).resolve().parent
@@ -262,9 +263,11 @@ def report(out, cfg, rows, owners, profile, video=False):
     if len(rows) > 1 and all("outcomes" in r for res in rows.values() for r in res):
         reference = "mosaic-fard-pcea" if "mosaic-fard-pcea" in rows else next(iter(rows))
         lines += ["## Paired comparison", "", *paired.comparison_lines(rows, tasks, reference), ""]
-    if (out / "probe" / "probe.md").exists():
-        lines += ["## Routing probe", "", "`robofl probe` on the run's last server MoE checkpoints, on every task's "
-                  "held-out demonstrations: [probe.md](probe/probe.md).", ""]
+    if (out / "probe" / "probe.json").exists():
+        lines += ["## Routing probe", "", "`robofl probe` on each MoSAIC method's last server MoE checkpoint, on every "
+                  "task's held-out demonstrations (the whole report, with per-layer usage heatmaps, forced-expert losses, "
+                  "FARD reliability and PCEA weights per round: `probe/probe.md` of the run directory).", "",
+                  *coupling.report_lines(out / "probe" / "probe.json", out / "coupling.png")]
     held = paired.held_out_lines(sim, owners)
     if held:
         lines += ["## Held-out action error per silo (offline)", "",
@@ -404,7 +407,7 @@ def publish(out, profile):
     target.mkdir(parents=True, exist_ok=True)
     stem = "metaworld-mt50" if profile == "full" else f"metaworld-mt50-{profile}"
     text = (out / "results.md").read_text()
-    for png in ["success.png", "success-coverage.png", "curves.png", "routing.png"]:
+    for png in ["success.png", "success-coverage.png", "curves.png", "routing.png", "coupling.png"]:
         if (out / png).exists():
             shutil.copy(out / png, target / f"{stem}-{png}")
             text = text.replace(f"({png})", f"({stem}-{png})")

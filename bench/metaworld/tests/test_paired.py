@@ -95,3 +95,21 @@ def test_held_out_table_reads_simulate_family_names():
     assert lines[2] == "| base | 0.5000 | 0.5000 | 1.0000 | 1.5000 |"
     assert lines[3] == "| fedavg | 0.2500 | 0.2500 | 0.5000 | 0.7500 |"
     assert paired.held_out_lines({"methods": [{"method": "x", "metric": "success"}]}, owners) == []
+
+
+def test_routing_summary_reads_owner_slots():
+    import coupling
+
+    group = lambda e0, e1: [  # noqa: E731
+        {"entropy": e0, "top1": [0.9, 0.1], "usage": [0.7, 0.3]},   # client 0, owner slot 0
+        {"entropy": e1, "top1": [0.4, 0.6], "usage": [0.45, 0.55]},  # client 1, owner slot 1
+        {"entropy": 1.0, "top1": [0.5, 0.5], "usage": [0.5, 0.5]},   # server task: no slot
+    ]
+    probe = {"mosaic": {"routing": {"experts": 2, "slots": [0, 1, None],
+                                    "groups": {"layers.0.act": group(0.2, 0.4), "layers.0.und": group(0.8, 0.8)}},
+                        "coupling": [{"probe": "instruction-swap", "action": 0.5,
+                                      "route": {"layers.0.act": 0.25, "layers.1.act": 0.75, "layers.0.und": 9.0}}]}}
+    ent, top1, usage, every = coupling.routing_summary(probe)["mosaic"]
+    assert ent == pytest.approx(0.3) and top1 == pytest.approx(0.75) and usage == pytest.approx(0.625)
+    assert every == pytest.approx((0.2 + 0.4 + 0.8 + 0.8) / 4)
+    assert coupling.coupling_points(probe) == [("mosaic", "instruction-swap", 0.5, 0.5)]
