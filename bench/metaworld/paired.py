@@ -163,3 +163,31 @@ def held_out_lines(report, owners):
         lines.append(f"| {m['method']} | {m['overall']:.4f} | " +
                      " | ".join(f"{m['per_family'].get(key, float('nan')):.4f}" for _, key in keys) + " |")
     return lines
+
+
+def task_bootstrap(diffs, replicates=10000, seed=0):
+    """(mean, low, high) of per-task differences, 95 % percentile interval over tasks
+    resampled with replacement."""
+    diffs = np.asarray(diffs, dtype=float)
+    rng = np.random.default_rng(seed)
+    means = diffs[rng.integers(0, len(diffs), size=(replicates, len(diffs)))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return diffs.mean(), low, high
+
+
+def held_out_comparison_lines(report, reference, replicates=10000):
+    """Markdown: `reference`'s held-out action MSE minus each other row's, paired by task,
+    with a 95 % bootstrap interval over tasks (negative: `reference` is closer)."""
+    rows = {m["method"]: {t["task"]: t["action_mse"] for t in m["per_task"] if t.get("action_mse") is not None}
+            for m in [report.get("base"), *report["methods"]] if m and m.get("metric") == "held_out_action_mse"}
+    if reference not in rows:
+        return []
+    lines = [f"| {reference} − method | per-task mean difference | 95 % interval over tasks |", "|---|---|---|"]
+    for method, errors in rows.items():
+        if method == reference:
+            continue
+        tasks = [t for t in rows[reference] if t in errors]
+        d, lo, hi = task_bootstrap([rows[reference][t] - errors[t] for t in tasks], replicates)
+        mark = "**" if lo > 0 or hi < 0 else ""
+        lines.append(f"| {method} | {mark}{d:+.4f}{mark} | [{lo:+.4f}, {hi:+.4f}] |")
+    return lines

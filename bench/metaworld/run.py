@@ -275,6 +275,12 @@ def report(out, cfg, rows, owners, profile, video=False):
                   "clean demonstrations (training variations, never trained on), in normalized action units, with the "
                   "adapter each owner is deployed; `robofl simulate --dataset`. Lower is better; no simulator noise.",
                   "", *held, ""]
+        reference = "mosaic-fard-pcea" if "mosaic-fard-pcea" in rows else None
+        versus = paired.held_out_comparison_lines(sim, reference) if reference else []
+        if versus:
+            lines += ["Paired by task (each task's error under RoboFL minus under the other row; negative: RoboFL's "
+                      "actions are closer), 95 % bootstrap interval over the tasks; **bold** where it excludes 0:", "",
+                      *versus, ""]
     ablation = [r for r in ["fedavg", "fedmoe", "mosaic", "mosaic-fard", "mosaic-fard-pcea"] if r in rows]
     lines += ["## MoSAIC ablation", "", "| method | FARD | PCEA | overall | tasks ≥80 % |", "|---|---|---|---|---|"]
     for row in ablation:

@@ -113,3 +113,18 @@ def test_routing_summary_reads_owner_slots():
     assert ent == pytest.approx(0.3) and top1 == pytest.approx(0.75) and usage == pytest.approx(0.625)
     assert every == pytest.approx((0.2 + 0.4 + 0.8 + 0.8) / 4)
     assert coupling.coupling_points(probe) == [("mosaic", "instruction-swap", 0.5, 0.5)]
+
+
+def test_task_bootstrap_and_held_out_comparison():
+    assert paired.task_bootstrap([0.5, 0.5, 0.5], replicates=100) == (0.5, 0.5, 0.5)
+    # Two tasks, differences 0 and 1: resampled means 0, 0.5, 1 with probabilities 1/4, 1/2, 1/4.
+    d, lo, hi = paired.task_bootstrap([0.0, 1.0], replicates=4000)
+    assert (d, lo, hi) == (0.5, 0.0, 1.0)
+    row = lambda name, errs: {"method": name, "metric": "held_out_action_mse",  # noqa: E731
+                              "per_task": [{"task": t, "action_mse": e} for t, e in errs.items()]}
+    report = {"base": row("base", {"a": 0.9, "b": 0.9}),
+              "methods": [row("ours", {"a": 0.2, "b": 0.4}), row("other", {"b": 0.4, "a": 0.2})]}
+    lines = paired.held_out_comparison_lines(report, "ours", replicates=500)
+    assert lines[2] == "| base | **-0.6000** | [-0.7000, -0.5000] |"
+    assert lines[3] == "| other | +0.0000 | [+0.0000, +0.0000] |"
+    assert paired.held_out_comparison_lines(report, "missing") == []
