@@ -266,7 +266,7 @@ def report(out, cfg, rows, owners, profile, video=False):
     if (out / "probe" / "probe.json").exists():
         lines += ["## Routing probe", "", "`robofl probe` on each MoSAIC method's last server MoE checkpoint, on every "
                   "task's held-out demonstrations (the whole report, with per-layer usage heatmaps, forced-expert losses, "
-                  "FARD reliability and PCEA weights per round: `probe/probe.md` of the run directory).", "",
+                  "FARD reliability and PCEA weights per round: [probe.md](probe/probe.md)).", "",
                   *coupling.report_lines(out / "probe" / "probe.json", out / "coupling.png")]
     held = paired.held_out_lines(sim, owners)
     if held:
@@ -417,6 +417,14 @@ def publish(out, profile):
         if (out / png).exists():
             shutil.copy(out / png, target / f"{stem}-{png}")
             text = text.replace(f"({png})", f"({stem}-{png})")
+    probe = out / "probe" / "probe.md"
+    if probe.exists():
+        probe_text = probe.read_text()
+        for png in sorted((out / "probe").glob("*.png")):
+            shutil.copy(png, target / f"{stem}-probe-{png.name}")
+            probe_text = probe_text.replace(f"({png.name})", f"({stem}-probe-{png.name})")
+        (target / f"{stem}-probe.md").write_text(probe_text)
+        text = text.replace("(probe/probe.md)", f"({stem}-probe.md)")
     (target / f"{stem}.md").write_text(text)
     log(f"published {target / f'{stem}.md'}")
 
