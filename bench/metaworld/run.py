@@ -9,24 +9,26 @@ most the stage it was in; `robofl simulate` itself resumes per round):
             pretraining corpus (action noise 0.5, seed 7), both LeRobot v3.0;
 2. base   — `robofl pretrain` on the weaker corpus, every weight trainable, then frozen;
 3. train  — `robofl simulate` on the clean data under the MT50 silo manifest, every method;
-4. eval   — for the base and every method, one `robofl serve` per task owner (client k's
+4. probe  — `robofl probe` of the MoSAIC methods' server MoE on held-out demonstrations;
+5. eval   — for the base and every method, one `robofl serve` per task owner (client k's
             personalized adapter, or the global adapter) and `evaluate.py` on that owner's
             tasks, held-out variations (seed 1000);
-5. report — DIR/results.md and DIR/success.png.
+6. report — DIR/results.md and its figures.
 
 `--profile quick` (or `--quick`) keeps one task per silo (9 tasks) and shrinks episodes,
 steps, rounds and trials to finish in minutes; `--profile powered` is the paired comparison
 with power (longer schedule, selective routers, 20 paired trials per task, bootstrap
 intervals; docs/results/metaworld-mt50-powered.md). The settings are listed in
-DIR/results.md next to the results. Evaluation runs one job per (method, task), one per
-core (`--workers`), and resumes at the first unfinished task (paired.py).
+DIR/results.md next to the results. Evaluation runs one job per (method, task owner), one
+per core (`--workers`), and resumes at the first unfinished task (paired.py); its results
+are DIR/eval/<method>/<task>.json (a run directory from before paired evaluation, with
+DIR/eval/<method>.json, is evaluated again).
 """
 
 import argparse
 import json
 import os
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -117,12 +119,6 @@ def timed(out, stage, fn, work):
                            "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(time.time() - started, 1)})
         write_json(prov_path, provenance)
     return result
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def data_done(out, name):
