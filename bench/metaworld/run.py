@@ -1,6 +1,6 @@
 """The Meta-World MT50 task-silo benchmark end to end, resumable stage by stage.
 
-    python run.py --out DIR [--profile full|quick|powered] [--rows base,fedavg,...] [--workers N]
+    python run.py --out DIR [--profile full|quick|powered] [--rows base,fedavg,...] [--workers N] [--seed S]
 
 Stages (each skipped when its output is already in DIR, so an interrupted run loses at
 most the stage it was in; `robofl simulate` itself resumes per round):
@@ -152,7 +152,7 @@ def subset_manifest(out, owners):
     return path
 
 
-def simulate_config(out, cfg, methods):
+def simulate_config(out, cfg, methods, seed=0):
     text = (ROOT / "configs" / "simulate" / "builtin.toml").read_text()
     model = ROOT / "configs" / "models" / "tiny-metaworld.toml"
     text = re.sub(r'^model = .*$', f'model = {json.dumps(str(model))}', text, flags=re.M)
@@ -165,6 +165,7 @@ def simulate_config(out, cfg, methods):
     if "router_warmup_steps" in cfg:
         text = re.sub(r"^(fard_warmup_rounds = .*)$", rf"\1\nrouter_warmup_steps = {cfg['router_warmup_steps']}",
                       text, flags=re.M)
+    text = re.sub(r"^seed = .*$", f"seed = {seed}", text, flags=re.M)
     text = re.sub(r"^min_participants = .*$", "min_participants = 8", text, flags=re.M)
     path = out / "simulate.toml"
     path.write_text(text)
@@ -434,6 +435,9 @@ def main():
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                     help="evaluation jobs at a time (default: one per core)")
     ap.add_argument("--rows", help="comma-separated rows to evaluate and report (default: base and every method)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="the training seed (simulate's `seed`: client initialisation, batches, dropout, noise); "
+                         "another seed in another DIR repeats the training to measure its variance; only seed 0 publishes")
     ap.add_argument("--no-publish", action="store_true", help="do not copy a full run's report to docs/results/")
     ap.add_argument("--video", action="store_true",
                     help="write the clients' training data with AV1 video cameras (lerobot's default) and train from it")
@@ -446,6 +450,8 @@ def main():
         unknown = [r for r in rows_wanted if r not in ["base", *methods]]
         if unknown:
             ap.error(f"--rows: {', '.join(unknown)} not among base, {', '.join(methods)}")
+    if args.seed < 0:
+        ap.error("--seed must be at least 0")
     if args.workers < 1:
         ap.error("--workers must be at least 1")
     out = Path(args.out).resolve()
@@ -466,7 +472,7 @@ def main():
     manifest = subset_manifest(out, owners)
     if not (out / "run" / "report.json").exists():
         untrained = [m for m in methods if not (out / "run" / m / "result.json").exists()]
-        timed(out, "train", lambda: run([args.robofl, "simulate", "--config", simulate_config(out, cfg, methods),
+        timed(out, "train", lambda: run([args.robofl, "simulate", "--config", simulate_config(out, cfg, methods, args.seed),
                                          "--dataset", out / "data" / "train", "--manifest", manifest, "--base",
                                          out / "base", "--out", out / "run"]), ", ".join(untrained))
     if any(m.startswith("mosaic") for m in methods) and not (out / "probe" / "probe.md").exists():
@@ -478,7 +484,7 @@ def main():
                                                            args.workers, log), ", ".join(pending))
     log("stage report")
     report(out, cfg, rows, owners, profile, args.video)
-    if profile != "quick" and not args.no_publish and not args.rows:
+    if profile != "quick" and not args.no_publish and not args.rows and args.seed == 0:
         publish(out, profile)
     print((out / "results.md").read_text())
 

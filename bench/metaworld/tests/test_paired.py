@@ -128,3 +128,9 @@ def test_task_bootstrap_and_held_out_comparison():
     assert lines[2] == "| base | **-0.6000** | [-0.7000, -0.5000] |"
     assert lines[3] == "| other | +0.0000 | [+0.0000, +0.0000] |"
     assert paired.held_out_comparison_lines(report, "missing") == []
+
+
+def test_training_seed_reaches_the_simulate_config(tmp_path):
+    cfg, methods = run.PROFILES["powered"]
+    assert tomllib.loads(run.simulate_config(tmp_path, cfg, methods).read_text())["seed"] == 0
+    assert tomllib.loads(run.simulate_config(tmp_path, cfg, methods, 5).read_text())["seed"] == 5
