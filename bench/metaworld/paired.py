@@ -35,9 +35,10 @@ def adapter_for(out, row, owner_index, owner_name):
     return ["--adapter", str(own if owner_name != "server" and own.exists() else deployment / "server.safetensors")]
 
 
-def write_json_atomic(path, value):
+def write_json_atomic(path, value, indent=None):
+    """Write `value` beside `path` and rename it over, so a reader never sees half a file."""
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(value))
+    tmp.write_text(json.dumps(value, indent=indent))
     os.replace(tmp, path)
 
 
@@ -149,10 +150,16 @@ def comparison_lines(results, tasks, reference, replicates=10000):
     return lines
 
 
+def held_out_rows(report):
+    """The base's and each method's result in `robofl simulate`'s report.json that carries
+    held-out action error (a run on a dataset)."""
+    return [m for m in [report.get("base"), *report["methods"]] if m and m.get("metric") == "held_out_action_mse"]
+
+
 def held_out_lines(report, owners):
     """Markdown: the base's and each method's held-out action MSE per silo (`robofl
     simulate --dataset` names client k's silo `client k (name)`, the server's `server`)."""
-    methods = [m for m in [report.get("base"), *report["methods"]] if m and m.get("metric") == "held_out_action_mse"]
+    methods = held_out_rows(report)
     if not methods:
         return []
     keys = [(name, "server" if name == "server" else f"client {k} ({name})") for k, (name, _) in enumerate(owners)]
@@ -179,7 +186,7 @@ def held_out_comparison_lines(report, reference, replicates=10000):
     """Markdown: `reference`'s held-out action MSE minus each other row's, paired by task,
     with a 95 % bootstrap interval over tasks (negative: `reference` is closer)."""
     rows = {m["method"]: {t["task"]: t["action_mse"] for t in m["per_task"] if t.get("action_mse") is not None}
-            for m in [report.get("base"), *report["methods"]] if m and m.get("metric") == "held_out_action_mse"}
+            for m in held_out_rows(report)}
     if reference not in rows:
         return []
     lines = [f"| {reference} − method | per-task mean difference | 95 % interval over tasks |", "|---|---|---|"]

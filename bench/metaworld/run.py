@@ -95,9 +95,7 @@ def read_json(path, default):
 
 
 def write_json(path, value):
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(value, indent=1))
-    tmp.rename(path)
+    paired.write_json_atomic(path, value, indent=1)
 
 
 def timed(out, stage, fn, work):
