@@ -9,10 +9,13 @@ use robofl_data::suite::{TaskSuite, ACTION_DIM};
 use robofl_model::batch::Batcher;
 use robofl_model::{ModelConfig, WorldActionModel};
 use robofl_run::probe::{
-    coupling_probes, expert_fit, probe_frames, routing_profile, shade, usage_heatmap, Layout, Owner,
+    coupling_probes, expert_fit, probe_frame_tags, probe_frames, routing_profile, shade, usage_heatmap,
+    FrameTag, Layout, Owner, PHASE_BINS,
 };
 
-fn setup() -> (WorldActionModel, Batcher, Vec<Owner<robofl_data::TrainingFrame>>) {
+type Probed = (WorldActionModel, Batcher, Vec<Owner<robofl_data::TrainingFrame>>, Vec<Vec<FrameTag>>);
+
+fn setup() -> Probed {
     let config = ModelConfig::preset("tiny").unwrap();
     let kind = AdapterKind::Experts {
         lora: LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 },
@@ -24,20 +27,20 @@ fn setup() -> (WorldActionModel, Batcher, Vec<Owner<robofl_data::TrainingFrame>>
     let batcher = Batcher::new(&config, ACTION_DIM);
     let spec = config.frame_spec().unwrap();
     let suite = TaskSuite::builtin();
-    let owners = [(0, "reach"), (5, "press")]
+    let (owners, tags) = [(0, "reach"), (5, "press")]
         .into_iter()
         .enumerate()
         .map(|(slot, (task, name))| {
             let demos = collect_demonstrations(&suite, &[task], 1, 11, 0.0);
-            (name.to_string(), Some(slot), probe_frames(&spec, &demos, 10))
+            ((name.to_string(), Some(slot), probe_frames(&spec, &demos, 10)), probe_frame_tags(&demos, 10))
         })
-        .collect();
-    (model, batcher, owners)
+        .unzip();
+    (model, batcher, owners, tags)
 }
 
 #[test]
 fn identical_experts_make_routing_interventions_inert_but_not_instructions() {
-    let (model, batcher, owners) = setup();
+    let (model, batcher, owners, _) = setup();
     let probes = coupling_probes(&model, &batcher, &owners, ACTION_DIM, 3, 4, 0);
     let by = |name: &str| probes.iter().find(|p| p.probe == name).unwrap();
     for name in ["uniform-action-router", "scrambled-action-router"] {
@@ -61,9 +64,25 @@ fn identical_experts_make_routing_interventions_inert_but_not_instructions() {
 }
 
 #[test]
+fn frame_tags_follow_the_frames_they_describe() {
+    let (_, _, owners, tags) = setup();
+    for ((name, _, frames), tags) in owners.iter().zip(&tags) {
+        assert_eq!(frames.len(), tags.len(), "{name}: one tag per frame");
+    }
+    assert_eq!((tags[0][0].task, tags[1][0].task), (0, 5), "each frame carries its demonstration's task");
+    // Every step of one episode: the phase rises through all its bins.
+    let demos = collect_demonstrations(&TaskSuite::builtin(), &[5], 1, 11, 0.0);
+    let tags = probe_frame_tags(&demos, 1);
+    assert_eq!(tags.len(), demos[0].len());
+    assert!(tags.len() >= PHASE_BINS, "the episode is long enough to fill every bin");
+    assert!(tags.windows(2).all(|w| w[0].phase_bin <= w[1].phase_bin), "phase never falls");
+    assert_eq!((tags[0].phase_bin, tags.last().unwrap().phase_bin), (0, PHASE_BINS - 1));
+}
+
+#[test]
 fn routing_profile_rows_are_distributions() {
-    let (model, batcher, owners) = setup();
-    let profile = routing_profile(&model, &batcher, &owners, 4, 0);
+    let (model, batcher, owners, tags) = setup();
+    let profile = routing_profile(&model, &batcher, &owners, &tags, 4, 0);
     assert_eq!(profile.experts, 3);
     assert_eq!(profile.owners, ["reach", "press"]);
     for (group, rows) in &profile.groups {
@@ -75,6 +94,16 @@ fn routing_profile_rows_are_distributions() {
     }
     let (top1, prob) = profile.owner_affinity("layers.1.act").unwrap();
     assert!((0.0..=1.0).contains(&top1) && (0.0..=1.0).contains(&prob));
+    // What the choice depends on: one entry per layer and path, shares of entropy in
+    // [0, 1], the task at least as telling as the family it names, and a position for
+    // every path's tokens but the state projection's single one.
+    assert_eq!(profile.dependence.keys().collect::<Vec<_>>(), profile.groups.keys().collect::<Vec<_>>());
+    for (group, d) in &profile.dependence {
+        let shares = [d.choice_entropy, d.by_module, d.by_family, d.by_task, d.by_phase, d.by_flow_time];
+        assert!(shares.iter().all(|u| (0.0..=1.0 + 1e-9).contains(u)), "{group}: {d:?}");
+        assert!(d.by_task + 1e-9 >= d.by_family, "{group}: {d:?}");
+        assert_eq!(d.by_position.is_none(), group == "state_proj", "{group}: {d:?}");
+    }
     // Every cell shows its owner's usage of its expert; the labels are drawn in ink
     // beside the cells, not over them.
     let img = usage_heatmap(&profile);

@@ -10,7 +10,7 @@ use robofl_data::atomic_file::write_atomically;
 use robofl_federation::method::Method;
 use robofl_run::probe::{
     coupling_probes, expert_fit, fard_reliability, moe_model, routing_profile, usage_heatmap, Coupling,
-    ExpertFit, ProbedRun, RoutingProfile,
+    ExpertFit, ProbedRun, RoutingProfile, PHASE_BINS, TIME_BINS,
 };
 
 /// Probe a run directory's server MoE routing: expert usage by task owner per layer and
@@ -49,7 +49,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
     if methods.is_empty() {
         bail!("{}: the run has no MoSAIC method to probe", args.run_dir.display());
     }
-    let owners = run.owner_frames(args.episodes, args.stride)?;
+    let (owners, tags) = run.owner_frames(args.episodes, args.stride)?;
     let batcher = run.batcher();
     let seed = |what: &str| derive_seed(run.config.seed, what);
     let mut report = String::new();
@@ -61,7 +61,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         };
         let moe = run.moe(method, last)?;
         let model = moe_model(&run.base, &moe)?;
-        let profile = routing_profile(&model, &batcher, &owners, BATCH, seed("probe/routing"));
+        let profile = routing_profile(&model, &batcher, &owners, &tags, BATCH, seed("probe/routing"));
         let fit = expert_fit(&model, &batcher, &owners, profile.experts, BATCH, seed("probe/fit"));
         let coupling = coupling_probes(
             &model,
@@ -141,6 +141,36 @@ fn routing_markdown(method: &str, round: usize, p: &RoutingProfile) -> String {
         let h: f64 = rows.iter().map(|r| r.entropy).sum::<f64>() / rows.len().max(1) as f64;
         let (top1, prob) = p.owner_affinity(group).unwrap_or((f64::NAN, f64::NAN));
         let _ = writeln!(out, "| {group} | {h:.3} | {top1:.3} | {prob:.3} |");
+    }
+    let _ = writeln!(
+        out,
+        "\nWhat the top-1 choice depends on, over the clients' families' tokens: the share of its \
+         entropy each factor explains, I(X; top-1) / H(top-1) (0: ignored, 1: decisive). Family, \
+         task, episode phase ({PHASE_BINS} equal parts), flow time ({TIME_BINS} equal bins) and token \
+         position (the chunk step on A, the patch or word on U, the latent on G) within each \
+         module's router (mean over the layer and path's routers by tokens; top-1 entropy is one \
+         router's, over ln E); module: which router, of the layer and path's pooled choice. Kept \
+         under noise redraw: the share of tokens whose top-1 stays when the flow noise is drawn \
+         again for the same frames and flow times (chance: if the choice were drawn afresh from \
+         its marginal).\n"
+    );
+    let _ = writeln!(
+        out,
+        "| group | top-1 entropy | module | family | task | episode phase | flow time | token position | \
+         kept under noise redraw (chance) |"
+    );
+    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|");
+    for (group, d) in &p.dependence {
+        let position = d.by_position.map_or("—".to_string(), |u| format!("{u:.3}"));
+        let redraw = match (d.kept_under_noise_redraw, d.chance_agreement) {
+            (Some(kept), Some(chance)) => format!("{kept:.3} ({chance:.3})"),
+            _ => "—".to_string(),
+        };
+        let _ = writeln!(
+            out,
+            "| {group} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {position} | {redraw} |",
+            d.choice_entropy, d.by_module, d.by_family, d.by_task, d.by_phase, d.by_flow_time
+        );
     }
     for (group, rows) in &p.groups {
         let _ = writeln!(out, "\n{group} (mean dense probability per expert slot):\n");

@@ -43,8 +43,13 @@ use crate::run_dir::read_json;
 use crate::{RunConfig, RunError};
 
 mod coupling;
+mod dependence;
 mod heatmap;
 pub use coupling::{coupling_probes, fard_reliability, Coupling};
+pub use dependence::{
+    phase_bin, time_bin, Contingency, DependenceAccumulator, RoutingDependence, TokenFactors, PHASE_BINS,
+    TIME_BINS,
+};
 pub use heatmap::{shade, usage_heatmap, Layout};
 
 /// One probed owner: its name, its expert slot (`None`: a server task) and its episodes or
@@ -73,6 +78,9 @@ pub struct RoutingProfile {
     pub slots: Vec<Option<usize>>,
     pub experts: usize,
     pub groups: BTreeMap<String, Vec<OwnerRouting>>,
+    /// Per layer and path, what the top-1 choice over the clients' families' tokens
+    /// depends on: family, task, episode phase, flow time, token position.
+    pub dependence: BTreeMap<String, RoutingDependence>,
 }
 
 impl RoutingProfile {
@@ -107,6 +115,28 @@ pub fn probe_frames(spec: &FrameSpec, demos: &[Demonstration], stride: usize) ->
     demos.iter().flat_map(|d| (0..d.len()).step_by(stride.max(1)).map(move |t| spec.frame(d, t))).collect()
 }
 
+/// The task and episode phase of each frame [`probe_frames`] cuts from `demos`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameTag {
+    pub task: TaskId,
+    pub phase_bin: usize,
+}
+
+/// Each owner's [`FrameTag`]s, owners in the order of their frames.
+pub type OwnerTags = Vec<Vec<FrameTag>>;
+
+/// [`FrameTag`]s of [`probe_frames`]`(spec, demos, stride)`, in the same order.
+pub fn probe_frame_tags(demos: &[Demonstration], stride: usize) -> Vec<FrameTag> {
+    demos
+        .iter()
+        .flat_map(|d| {
+            (0..d.len())
+                .step_by(stride.max(1))
+                .map(move |t| FrameTag { task: d.task, phase_bin: phase_bin(t, d.len()) })
+        })
+        .collect()
+}
+
 /// Accumulates probabilities of one owner per group.
 #[derive(Default)]
 struct Accumulator {
@@ -123,17 +153,13 @@ impl Accumulator {
             (self.usage, self.top1) = (vec![0.0; e], vec![0.0; e]);
         }
         let ln_e = (e as f64).ln().max(f64::MIN_POSITIVE);
-        let mut best = 0;
         for (j, p) in row.iter().enumerate() {
             self.usage[j] += *p as f64;
-            if *p > row[best] {
-                best = j;
-            }
             if *p > 0.0 {
                 self.entropy -= (*p as f64) * (*p as f64).ln() / ln_e;
             }
         }
-        self.top1[best] += 1.0;
+        self.top1[top_expert(row)] += 1.0;
         self.tokens += 1;
     }
 
@@ -146,6 +172,16 @@ impl Accumulator {
             tokens: self.tokens,
         }
     }
+}
+
+/// The most probable expert of one token's probabilities (the first of equals).
+fn top_expert(row: &[f32]) -> usize {
+    (0..row.len()).fold(0, |best, j| if row[j] > row[best] { j } else { best })
+}
+
+/// A route's probabilities on the host, token-major.
+fn host_probabilities(probs: &Tensor<3>) -> Vec<f32> {
+    probs.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 probabilities")
 }
 
 /// One probe batch at seeded flow times: the batch, `t`, `x_t` and the target velocity.
@@ -185,39 +221,84 @@ fn flow_batches(
 }
 
 /// Expert usage of `model` (carrying expert banks) on each owner's frames, in batches of
-/// `batch_size`, flow times and noise drawn from `seed`.
+/// `batch_size`, flow times and noise drawn from `seed`; `tags[owner]` are the
+/// [`FrameTag`]s of that owner's frames (what the routing's dependence is measured on).
 pub fn routing_profile(
     model: &WorldActionModel,
     batcher: &Batcher,
     owners: &[Owner<TrainingFrame>],
+    tags: &[Vec<FrameTag>],
     batch_size: usize,
     seed: u64,
 ) -> RoutingProfile {
     let h = model.config.chunk_size;
     let mut per_group: BTreeMap<String, Vec<Accumulator>> = BTreeMap::new();
+    let mut dependence: BTreeMap<String, DependenceAccumulator> = BTreeMap::new();
     let mut experts = 0;
-    for (index, (name, _, frames)) in owners.iter().enumerate() {
-        for fb in flow_batches(model, batcher, frames, batch_size, derive_seed(seed, name)) {
+    for (index, (name, slot, frames)) in owners.iter().enumerate() {
+        let owner_tags = tags.get(index).map(Vec::as_slice).unwrap_or_default();
+        let batches = flow_batches(model, batcher, frames, batch_size, derive_seed(seed, name));
+        let mut redraw_rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, &format!("{name}/redrawn noise")));
+        for (batch_index, fb) in batches.into_iter().enumerate() {
+            // The same frames and flow times with the noise drawn again: a choice made by
+            // the task survives it, one made by the noise sample does not.
+            let redrawn_routes = slot.map(|_| {
+                let noise =
+                    flow_matching::sample_noise(fb.target.dims(), &mut redraw_rng, &fb.target.device());
+                let t = Tensor::<1>::from_floats(fb.t.as_slice(), &fb.target.device());
+                let mut ctx = ForwardContext::eval();
+                model.forward(
+                    &fb.batch.obs,
+                    flow_matching::interpolate(fb.batch.actions.clone(), noise, t),
+                    &fb.t,
+                    &mut ctx,
+                );
+                ctx.routes
+            });
             let mut ctx = ForwardContext::eval();
             model.forward(&fb.batch.obs, fb.x_t, &fb.t, &mut ctx);
             let masks = PoolingMasks::new(&fb.batch.obs, h);
-            for route in &ctx.routes {
-                let [_, _, e] = route.probs.dims();
+            for (route_index, route) in ctx.routes.iter().enumerate() {
+                let [_, tokens, e] = route.probs.dims();
                 experts = e;
                 let keep = masks.pooled_tokens(route.module);
-                let probs: Vec<f32> = route
-                    .probs
-                    .clone()
-                    .into_data()
-                    .convert::<f32>()
-                    .try_to_vec::<f32>()
-                    .expect("f32 probabilities");
+                let probs = host_probabilities(&route.probs);
                 let accs = per_group
                     .entry(route.module.routing_group())
                     .or_insert_with(|| (0..owners.len()).map(|_| Accumulator::default()).collect());
                 for (row, kept) in probs.chunks(e).zip(&keep) {
                     if *kept {
                         accs[index].add(row);
+                    }
+                }
+                if let Some(family) = slot {
+                    let has_positions = route.module.triplet().is_some();
+                    let acc = dependence.entry(route.module.routing_group()).or_default();
+                    let module = route.module.to_string();
+                    if let Some(other) = redrawn_routes.as_ref().and_then(|r| r.get(route_index)) {
+                        let other = host_probabilities(&other.probs);
+                        let pairs = probs.chunks(e).zip(other.chunks(e)).zip(&keep).filter(|(_, k)| **k);
+                        for ((row, redrawn), _) in pairs {
+                            acc.add_redraw(&module, top_expert(row) == top_expert(redrawn));
+                        }
+                    }
+                    for (sample, (rows, kept)) in
+                        probs.chunks(e * tokens).zip(keep.chunks(tokens)).enumerate()
+                    {
+                        let Some(tag) = owner_tags.get(batch_index * batch_size.max(1) + sample) else {
+                            continue;
+                        };
+                        let kept_rows = rows.chunks(e).zip(kept).filter(|(_, k)| **k).map(|(r, _)| r);
+                        for (position, row) in kept_rows.enumerate() {
+                            let token = TokenFactors {
+                                family: *family,
+                                task: tag.task,
+                                phase_bin: tag.phase_bin,
+                                time_bin: time_bin(fb.t[sample]),
+                                position: has_positions.then_some(position),
+                            };
+                            acc.add(&module, token, top_expert(row), e);
+                        }
                     }
                 }
             }
@@ -231,6 +312,7 @@ pub fn routing_profile(
             .into_iter()
             .map(|(g, accs)| (g, accs.into_iter().map(Accumulator::finish).collect()))
             .collect(),
+        dependence: dependence.into_iter().map(|(g, acc)| (g, acc.finish(experts))).collect(),
     }
 }
 
@@ -388,16 +470,20 @@ impl ProbedRun {
         clients.chain(server).collect()
     }
 
+    /// Each owner's probe frames, and their [`FrameTag`]s.
     pub fn owner_frames(
         &self,
         episodes: usize,
         stride: usize,
-    ) -> Result<Vec<Owner<TrainingFrame>>, RunError> {
+    ) -> Result<(Vec<Owner<TrainingFrame>>, OwnerTags), RunError> {
         let spec = self.frame_spec()?;
         Ok(self
             .owner_demos(episodes)
             .into_iter()
-            .map(|(name, slot, demos)| (name, slot, probe_frames(&spec, &demos, stride)))
-            .collect())
+            .map(|(name, slot, demos)| {
+                let tags = probe_frame_tags(&demos, stride);
+                ((name, slot, probe_frames(&spec, &demos, stride)), tags)
+            })
+            .unzip())
     }
 }
