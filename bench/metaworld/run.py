@@ -105,6 +105,9 @@ def timed(out, stage, fn, work):
     and the report says which stage came from which."""
     path = out / "timings.json"
     timings = read_json(path, {})
+    # The commit that starts the work is the one that does it: a commit made while a long
+    # stage runs must not be credited with it.
+    commit, dirty = head_commit()
     started = time.time()
     result = fn()
     timings[stage] = timings.get(stage, 0.0) + time.time() - started
@@ -112,7 +115,6 @@ def timed(out, stage, fn, work):
     if work:
         prov_path = out / "provenance.json"
         provenance = read_json(prov_path, [])
-        commit, dirty = head_commit()
         provenance.append({"stage": stage, "work": work, "commit": commit, "dirty": dirty,
                            "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(time.time() - started, 1)})
         write_json(prov_path, provenance)
@@ -255,9 +257,10 @@ def report(out, cfg, rows, owners, profile, video=False):
     lines += ["", f"Peak resident memory of the whole simulation process (every method, one after another): "
               f"{peak:.0f} MiB." if peak else "", "",
               "![success](success.png) ![coverage](success-coverage.png)", ""]
+    # RoboFL is the row every other is compared with, in the paired and the held-out tables.
+    reference = "mosaic-fard-pcea" if "mosaic-fard-pcea" in rows else None
     if len(rows) > 1 and all("outcomes" in r for res in rows.values() for r in res):
-        reference = "mosaic-fard-pcea" if "mosaic-fard-pcea" in rows else next(iter(rows))
-        lines += ["## Paired comparison", "", *paired.comparison_lines(rows, tasks, reference), ""]
+        lines += ["## Paired comparison", "", *paired.comparison_lines(rows, tasks, reference or next(iter(rows))), ""]
     if (out / "probe" / "probe.json").exists():
         lines += ["## Routing probe", "", "`robofl probe` on each MoSAIC method's last server MoE checkpoint, on every "
                   "task's held-out demonstrations (the whole report, with per-layer usage heatmaps, forced-expert losses, "
@@ -270,7 +273,6 @@ def report(out, cfg, rows, owners, profile, video=False):
                   "clean demonstrations (training variations, never trained on), in normalized action units, with the "
                   "adapter each owner is deployed; `robofl simulate --dataset`. Lower is better; no simulator noise.",
                   "", *held, ""]
-        reference = "mosaic-fard-pcea" if "mosaic-fard-pcea" in rows else None
         versus = paired.held_out_comparison_lines(sim, reference) if reference else []
         if versus:
             lines += ["Paired by task (each task's error under RoboFL minus under the other row; negative: RoboFL's "
