@@ -12,7 +12,7 @@ use robofl_adapters::fard::fard_loss_share;
 use robofl_adapters::pcea::Evidence;
 use robofl_adapters::{ForwardContext, ModulePath, RouteRecord};
 use robofl_model::batch::TrainingBatch;
-use robofl_model::routing::{summarize_shards, PoolingMasks};
+use robofl_model::routing::{normalized_entropy, summarize_shards, PoolingMasks};
 use robofl_model::trainer::{ExtraLoss, Objective};
 
 pub struct RoutedObjective {
@@ -50,14 +50,13 @@ impl RoutingStats {
     pub fn add(&mut self, module: ModulePath, probs: &[Vec<f64>]) {
         let Some(e) = probs.first().map(Vec::len) else { return };
         let n = probs.len() as f64;
-        let ln_e = (e as f64).ln().max(f64::MIN_POSITIVE);
         let mut usage = vec![0.0; e];
         let mut entropy = 0.0;
         for p in probs {
             for (u, v) in usage.iter_mut().zip(p) {
                 *u += v / n;
             }
-            entropy += -p.iter().filter(|v| **v > 0.0).map(|v| v * v.ln()).sum::<f64>() / ln_e / n;
+            entropy += normalized_entropy(p.iter().copied()) / n;
         }
         let g = self.groups.entry(module.routing_group()).or_insert_with(|| (vec![0.0; e], 0.0, 0));
         for (a, u) in g.0.iter_mut().zip(usage) {

@@ -167,3 +167,34 @@ pub fn summarize_shards(
         })
         .collect()
 }
+
+/// Entropy of one token's dense router distribution over its `E` experts, divided by
+/// `ln E`: 1 when the router is indifferent (uniform), 0 when it names one expert. The
+/// common scale of the routing evidence written during training and by `robofl probe`,
+/// so that numbers from either compare across `E`.
+pub fn normalized_entropy(probs: impl IntoIterator<Item = f64>) -> f64 {
+    let (mut entropy, mut experts) = (0.0, 0usize);
+    for p in probs {
+        if p > 0.0 {
+            entropy -= p * p.ln();
+        }
+        experts += 1;
+    }
+    entropy / (experts as f64).ln().max(f64::MIN_POSITIVE)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::normalized_entropy;
+
+    #[test]
+    fn normalized_entropy_is_one_for_uniform_and_zero_for_one_expert() {
+        assert!((normalized_entropy([0.25; 4]) - 1.0).abs() < 1e-12);
+        assert_eq!(normalized_entropy([0.0, 1.0, 0.0]), 0.0);
+        // (0.5, 0.5, 0, 0): ln 2 / ln 4 = 1/2, whatever zeros are present.
+        assert!((normalized_entropy([0.5, 0.5, 0.0, 0.0]) - 0.5).abs() < 1e-12);
+        // One expert: ln 1 = 0 would divide by zero; the entropy is 0 and so is the result.
+        assert_eq!(normalized_entropy([1.0]), 0.0);
+        assert_eq!(normalized_entropy(std::iter::empty()), 0.0);
+    }
+}

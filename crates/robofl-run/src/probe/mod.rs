@@ -28,7 +28,7 @@ use robofl_federation::strategy::FederationError;
 use robofl_model::batch::{Batcher, TrainingBatch};
 use robofl_model::flow_matching;
 use robofl_model::model::{is_action_head_path, is_adapter_path};
-use robofl_model::routing::PoolingMasks;
+use robofl_model::routing::{normalized_entropy, PoolingMasks};
 use robofl_model::WorldActionModel;
 use serde::Serialize;
 
@@ -152,13 +152,10 @@ impl Accumulator {
         if self.usage.is_empty() {
             (self.usage, self.top1) = (vec![0.0; e], vec![0.0; e]);
         }
-        let ln_e = (e as f64).ln().max(f64::MIN_POSITIVE);
-        for (j, p) in row.iter().enumerate() {
-            self.usage[j] += *p as f64;
-            if *p > 0.0 {
-                self.entropy -= (*p as f64) * (*p as f64).ln() / ln_e;
-            }
+        for (u, p) in self.usage.iter_mut().zip(row) {
+            *u += *p as f64;
         }
+        self.entropy += normalized_entropy(row.iter().map(|p| *p as f64));
         self.top1[top_expert(row)] += 1.0;
         self.tokens += 1;
     }
