@@ -434,7 +434,7 @@ def main():
     ap.add_argument("--robofl", default=str(ROOT / "target" / "release" / "robofl"))
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                     help="evaluation jobs at a time (default: one per core)")
-    ap.add_argument("--rows", help="comma-separated rows to evaluate and report (default: base and every method)")
+    ap.add_argument("--rows", help="comma-separated rows to train, evaluate and report (default: base and every method)")
     ap.add_argument("--seed", type=int, default=0,
                     help="the training seed (simulate's `seed`: client initialisation, batches, dropout, noise); "
                          "another seed in another DIR repeats the training to measure its variance; only seed 0 publishes")
@@ -470,12 +470,16 @@ def main():
                                         cfg["pretrain_steps"]]), "base")
     log("stage train")
     manifest = subset_manifest(out, owners)
-    if not (out / "run" / "report.json").exists():
-        untrained = [m for m in methods if not (out / "run" / m / "result.json").exists()]
-        timed(out, "train", lambda: run([args.robofl, "simulate", "--config", simulate_config(out, cfg, methods, args.seed),
+    # Train what the report will show: the methods among --rows (all of them by default),
+    # and those an earlier invocation trained, so report.json keeps them. Each method's
+    # outcome depends on its own name and the config only, so a subset trains alike.
+    trained = [m for m in methods if m in rows_wanted or (out / "run" / m / "result.json").exists()]
+    untrained = [m for m in trained if not (out / "run" / m / "result.json").exists()]
+    if trained and (untrained or not (out / "run" / "report.json").exists()):
+        timed(out, "train", lambda: run([args.robofl, "simulate", "--config", simulate_config(out, cfg, trained, args.seed),
                                          "--dataset", out / "data" / "train", "--manifest", manifest, "--base",
                                          out / "base", "--out", out / "run"]), ", ".join(untrained))
-    if any(m.startswith("mosaic") for m in methods) and not (out / "probe" / "probe.md").exists():
+    if any(m.startswith("mosaic") for m in trained) and not (out / "probe" / "probe.md").exists():
         log("stage probe")
         timed(out, "probe", lambda: run([args.robofl, "probe", out / "run", "--out", out / "probe"]), "probe")
     log("stage eval")
