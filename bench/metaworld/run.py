@@ -450,6 +450,8 @@ def main():
         unknown = [r for r in rows_wanted if r not in ["base", *methods]]
         if unknown:
             ap.error(f"--rows: {', '.join(unknown)} not among base, {', '.join(methods)}")
+        if not any(r in methods for r in rows_wanted):
+            ap.error("--rows: name at least one method (the report reads the training's report.json)")
     if args.seed < 0:
         ap.error("--seed must be at least 0")
     if args.workers < 1:
