@@ -142,6 +142,9 @@ impl Learner {
     /// Continue from [`Learner::save_state`]'s output. On error nothing changes.
     pub fn restore_state(&mut self, blob: &StateBlob, prefix: &str) -> Result<(), StateError> {
         let kind: AdapterKind = blob.json(&format!("{prefix}.kind"))?;
+        // A damaged or foreign state must not reach the adapter constructors' invariants.
+        kind.check(self.base.config.narrowest_adapted_width())
+            .map_err(|e| blob.error(&format!("metadata '{prefix}.kind'"), e))?;
         let loader_state: LoaderState = blob.json(&format!("{prefix}.loader"))?;
         let params = blob.required_tensors(&format!("{prefix}.param"))?;
         let device = self.base.und_token_embed.val().inner().device();

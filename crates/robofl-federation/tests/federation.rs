@@ -481,6 +481,31 @@ fn a_run_resumed_from_saved_state_matches_an_uninterrupted_one() {
     }
 }
 
+/// A saved state whose adapter kind is impossible (top-k above the bank's experts) is
+/// refused with an error naming the file and the entry, not a panic in the router.
+#[test]
+fn a_state_with_an_impossible_adapter_kind_is_refused() {
+    use robofl_federation::state::StateBlob;
+    let (base, client_demos, server_demos) = tiny_world();
+    let mut strategy = mosaic(&base, &server_demos, true);
+    let mut transport = InMemoryTransport::new(clients(&base, &client_demos));
+    let one = EngineConfig { rounds: 1, clients: 4, min_participants: 4, completed_rounds: 0 };
+    run_rounds(&mut strategy, &mut transport, &one, &mut NoArtifacts, |_, _, _| Ok(())).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("strategy.safetensors");
+    let mut blob = strategy.save_state();
+    let kind = blob.meta.get("server.kind").expect("the server learner's kind is saved").clone();
+    assert!(kind.contains("\"top_k\":2"), "{kind}");
+    blob.put_meta("server.kind", kind.replace("\"top_k\":2", "\"top_k\":99"));
+    blob.save(&file).unwrap();
+    let err = mosaic(&base, &server_demos, true).restore_state(&StateBlob::load(&file).unwrap()).unwrap_err();
+    let err = err.to_string();
+    assert!(
+        err.contains("strategy.safetensors") && err.contains("server.kind") && err.contains("99"),
+        "{err}"
+    );
+}
+
 /// FedVLA-style expert-driven aggregation: every client holds the whole dual-gated bank;
 /// expert e (factors and threshold) becomes Σ_k u_ke n_k θ_ke / Σ_k u_ke n_k with u_ke
 /// client k's activation frequency of e, router rows the frame-weighted mean.
