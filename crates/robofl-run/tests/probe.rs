@@ -3,7 +3,7 @@
 //! instruction can; routing statistics add up.
 
 use burn::tensor::Device;
-use robofl_adapters::{AdapterKind, Gating, LoraConfig};
+use robofl_adapters::{AdapterKind, Gating, LoraConfig, ModulePath};
 use robofl_data::frames::collect_demonstrations;
 use robofl_data::suite::{TaskSuite, ACTION_DIM};
 use robofl_model::batch::Batcher;
@@ -92,8 +92,29 @@ fn routing_profile_rows_are_distributions() {
             assert!((0.0..=1.0 + 1e-9).contains(&r.entropy) && r.tokens > 0, "{group}: {r:?}");
         }
     }
-    let (top1, prob) = profile.owner_affinity("layers.1.act").unwrap();
-    assert!((0.0..=1.0).contains(&top1) && (0.0..=1.0).contains(&prob));
+    let affinity = profile.owner_affinity("layers.1.act").unwrap();
+    assert!((0.0..=1.0).contains(&affinity.top1) && (0.0..=1.0).contains(&affinity.prob));
+    assert_eq!(affinity.families, 2);
+    // Per router: the routers of a layer and path add up to it, token for token and
+    // first choice for first choice.
+    for (group, rows) in &profile.groups {
+        let routers: Vec<_> = profile
+            .modules
+            .iter()
+            .filter(|(m, _)| m.parse::<ModulePath>().map(|p| p.routing_group()).as_ref() == Ok(group))
+            .collect();
+        assert!(!routers.is_empty(), "{group} has no routers");
+        for (owner, row) in rows.iter().enumerate() {
+            let tokens: usize = routers.iter().map(|(_, r)| r[owner].tokens).sum();
+            assert_eq!(tokens, row.tokens, "{group}, owner {owner}");
+            for e in 0..profile.experts {
+                let firsts: f64 =
+                    routers.iter().map(|(_, r)| r[owner].top1[e] * r[owner].tokens as f64).sum();
+                assert!((firsts - row.top1[e] * row.tokens as f64).abs() < 1e-6, "{group}, owner {owner}");
+            }
+        }
+    }
+    assert!(profile.module_owner_affinity("layers.1.act.mlp.down_proj").is_some());
     // What the choice depends on: one entry per layer and path, shares of entropy in
     // [0, 1], the task at least as telling as the family it names, and a position for
     // every path's tokens but the state projection's single one.

@@ -6,11 +6,12 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::pcea::pcea_weights;
+use robofl_adapters::{ModulePath, PathKind};
 use robofl_data::atomic_file::write_atomically;
 use robofl_federation::method::Method;
 use robofl_run::probe::{
     coupling_probes, expert_fit, fard_reliability, moe_model, routing_profile, usage_heatmap, Coupling,
-    ExpertFit, ProbedRun, RoutingProfile, PHASE_BINS, TIME_BINS,
+    ExpertFit, OwnerAffinity, OwnerRouting, ProbedRun, RoutingProfile, PHASE_BINS, TIME_BINS,
 };
 
 /// Probe a run directory's server MoE routing: expert usage by task owner per layer and
@@ -135,12 +136,38 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
 fn routing_markdown(method: &str, round: usize, p: &RoutingProfile) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "\n## {method}, round {round}: routing by owner\n");
-    let _ = writeln!(out, "| group | entropy | owner top-1 | owner prob |");
-    let _ = writeln!(out, "|---|---|---|---|");
+    let _ = writeln!(
+        out,
+        "Over every owner's tokens: mean normalized entropy (1: uniform). Over the clients' families: \
+         the share of a family's tokens whose most probable expert is its owner's slot (owner top-1; \
+         1/E when routing ignores the owner), the owner slot's mean probability, and how many \
+         families send more than half of their tokens to their owner first (owner majority).\n"
+    );
+    let _ = writeln!(out, "| group | entropy | owner top-1 | owner prob | owner majority |");
+    let _ = writeln!(out, "|---|---|---|---|---|");
+    let affinity_cells = |a: Option<OwnerAffinity>| match a {
+        Some(a) => format!("{:.3} | {:.3} | {}/{}", a.top1, a.prob, a.majority, a.families),
+        None => "— | — | —".to_string(),
+    };
+    let mean_entropy =
+        |rows: &[OwnerRouting]| rows.iter().map(|r| r.entropy).sum::<f64>() / rows.len().max(1) as f64;
     for (group, rows) in &p.groups {
-        let h: f64 = rows.iter().map(|r| r.entropy).sum::<f64>() / rows.len().max(1) as f64;
-        let (top1, prob) = p.owner_affinity(group).unwrap_or((f64::NAN, f64::NAN));
-        let _ = writeln!(out, "| {group} | {h:.3} | {top1:.3} | {prob:.3} |");
+        let _ = writeln!(
+            out,
+            "| {group} | {:.3} | {} |",
+            mean_entropy(rows),
+            affinity_cells(p.owner_affinity(group))
+        );
+    }
+    let _ = writeln!(out, "\nThe action path's routers one by one (same columns):\n");
+    let _ = writeln!(out, "| router | entropy | owner top-1 | owner prob | owner majority |");
+    let _ = writeln!(out, "|---|---|---|---|---|");
+    for (module, rows) in &p.modules {
+        let on_action_path = module.parse::<ModulePath>().is_ok_and(|m| m.path() == PathKind::Act);
+        if on_action_path {
+            let cells = affinity_cells(p.module_owner_affinity(module));
+            let _ = writeln!(out, "| {module} | {:.3} | {cells} |", mean_entropy(rows));
+        }
     }
     let _ = writeln!(
         out,

@@ -28,7 +28,7 @@ use robofl_federation::strategy::FederationError;
 use robofl_model::batch::{Batcher, TrainingBatch};
 use robofl_model::flow_matching;
 use robofl_model::model::{is_action_head_path, is_adapter_path};
-use robofl_model::routing::{normalized_entropy, PoolingMasks};
+use robofl_model::routing::PoolingMasks;
 use robofl_model::WorldActionModel;
 use serde::Serialize;
 
@@ -45,29 +45,19 @@ use crate::{RunConfig, RunError};
 mod coupling;
 mod dependence;
 mod heatmap;
+mod owner;
 pub use coupling::{coupling_probes, fard_reliability, Coupling};
 pub use dependence::{
     phase_bin, time_bin, Contingency, DependenceAccumulator, RoutingDependence, TokenFactors, PHASE_BINS,
     TIME_BINS,
 };
 pub use heatmap::{shade, usage_heatmap, Layout};
+pub use owner::{owner_affinity, OwnerAffinity, OwnerRouting};
+use owner::{top_expert, Accumulator};
 
 /// One probed owner: its name, its expert slot (`None`: a server task) and its episodes or
 /// frames.
 pub type Owner<T> = (String, Option<usize>, Vec<T>);
-
-/// How one owner's tokens spread over the experts of one layer and path.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct OwnerRouting {
-    /// Mean dense probability of each expert slot.
-    pub usage: Vec<f64>,
-    /// Share of tokens whose most probable expert is each slot.
-    pub top1: Vec<f64>,
-    /// Mean token entropy over ln E (1: uniform, 0: one expert).
-    pub entropy: f64,
-    /// Tokens measured (summed over the layer and path's expert banks).
-    pub tokens: usize,
-}
 
 /// Expert usage by owner: `groups[layer.path][owner]`, owners in [`RoutingProfile::owners`]
 /// order.
@@ -78,27 +68,26 @@ pub struct RoutingProfile {
     pub slots: Vec<Option<usize>>,
     pub experts: usize,
     pub groups: BTreeMap<String, Vec<OwnerRouting>>,
+    /// The same per router: `modules[module path][owner]` (a layer and path pools
+    /// routers that read different tokens: Q/K/V read the layer's input, the output
+    /// projection and MLP what attention brought in).
+    pub modules: BTreeMap<String, Vec<OwnerRouting>>,
     /// Per layer and path, what the top-1 choice over the clients' families' tokens
     /// depends on: family, task, episode phase, flow time, token position.
     pub dependence: BTreeMap<String, RoutingDependence>,
 }
 
 impl RoutingProfile {
-    /// For the clients' families of `group`: the mean share of tokens whose most probable
-    /// expert is their owner's slot (1/E when routing ignores the owner), and the mean
-    /// dense probability of the owner's slot.
-    pub fn owner_affinity(&self, group: &str) -> Option<(f64, f64)> {
-        let rows = self.groups.get(group)?;
-        let owned: Vec<(usize, &OwnerRouting)> =
-            self.slots.iter().zip(rows).filter_map(|(s, r)| s.map(|s| (s, r))).collect();
-        if owned.is_empty() {
-            return None;
-        }
-        let n = owned.len() as f64;
-        Some((
-            owned.iter().map(|(s, r)| r.top1[*s]).sum::<f64>() / n,
-            owned.iter().map(|(s, r)| r.usage[*s]).sum::<f64>() / n,
-        ))
+    /// Where the clients' families' tokens of `group` (a layer and path) go relative to
+    /// their owners' slots.
+    pub fn owner_affinity(&self, group: &str) -> Option<OwnerAffinity> {
+        owner_affinity(&self.slots, self.groups.get(group)?)
+    }
+
+    /// The same for one router (`module`, a module path such as
+    /// `layers.1.act.mlp.down_proj`).
+    pub fn module_owner_affinity(&self, module: &str) -> Option<OwnerAffinity> {
+        owner_affinity(&self.slots, self.modules.get(module)?)
     }
 }
 
@@ -137,43 +126,11 @@ pub fn probe_frame_tags(demos: &[Demonstration], stride: usize) -> Vec<FrameTag>
         .collect()
 }
 
-/// Accumulates probabilities of one owner per group.
-#[derive(Default)]
-struct Accumulator {
-    usage: Vec<f64>,
-    top1: Vec<f64>,
-    entropy: f64,
-    tokens: usize,
-}
-
-impl Accumulator {
-    fn add(&mut self, row: &[f32]) {
-        let e = row.len();
-        if self.usage.is_empty() {
-            (self.usage, self.top1) = (vec![0.0; e], vec![0.0; e]);
-        }
-        for (u, p) in self.usage.iter_mut().zip(row) {
-            *u += *p as f64;
-        }
-        self.entropy += normalized_entropy(row.iter().map(|p| *p as f64));
-        self.top1[top_expert(row)] += 1.0;
-        self.tokens += 1;
-    }
-
-    fn finish(self) -> OwnerRouting {
-        let n = self.tokens.max(1) as f64;
-        OwnerRouting {
-            usage: self.usage.iter().map(|v| v / n).collect(),
-            top1: self.top1.iter().map(|v| v / n).collect(),
-            entropy: self.entropy / n,
-            tokens: self.tokens,
-        }
-    }
-}
-
-/// The most probable expert of one token's probabilities (the first of equals).
-fn top_expert(row: &[f32]) -> usize {
-    (0..row.len()).fold(0, |best, j| if row[j] > row[best] { j } else { best })
+fn finished(accumulators: BTreeMap<String, Vec<Accumulator>>) -> BTreeMap<String, Vec<OwnerRouting>> {
+    accumulators
+        .into_iter()
+        .map(|(g, accs)| (g, accs.into_iter().map(Accumulator::finish).collect()))
+        .collect()
 }
 
 /// A route's probabilities on the host, token-major.
@@ -230,6 +187,7 @@ pub fn routing_profile(
 ) -> RoutingProfile {
     let h = model.config.chunk_size;
     let mut per_group: BTreeMap<String, Vec<Accumulator>> = BTreeMap::new();
+    let mut per_module: BTreeMap<String, Vec<Accumulator>> = BTreeMap::new();
     let mut dependence: BTreeMap<String, DependenceAccumulator> = BTreeMap::new();
     let mut experts = 0;
     for (index, (name, slot, frames)) in owners.iter().enumerate() {
@@ -260,12 +218,13 @@ pub fn routing_profile(
                 experts = e;
                 let keep = masks.pooled_tokens(route.module);
                 let probs = host_probabilities(&route.probs);
-                let accs = per_group
-                    .entry(route.module.routing_group())
-                    .or_insert_with(|| (0..owners.len()).map(|_| Accumulator::default()).collect());
+                let fresh = || (0..owners.len()).map(|_| Accumulator::default()).collect::<Vec<_>>();
+                let group = &mut per_group.entry(route.module.routing_group()).or_insert_with(fresh)[index];
+                let router = &mut per_module.entry(route.module.to_string()).or_insert_with(fresh)[index];
                 for (row, kept) in probs.chunks(e).zip(&keep) {
                     if *kept {
-                        accs[index].add(row);
+                        group.add(row);
+                        router.add(row);
                     }
                 }
                 if let Some(family) = slot {
@@ -305,10 +264,8 @@ pub fn routing_profile(
         owners: owners.iter().map(|(n, _, _)| n.clone()).collect(),
         slots: owners.iter().map(|(_, s, _)| *s).collect(),
         experts,
-        groups: per_group
-            .into_iter()
-            .map(|(g, accs)| (g, accs.into_iter().map(Accumulator::finish).collect()))
-            .collect(),
+        groups: finished(per_group),
+        modules: finished(per_module),
         dependence: dependence.into_iter().map(|(g, acc)| (g, acc.finish(experts))).collect(),
     }
 }
