@@ -105,6 +105,49 @@ def evaluate_rows(out, robofl, python, env, rows, owners, cfg, workers, log):
             for row in rows}
 
 
+TRIALS_FORMAT = "robofl-metaworld-trials/1"
+
+
+def run_trials(out):
+    """{row: {task: 0/1 outcomes}} of every row a run directory has evaluated."""
+    rows = {}
+    folder = Path(out) / "eval"
+    for row in sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []:
+        records = [json.loads(p.read_text()) for p in sorted(row.glob("*.json"))]
+        if records:
+            rows[row.name] = {r["task"]: r["outcomes"] for r in records}
+    return rows
+
+
+def write_trials(out, path):
+    """Publish a run's per-trial outcomes (a few kB), so that a later training can be compared
+    with it trial for trial after its run directory is gone: trial i of a task is the same
+    initial state in every run of the same evaluation protocol."""
+    rows = run_trials(out)
+    if not rows:
+        raise ValueError(f"{out}: no evaluated row to publish")
+    write_json_atomic(Path(path), {"format": TRIALS_FORMAT, "rows": rows})
+
+
+def read_trials(path):
+    """{row: {task: outcomes}} of a file `write_trials` wrote; anything else is refused."""
+    value = json.loads(Path(path).read_text())
+    if not isinstance(value, dict) or value.get("format") != TRIALS_FORMAT:
+        raise ValueError(f"{path}: not a trials file (format {TRIALS_FORMAT!r})")
+    rows = value.get("rows")
+    if not isinstance(rows, dict):
+        raise ValueError(f"{path}: 'rows' must map each row to its tasks")
+    for row, tasks in rows.items():
+        if not isinstance(tasks, dict) or not tasks:
+            raise ValueError(f"{path}: row {row!r} must map tasks to outcomes")
+        for task, outcomes in tasks.items():
+            ok = isinstance(outcomes, list) and outcomes and all(o in (0, 1) and not isinstance(o, bool)
+                                                               for o in outcomes)
+            if not ok:
+                raise ValueError(f"{path}: row {row!r}, task {task!r}: outcomes must be a non-empty list of 0/1")
+    return rows
+
+
 def outcome_matrix(records, tasks):
     """tasks × trials array of 0/1 outcomes (every task must have the same trial count)."""
     by_task = {r["task"]: r["outcomes"] for r in records}

@@ -403,9 +403,8 @@ def report(out, cfg, rows, owners, profile, video=False):
 
 
 def publish(out, profile):
-    """Copy the report and its figures to docs/results/ (a full or powered run's results)."""
+    """Copy the report, its figures and its per-trial outcomes to docs/results/."""
     import shutil
-
     target = ROOT / "docs" / "results"
     target.mkdir(parents=True, exist_ok=True)
     stem = "metaworld-mt50" if profile == "full" else f"metaworld-mt50-{profile}"
@@ -423,7 +422,8 @@ def publish(out, profile):
         (target / f"{stem}-probe.md").write_text(probe_text)
         text = text.replace("(probe/probe.md)", f"({stem}-probe.md)")
     (target / f"{stem}.md").write_text(text)
-    log(f"published {target / f'{stem}.md'}")
+    paired.write_trials(out, target / f"{stem}-trials.json")
+    log(f"published {target / f'{stem}.md'} and its per-trial outcomes, {stem}-trials.json")
 
 
 def main():

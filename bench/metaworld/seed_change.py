@@ -2,12 +2,14 @@
 
     python seed_change.py A B --rows fedavg,mosaic-fard-pcea,centralized
 
-A and B are each a run directory of run.py (per-trial outcomes in DIR/eval/<row>/<task>.json)
-or a published report (the "Per task (success %)" table of docs/results/*.md). For every row
-it prints A's and B's overall success (the mean over tasks), B − A, and a 95 % interval:
+A and B are each a run directory of run.py (per-trial outcomes in DIR/eval/<row>/<task>.json),
+a published trials file (docs/results/*-trials.json, the same outcomes) or a published
+report (the "Per task (success %)" table of docs/results/*.md). For every row it prints A's
+and B's overall success (the mean over tasks), B − A, and a 95 % interval:
 
-- two run directories: the paired, stratified bootstrap of paired.py — their trials meet
-  the same initial states and noise, so the interval is paired like a method comparison;
+- per-trial outcomes on both sides: the paired, stratified bootstrap of paired.py — their
+  trials meet the same initial states and noise, so the interval is paired like a method
+  comparison;
 - otherwise only per-task rates are known, and the interval is the normal approximation
   with the two trainings' trials independent within each task,
   `Var = Σ_t [p_A(1 − p_A) + p_B(1 − p_B)] / n / T²` (n trials per task, T tasks), which
@@ -42,13 +44,6 @@ def report_rates(text):
     return rates
 
 
-def run_outcomes(out, row):
-    """{task: 0/1 outcomes} of one row of a run directory."""
-    folder = Path(out) / "eval" / row
-    records = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
-    return {r["task"]: r["outcomes"] for r in records}
-
-
 def independent_interval(rates_a, rates_b, trials):
     """(B − A, low, high) in points from per-task rates, trials independent within a task."""
     a, b = np.asarray(rates_a, dtype=float), np.asarray(rates_b, dtype=float)
@@ -63,20 +58,16 @@ def compare(source_a, source_b, rows, replicates=10000):
     lines = ["| row | A | B | B − A | 95 % interval | interval |", "|---|---|---|---|---|---|"]
     for row in rows:
         sides = []
-        for source in (source_a, source_b):
-            if isinstance(source, dict):
-                if row not in source:
-                    raise ValueError(f"row {row!r} is not in the report")
-                sides.append(("rates", source[row]))
-            else:
-                outcomes = run_outcomes(source, row)
-                if not outcomes:
-                    raise ValueError(f"{source}: no evaluation of row {row!r}")
-                sides.append(("trials", outcomes))
+        for name, (kind, rows_of_source) in (source_a, source_b):
+            if row not in rows_of_source:
+                raise ValueError(f"{name}: no evaluation of row {row!r}")
+            sides.append((kind, rows_of_source[row]))
         tasks = sorted(sides[0][1])
         if sorted(sides[1][1]) != tasks:
             raise ValueError(f"row {row!r}: A and B evaluated different tasks")
         if sides[0][0] == sides[1][0] == "trials":
+            if any(len(sides[0][1][t]) != len(sides[1][1][t]) for t in tasks):
+                raise ValueError(f"row {row!r}: A and B ran different numbers of trials on a task")
             a = paired.outcome_matrix([{"task": t, "outcomes": sides[0][1][t]} for t in tasks], tasks)
             b = paired.outcome_matrix([{"task": t, "outcomes": sides[1][1][t]} for t in tasks], tasks)
             diff, low, high = paired.paired_bootstrap(b, a, replicates=replicates)
@@ -97,13 +88,17 @@ def compare(source_a, source_b, rows, replicates=10000):
 
 
 def source_of(arg):
+    """(arg, (kind, {row: {task: …}})): "trials" (per-trial outcomes of a run directory or a
+    trials file) or "rates" (a report's per-task success fractions)."""
     path = Path(arg)
     if path.is_dir():
-        return path
+        return arg, ("trials", paired.run_trials(path))
     try:
-        return report_rates(path.read_text())
+        if path.suffix == ".json":
+            return arg, ("trials", paired.read_trials(path))
+        return arg, ("rates", report_rates(path.read_text()))
     except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise ValueError(f"{arg}: neither a run directory nor a report ({e})") from e
+        raise ValueError(f"{arg}: neither a run directory, a trials file nor a report ({e})") from e
 
 
 def main():

@@ -25,6 +25,16 @@ REPORT = """# a report
 """
 
 
+def source(path):
+    return seed_change.source_of(str(path))
+
+
+def report_source(tmp_path):
+    path = tmp_path / "report.md"
+    path.write_text(REPORT)
+    return source(path)
+
+
 def write_run(out, row, outcomes):
     folder = out / "eval" / row
     folder.mkdir(parents=True)
@@ -51,7 +61,7 @@ def test_two_run_directories_are_compared_paired(tmp_path):
     b = {"t0": [1, 1, 1, 0], "t1": [1, 1, 1, 1]}
     write_run(tmp_path / "A", "fedavg", a)
     write_run(tmp_path / "B", "fedavg", b)
-    line = seed_change.compare(tmp_path / "A", tmp_path / "B", ["fedavg"], replicates=2000)[2]
+    line = seed_change.compare(source(tmp_path / "A"), source(tmp_path / "B"), ["fedavg"], replicates=2000)[2]
     tasks = ["t0", "t1"]
     d, lo, hi = paired.paired_bootstrap(
         paired.outcome_matrix([{"task": t, "outcomes": b[t]} for t in tasks], tasks),
@@ -61,7 +71,7 @@ def test_two_run_directories_are_compared_paired(tmp_path):
 
 def test_a_report_against_a_run_directory_uses_rates(tmp_path):
     write_run(tmp_path / "B", "fedavg", {"t0": [1, 1, 1, 1], "t1": [1, 1, 1, 0]})
-    line = seed_change.compare(seed_change.report_rates(REPORT), tmp_path / "B", ["fedavg"])[2]
+    line = seed_change.compare(report_source(tmp_path), source(tmp_path / "B"), ["fedavg"])[2]
     d, lo, hi = seed_change.independent_interval([0.75, 1.0], [1.0, 0.75], 4)
     assert np.isclose(d, 0.0)
     assert line == f"| fedavg | 87.5 % | 87.5 % | {d:+.1f} | [{lo:+.1f}, {hi:+.1f}] | independent, 4 trials per task |"
@@ -70,8 +80,49 @@ def test_a_report_against_a_run_directory_uses_rates(tmp_path):
 def test_mismatched_tasks_and_missing_rows_are_refused(tmp_path):
     write_run(tmp_path / "B", "fedavg", {"t0": [1, 1, 1, 1]})
     with pytest.raises(ValueError, match="different tasks"):
-        seed_change.compare(seed_change.report_rates(REPORT), tmp_path / "B", ["fedavg"])
-    with pytest.raises(ValueError, match="not in the report"):
-        seed_change.compare(seed_change.report_rates(REPORT), tmp_path / "B", ["centralized"])
+        seed_change.compare(report_source(tmp_path), source(tmp_path / "B"), ["fedavg"])
     with pytest.raises(ValueError, match="no evaluation"):
-        seed_change.compare(tmp_path / "B", tmp_path / "B", ["base"])
+        seed_change.compare(report_source(tmp_path), source(tmp_path / "B"), ["centralized"])
+    with pytest.raises(ValueError, match="no evaluation"):
+        seed_change.compare(source(tmp_path / "B"), source(tmp_path / "B"), ["base"])
+
+
+def test_a_published_trials_file_pairs_like_its_run_directory(tmp_path):
+    a = {"t0": [1, 0, 1, 0], "t1": [0, 1, 1, 1]}
+    b = {"t0": [1, 1, 1, 0], "t1": [1, 1, 1, 1]}
+    write_run(tmp_path / "A", "fedavg", a)
+    write_run(tmp_path / "B", "fedavg", b)
+    paired.write_trials(tmp_path / "A", tmp_path / "A-trials.json")
+    assert paired.read_trials(tmp_path / "A-trials.json") == {"fedavg": a}
+    from_dir = seed_change.compare(source(tmp_path / "A"), source(tmp_path / "B"), ["fedavg"], replicates=500)
+    from_file = seed_change.compare(source(tmp_path / "A-trials.json"), source(tmp_path / "B"), ["fedavg"],
+                                    replicates=500)
+    assert from_file == from_dir and from_file[2].endswith("| paired bootstrap |")
+
+
+@pytest.mark.parametrize("value, reason", [
+    ({"rows": {"fedavg": {"t0": [1]}}}, "not a trials file"),
+    ({"format": paired.TRIALS_FORMAT, "rows": []}, "'rows' must map"),
+    ({"format": paired.TRIALS_FORMAT, "rows": {"fedavg": {}}}, "must map tasks"),
+    ({"format": paired.TRIALS_FORMAT, "rows": {"fedavg": {"t0": [1, 2]}}}, "0/1"),
+    ({"format": paired.TRIALS_FORMAT, "rows": {"fedavg": {"t0": [True]}}}, "0/1"),
+    ({"format": paired.TRIALS_FORMAT, "rows": {"fedavg": {"t0": []}}}, "0/1"),
+])
+def test_a_damaged_trials_file_is_refused_naming_what_is_wrong(tmp_path, value, reason):
+    path = tmp_path / "bad-trials.json"
+    path.write_text(json.dumps(value))
+    with pytest.raises(ValueError, match=reason):
+        seed_change.source_of(str(path))
+
+
+def test_runs_with_different_trial_counts_are_not_paired(tmp_path):
+    write_run(tmp_path / "A", "fedavg", {"t0": [1, 0, 1, 0]})
+    write_run(tmp_path / "B", "fedavg", {"t0": [1, 0]})
+    with pytest.raises(ValueError, match="different numbers of trials"):
+        seed_change.compare(source(tmp_path / "A"), source(tmp_path / "B"), ["fedavg"])
+
+
+def test_nothing_evaluated_publishes_nothing(tmp_path):
+    with pytest.raises(ValueError, match="no evaluated row"):
+        paired.write_trials(tmp_path, tmp_path / "trials.json")
+    assert not (tmp_path / "trials.json").exists()
