@@ -34,7 +34,15 @@ pub enum AdapterKind {
         /// Top-k unless the FedVLA-style dual gate is asked for; absent in JSON = top-k.
         #[serde(default, skip_serializing_if = "Gating::is_top_k")]
         gating: Gating,
+        /// Width of the sample-level task evidence the routers also read (see
+        /// [`crate::router`]); 0, or absent in JSON: the paper's router, the token alone.
+        #[serde(default, skip_serializing_if = "is_zero")]
+        router_context: usize,
     },
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// An adapter kind that cannot be built (from a file or a peer, never trusted).
@@ -46,6 +54,10 @@ pub enum AdapterKindError {
     Experts(usize),
     #[error("top_k: {top_k} must be in 1..={experts}")]
     TopK { top_k: usize, experts: usize },
+    #[error(
+        "router_context: {given} is not the width of the task evidence this model provides ({provided})"
+    )]
+    RouterContext { given: usize, provided: String },
 }
 
 impl AdapterKind {
@@ -64,6 +76,25 @@ impl AdapterKind {
                 }
                 Ok(())
             }
+        }
+    }
+
+    /// Whether this kind's routers read task evidence of a width the model provides
+    /// (`evidence`: that width, `None` for a model that provides none).
+    pub fn check_router_context(&self, evidence: Option<usize>) -> Result<(), AdapterKindError> {
+        let given = self.router_context();
+        if given == 0 || Some(given) == evidence {
+            return Ok(());
+        }
+        let provided = evidence.map_or_else(|| "none".to_string(), |w| w.to_string());
+        Err(AdapterKindError::RouterContext { given, provided })
+    }
+
+    /// Width of the task evidence this kind's routers read (0: none).
+    pub fn router_context(&self) -> usize {
+        match self {
+            AdapterKind::Experts { router_context, .. } => *router_context,
+            _ => 0,
         }
     }
 }
@@ -122,8 +153,13 @@ impl AdaptedLinear {
         match kind {
             AdapterKind::None => {}
             AdapterKind::Lora(c) => self.lora = Some(Lora::new(c, d_in, d_out, adapter_seed, device)),
-            AdapterKind::Experts { lora, experts, top_k, gating } => {
-                let routing = RoutingConfig { experts: *experts, top_k: *top_k, gating: *gating };
+            AdapterKind::Experts { lora, experts, top_k, gating, router_context } => {
+                let routing = RoutingConfig {
+                    experts: *experts,
+                    top_k: *top_k,
+                    gating: *gating,
+                    context: *router_context,
+                };
                 self.experts = Some(ExpertBank::new(lora, routing, d_in, d_out, adapter_seed, device))
             }
         }
@@ -151,7 +187,14 @@ impl AdaptedLinear {
             delta = delta + lora.delta(rows.clone(), ctx);
         }
         if let Some(bank) = &self.experts {
-            let (d, route) = bank.delta(rows, self.path, ctx);
+            // each token reads its own sample's evidence: (B, d_c) -> (B·T, d_c)
+            let evidence = match (&ctx.route_evidence, bank.router.context_width()) {
+                (Some(c), w) if w > 0 && c.dims() == [b, w] => {
+                    Some(c.clone().unsqueeze_dim::<3>(1).expand([b, t, w]).reshape([b * t, w]))
+                }
+                _ => None,
+            };
+            let (d, route) = bank.delta(rows, evidence, self.path, ctx);
             let e = route.probs.dims()[1];
             ctx.record_route(
                 self.path,

@@ -51,6 +51,9 @@ pub struct ForwardContext {
     /// Probes only: the intervention applied to the expert banks of one path (`None` as
     /// the path: of every path).
     pub intervention: Option<(Option<PathKind>, RouteIntervention)>,
+    /// Each sample's task evidence `(B, d_context)` for the routers that read it (set by
+    /// the model before its expert banks run; `None`: the routers read their tokens only).
+    pub route_evidence: Option<Tensor<2>>,
 }
 
 impl ForwardContext {
@@ -79,6 +82,7 @@ impl ForwardContext {
             prefix_passes: 0,
             suffix_passes: 0,
             intervention: None,
+            route_evidence: None,
         }
     }
 

@@ -55,19 +55,21 @@ impl ExpertBank {
         self.lora_a.val().dims()[0]
     }
 
-    /// `(γ Σ_e π_e B_e A_e dropout(z), route)` for rows `z: (N, d_in)`; the route holds
+    /// `(γ Σ_e π_e B_e A_e dropout(z), route)` for rows `z: (N, d_in)` (and their task
+    /// evidence `(N, d_context)`, which a router with a context weight reads); the route holds
     /// the dense router probabilities and which experts each row used. A probe's
     /// intervention on `module`'s path replaces π (never the recorded probabilities).
     pub fn delta(
         &self,
         z: Tensor<2>,
+        evidence: Option<Tensor<2>>,
         module: ModulePath,
         ctx: &mut ForwardContext,
     ) -> (Tensor<2>, RouterOutput) {
         let [e, r, d_in] = self.lora_a.val().dims();
         let d_out = self.lora_b.val().dims()[1];
         let n = z.dims()[0];
-        let mut route = self.router.forward(z.clone());
+        let mut route = self.router.forward(z.clone(), evidence);
         if let Some(intervention) = ctx.intervention_for(module) {
             let (weights, active) = intervened_weights(&route.probs, intervention, self.router.top_k, ctx);
             (route.weights, route.active) = (weights, active);

@@ -32,5 +32,5 @@ pub use dense::Dense;
 pub use expert_bank::ExpertBank;
 pub use lora::{Lora, LoraConfig, LoraConfigError};
 pub use module_path::{ModulePath, ModulePathError, Part, PathKind, Projection};
-pub use router::{Gating, Router, RouterOutput, RoutingConfig};
+pub use router::{Gating, Router, RouterInput, RouterOutput, RoutingConfig};
 pub use tensor_store::{HostTensor, TensorMap, TensorStoreError};

@@ -116,10 +116,13 @@ pub enum Part {
     Router,
     /// The dual gate's per-expert thresholds `g`, `(E,)` (FedVLA-style).
     ExpertGate,
+    /// A router's weight on the sample's task evidence `W_c`, `(E, d_context)` (routers
+    /// that read it only).
+    RouterContext,
 }
 
 impl Part {
-    pub const ALL: [Part; 8] = [
+    pub const ALL: [Part; 9] = [
         Part::BaseWeight,
         Part::BaseBias,
         Part::LoraA,
@@ -128,6 +131,7 @@ impl Part {
         Part::ExpertsB,
         Part::Router,
         Part::ExpertGate,
+        Part::RouterContext,
     ];
 
     /// The field path of this tensor inside an adapted linear.
@@ -141,6 +145,7 @@ impl Part {
             Part::ExpertsB => "experts.lora_b",
             Part::Router => "experts.router.weight",
             Part::ExpertGate => "experts.router.expert_gate",
+            Part::RouterContext => "experts.router.context",
         }
     }
 

@@ -3,6 +3,12 @@
 //! distribution pooled into `q^P` — and the renormalised top-k weights
 //! `π_e = p_e 1[e ∈ topk(p)] / Σ_{j ∈ topk(p)} p_j` that mix the experts.
 //!
+//! With `context > 0` (a study knob outside the paper, `routing.router_input =
+//! "token-and-task"`) the logits also read the token's sample-level task evidence `c`
+//! (the pooled understanding-path embedding of its observation and instruction):
+//! `p = softmax(W_r z + W_c c)`, `W_c` starting at zero so that the router starts as the
+//! paper's.
+//!
 //! [`Gating::Dual`] adds the expert side of the FedVLA-style baseline's dual gate (see
 //! [`dual_gated`]): the tokens still pick their top-k candidates, and each candidate
 //! expert then decides whether to take the token.
@@ -31,12 +37,25 @@ impl Gating {
     }
 }
 
+/// What a selection router reads.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RouterInput {
+    /// The token alone: the paper's `π_m(z)`.
+    #[default]
+    Token,
+    /// The token and its sample's task evidence (a study knob outside the paper).
+    TokenAndTask,
+}
+
 /// What one bank's router is: E experts, k_route, and its gating.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct RoutingConfig {
     pub experts: usize,
     pub top_k: usize,
     pub gating: Gating,
+    /// Width of the task evidence the router also reads; 0: the token alone (the paper).
+    pub context: usize,
 }
 
 #[derive(Module, Debug)]
@@ -46,6 +65,9 @@ pub struct Router {
     /// Dual gating only: per-expert threshold logits `g`, `(E,)`; expert e admits a
     /// candidate token when `p_e ≥ σ(g_e)`.
     pub expert_gate: Option<Param<Tensor<1>>>,
+    /// `W_c`, `(E, d_context)`: the weight on the sample's task evidence, when the router
+    /// reads it.
+    pub context: Option<Param<Tensor<2>>>,
     #[module(skip)]
     pub top_k: usize,
 }
@@ -61,7 +83,7 @@ pub struct RouterOutput {
 
 impl Router {
     pub fn new(d_in: usize, routing: RoutingConfig, seed: u64, device: &Device) -> Self {
-        let RoutingConfig { experts, top_k, gating } = routing;
+        let RoutingConfig { experts, top_k, gating, context } = routing;
         assert!(top_k >= 1 && top_k <= experts, "top-k must be in 1..=E");
         let w = init::uniform(experts * d_in, init::kaiming_uniform_bound(d_in), seed);
         let expert_gate = match gating {
@@ -71,15 +93,32 @@ impl Router {
                 Some(Param::from_tensor(init::tensor(g, [experts], device)))
             }
         };
-        Router { weight: Param::from_tensor(init::tensor(w, [experts, d_in], device)), expert_gate, top_k }
+        let context = (context > 0).then(|| Param::from_tensor(Tensor::zeros([experts, context], device)));
+        Router {
+            weight: Param::from_tensor(init::tensor(w, [experts, d_in], device)),
+            expert_gate,
+            context,
+            top_k,
+        }
+    }
+
+    /// Width of the task evidence this router reads (0: none).
+    pub fn context_width(&self) -> usize {
+        self.context.as_ref().map_or(0, |c| c.val().dims()[1])
     }
 
     pub fn experts(&self) -> usize {
         self.weight.val().dims()[0]
     }
 
-    pub fn forward(&self, z: Tensor<2>) -> RouterOutput {
-        let logits = z.matmul(self.weight.val().transpose());
+    /// Route rows `z: (N, d_in)`; `evidence: (N, d_context)` is each row's task evidence,
+    /// read only by a router that has a context weight (a forward without evidence routes
+    /// on the token alone).
+    pub fn forward(&self, z: Tensor<2>, evidence: Option<Tensor<2>>) -> RouterOutput {
+        let mut logits = z.matmul(self.weight.val().transpose());
+        if let (Some(w_c), Some(c)) = (&self.context, evidence) {
+            logits = logits + c.matmul(w_c.val().transpose());
+        }
         let probs = activation::softmax(logits, 1);
         let (weights, active) = match &self.expert_gate {
             None => top_k_gated(probs.clone(), self.top_k),
@@ -156,4 +195,32 @@ pub fn dual_gated(probs: Tensor<2>, gate_logits: Tensor<1>, k: usize) -> (Tensor
     let soft = activation::sigmoid(margin.mul_scalar(e as f32)) * candidates;
     let mask = hard.clone() + (soft.clone() - soft.detach());
     (renormalized(probs * mask), hard)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+
+    fn tensor2(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
+        Tensor::from_data(TensorData::new(values, shape), device)
+    }
+
+    #[test]
+    fn task_evidence_adds_its_own_logits() {
+        let d = Device::flex();
+        let routing = RoutingConfig { experts: 2, top_k: 2, gating: Gating::TopK, context: 1 };
+        let mut router = Router::new(2, routing, 0, &d);
+        router.weight = Param::from_tensor(tensor2(vec![1.0, 0.0, 0.0, 1.0], [2, 2], &d));
+        router.context = Some(Param::from_tensor(tensor2(vec![0.5, -0.5], [2, 1], &d)));
+        let z = tensor2(vec![1.0, 1.0], [1, 2], &d);
+        let c = tensor2(vec![2.0], [1, 1], &d);
+        // logits (1, 1) + (1, -1) = (2, 0): p_0 = 1 / (1 + e^-2) = 0.880797
+        let p: Vec<f32> = router.forward(z.clone(), Some(c)).probs.into_data().try_to_vec::<f32>().unwrap();
+        assert!((p[0] - 0.880_797).abs() < 1e-5, "{p:?}");
+        // without evidence the same router reads the token alone: (1, 1) -> uniform
+        let p: Vec<f32> = router.forward(z, None).probs.into_data().try_to_vec::<f32>().unwrap();
+        assert!((p[0] - 0.5).abs() < 1e-6, "{p:?}");
+        assert_eq!(router.context_width(), 1);
+    }
 }

@@ -136,6 +136,7 @@ fn routed_expert_integration_matches_reference() {
         experts: 3,
         top_k: 2,
         gating: Gating::TopK,
+        router_context: 0,
     };
     let mut lin = AdaptedLinear::new(module("layers.0.und.self_attn.q_proj"), 3, 2, false, &kind, 1, &d);
     lin.base.weight = Param::from_tensor(t2(&[0.1, 0.2, 0.3, -0.3, 0.1, 0.0], [2, 3], &d));
@@ -269,7 +270,7 @@ fn gating_is_part_of_the_adapter_kind() {
     assert!(matches!(kind, AdapterKind::Experts { gating: Gating::TopK, .. }));
     assert_eq!(serde_json::to_string(&kind).unwrap(), old);
     let AdapterKind::Experts { lora, .. } = kind else { unreachable!() };
-    let dual = AdapterKind::Experts { lora, experts: 3, top_k: 2, gating: Gating::Dual };
+    let dual = AdapterKind::Experts { lora, experts: 3, top_k: 2, gating: Gating::Dual, router_context: 0 };
     let text = serde_json::to_string(&dual).unwrap();
     assert!(text.contains(r#""gating":"dual""#), "{text}");
     assert_eq!(serde_json::from_str::<AdapterKind>(&text).unwrap(), dual);
@@ -282,7 +283,13 @@ fn gating_is_part_of_the_adapter_kind() {
         4,
         2,
         false,
-        &AdapterKind::Experts { lora: LoraConfig::default(), experts: 3, top_k: 2, gating: Gating::TopK },
+        &AdapterKind::Experts {
+            lora: LoraConfig::default(),
+            experts: 3,
+            top_k: 2,
+            gating: Gating::TopK,
+            router_context: 0,
+        },
         1,
         &d,
     );
@@ -315,7 +322,13 @@ fn safetensors_bytes_are_deterministic_and_read_back() {
 /// module carrying expert `e` alone as a plain LoRA.
 fn probe_bank(d: &Device) -> (AdaptedLinear, Vec<AdaptedLinear>) {
     let lora = LoraConfig { rank: 2, alpha: 4.0, dropout: 0.0 };
-    let kind = AdapterKind::Experts { lora: lora.clone(), experts: 3, top_k: 2, gating: Gating::TopK };
+    let kind = AdapterKind::Experts {
+        lora: lora.clone(),
+        experts: 3,
+        top_k: 2,
+        gating: Gating::TopK,
+        router_context: 0,
+    };
     let path = module("layers.0.act.mlp.up_proj");
     let mut bank = AdaptedLinear::new(path, 3, 2, false, &kind, 1, d);
     bank.base.weight = Param::from_tensor(t2(&[0.1, 0.2, 0.3, -0.3, 0.1, 0.0], [2, 3], d));

@@ -88,6 +88,7 @@ fn every_bad_config_value_is_refused_by_key_and_nothing_is_written() {
         ("routing", "lambda_aux", "nan", "routing.lambda_aux"),
         ("routing", "router_lr_scale", "0.0", "routing.router_lr_scale"),
         ("routing", "router_lr_scale", "nan", "routing.router_lr_scale"),
+        ("routing", "router_input", "\"sideways\"", "router_input"),
         ("mosaic", "router_warmup_steps", "-1", "router_warmup_steps"),
         ("fedmoe", "client_experts", "9", "fedmoe.client_experts"),
         ("", "model", "\"no-such-model\"", "no-such-model"),
@@ -116,6 +117,22 @@ fn every_bad_config_value_is_refused_by_key_and_nothing_is_written() {
         );
         assert!(!out.exists(), "dataset.tolerance_s = {value}: the run directory was written");
     }
+    // Routers that read task evidence need a model that provides it; InternVLA's does not.
+    let config = dir.path().join("evidence-on-internvla.toml");
+    let text = mutated("routing", "router_input", "\"token-and-task\"").replacen(
+        "model = \"tiny\"",
+        "model = \"internvla-a1-3b\"",
+        1,
+    );
+    assert!(text.contains("internvla-a1-3b"), "the smoke config names its model");
+    std::fs::write(&config, text).unwrap();
+    let out = dir.path().join("evidence-run");
+    let (config_arg, out_arg) = (config.display().to_string(), out.display().to_string());
+    refused(
+        &["simulate", "--config", &config_arg, "--out", &out_arg],
+        &[&config_arg, "routing.router_input", "internvla-a1-3b"],
+    );
+    assert!(!out.exists(), "router_input on InternVLA: the run directory was written");
     // The server's share of client-task episodes is a study of the built-in suite: on a
     // dataset it would be the clients' own episodes.
     let config = dir.path().join("study-on-dataset.toml");

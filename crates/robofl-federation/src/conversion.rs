@@ -56,7 +56,10 @@ fn check_names(experts: &TensorMap, weights: &ConversionWeights) -> Result<(), C
     let bank_part = |k: &String| {
         matches!(
             ModulePath::parse_key(k),
-            Some((_, Part::ExpertsA | Part::ExpertsB | Part::Router | Part::ExpertGate))
+            Some((
+                _,
+                Part::ExpertsA | Part::ExpertsB | Part::Router | Part::ExpertGate | Part::RouterContext
+            ))
         )
     };
     if let Some(key) = experts.keys().find(|k| !bank_part(k)) {

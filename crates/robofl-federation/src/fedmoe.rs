@@ -134,7 +134,13 @@ impl FedMoe {
         gating: Gating,
         setup: ServerSetup<'_>,
     ) -> Result<Self, FederationError> {
-        let kind = AdapterKind::Experts { lora: lora.clone(), experts, top_k: top_k.min(experts), gating };
+        let kind = AdapterKind::Experts {
+            lora: lora.clone(),
+            experts,
+            top_k: top_k.min(experts),
+            gating,
+            router_context: 0,
+        };
         let server = setup.learner(&kind)?;
         let (server_steps, seed) = (setup.steps, setup.seed);
         let (bank, head) = fresh_adapter(setup.base, &kind, seed);
@@ -162,6 +168,7 @@ impl FedMoe {
             experts: self.client_experts,
             top_k: self.client_top_k,
             gating: self.gating,
+            router_context: 0,
         }
     }
 
@@ -171,6 +178,7 @@ impl FedMoe {
             experts: self.experts,
             top_k: self.top_k,
             gating: self.gating,
+            router_context: 0,
         }
     }
 }

@@ -143,7 +143,9 @@ impl Learner {
     pub fn restore_state(&mut self, blob: &StateBlob, prefix: &str) -> Result<(), StateError> {
         let kind: AdapterKind = blob.json(&format!("{prefix}.kind"))?;
         // A damaged or foreign state must not reach the adapter constructors' invariants.
-        kind.check(self.base.config.narrowest_adapted_width())
+        self.base
+            .config
+            .check_adapter_kind(&kind)
             .map_err(|e| blob.error(&format!("metadata '{prefix}.kind'"), e))?;
         let loader_state: LoaderState = blob.json(&format!("{prefix}.loader"))?;
         let params = blob.required_tensors(&format!("{prefix}.param"))?;

@@ -1,7 +1,7 @@
 //! The server MoE checkpoint, saved every round before conversion (paper, appendix
 //! "Parameter exchange"). One safetensors file, `server_moe.safetensors`:
 //!
-//! | tensors | `{module}.experts.lora_a` `(E, r, d_in)`, `{module}.experts.lora_b` `(E, d_out, r)`, `{module}.experts.router.weight` `(E, d_in)`, the shared action head `action_*` |
+//! | tensors | `{module}.experts.lora_a` `(E, r, d_in)`, `{module}.experts.lora_b` `(E, d_out, r)`, `{module}.experts.router.weight` `(E, d_in)` (and `{module}.experts.router.context` `(E, d_u)` for routers that read task evidence), the shared action head `action_*` |
 //! |---|---|
 //! | metadata | `format = robofl-moe-v1`, `method`, `round`, `adapter` (JSON [`AdapterKind`]), `model_config` (TOML), `evidence` (JSON PCEA evidence, or `null`) |
 //!
@@ -84,9 +84,7 @@ impl MoeCheckpoint {
         }
         let model_config = ModelConfig::parse(field("model_config")?, &name)
             .map_err(|e| bad("model_config", e.to_string()))?;
-        adapter_kind
-            .check(model_config.narrowest_adapted_width())
-            .map_err(|e| bad("adapter", e.to_string()))?;
+        model_config.check_adapter_kind(&adapter_kind).map_err(|e| bad("adapter", e.to_string()))?;
         Ok(MoeCheckpoint {
             method: field("method")?.clone(),
             round: field("round")?.parse().map_err(|_| bad("round", "is not a number".into()))?,

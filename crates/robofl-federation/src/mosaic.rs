@@ -13,7 +13,7 @@ use robofl_adapters::fard::{lambda_fard, FARD_WARMUP_ROUNDS, LAMBDA_FARD};
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::load_balance::LAMBDA_AUX;
 use robofl_adapters::pcea::{pcea_weights, Evidence};
-use robofl_adapters::{tensor_store, AdapterKind, Gating, LoraConfig, TensorMap};
+use robofl_adapters::{tensor_store, AdapterKind, Gating, LoraConfig, RouterInput, TensorMap};
 use serde::{Deserialize, Serialize};
 
 use crate::conversion::{convert_experts, ConversionWeights};
@@ -49,6 +49,9 @@ pub struct MosaicConfig {
     /// the joint refinement can blur the experts' task identity. 0 is the paper's
     /// schedule.
     pub router_warmup_steps: usize,
+    /// What the server's routers read: the token (the paper) or also the sample's task
+    /// evidence (a study knob; the base must provide it).
+    pub router_input: RouterInput,
 }
 
 impl Default for MosaicConfig {
@@ -61,6 +64,7 @@ impl Default for MosaicConfig {
             lambda_fard: LAMBDA_FARD,
             fard_warmup_rounds: FARD_WARMUP_ROUNDS,
             router_warmup_steps: 0,
+            router_input: RouterInput::Token,
         }
     }
 }
@@ -93,6 +97,16 @@ impl Mosaic {
             experts: clients,
             top_k: config.top_k.min(clients),
             gating: Gating::TopK,
+            router_context: match config.router_input {
+                RouterInput::Token => 0,
+                RouterInput::TokenAndTask => setup.base.config.task_evidence_width().ok_or_else(|| {
+                    robofl_model::config::ConfigError::Invalid {
+                        file: setup.base.config.name.clone(),
+                        field: "routing.router_input",
+                        message: "this model provides no task evidence for its routers".into(),
+                    }
+                })?,
+            },
         };
         let server = setup.learner(&kind)?;
         let (server_steps, seed) = (setup.steps, setup.seed);

@@ -263,7 +263,8 @@ fn mosaic_federation_runs_and_is_deterministic() {
     assert_eq!(offline, deployment.server.adapter);
     // Routers live on the server and persist: round 2 continues from round 1's routers
     // instead of a fresh initialisation.
-    let kind = AdapterKind::Experts { lora: lora(), experts: 4, top_k: 2, gating: Gating::TopK };
+    let kind =
+        AdapterKind::Experts { lora: lora(), experts: 4, top_k: 2, gating: Gating::TopK, router_context: 0 };
     let (fresh, _) = robofl_federation::learner::fresh_adapter(
         &base,
         &kind,

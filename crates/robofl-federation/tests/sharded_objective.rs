@@ -34,7 +34,8 @@ fn routed_objective_shares_add_up_to_the_whole_batch() {
     let refs: Vec<&TrainingFrame> = frames.iter().collect();
     let d = Device::flex().autodiff();
     let lora = LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 };
-    let kind = AdapterKind::Experts { lora, experts: 4, top_k: 2, gating: Gating::default() };
+    let kind =
+        AdapterKind::Experts { lora, experts: 4, top_k: 2, gating: Gating::default(), router_context: 0 };
     let model = WorldActionModel::new(&config, &kind, 3, &d);
     // Non-zero expert factors, so that routing changes the velocity too.
     let mut rng = ChaCha8Rng::seed_from_u64(2);

@@ -40,7 +40,13 @@ fn kind_of(case: &str) -> Option<(AdapterKind, TrainScope)> {
         "pretrain" => (AdapterKind::None, TrainScope::Full),
         "lora" => (AdapterKind::Lora(lora), TrainScope::AdaptersAndHead),
         "experts" => (
-            AdapterKind::Experts { lora, experts: 8, top_k: 2, gating: Default::default() },
+            AdapterKind::Experts {
+                lora,
+                experts: 8,
+                top_k: 2,
+                gating: Default::default(),
+                router_context: 0,
+            },
             TrainScope::AdaptersAndHead,
         ),
         _ => return None,

@@ -113,8 +113,7 @@ pub fn read_adapter(
         .get("adapter")
         .and_then(|s| serde_json::from_str(s).ok())
         .ok_or_else(|| invalid(file, "metadata 'adapter' is missing or unreadable"))?;
-    kind.check(config.narrowest_adapted_width())
-        .map_err(|e| invalid(file, format!("metadata 'adapter': {e}")))?;
+    config.check_adapter_kind(&kind).map_err(|e| invalid(file, format!("metadata 'adapter': {e}")))?;
     Ok((tensors, kind, config))
 }
 

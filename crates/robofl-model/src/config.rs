@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use robofl_adapters::{LoraConfig, ModulePath, PathKind, Projection};
+use robofl_adapters::{AdapterKind, AdapterKindError, LoraConfig, ModulePath, PathKind, Projection};
 use robofl_data::{suite::View, FrameSpec};
 use serde::{Deserialize, Serialize};
 
@@ -234,6 +234,20 @@ impl ModelConfig {
     /// The smallest `min(d_in, d_out)` over the adapted modules: the largest useful rank.
     pub fn narrowest_adapted_width(&self) -> usize {
         self.adapted_modules().iter().map(|m| m.d_in.min(m.d_out)).min().unwrap_or(0)
+    }
+
+    /// Width of the sample-level task evidence this model hands routers that read it (the
+    /// pooled understanding-path input, [`crate::model::task_evidence`]); `None` for the
+    /// InternVLA backbone, whose forward provides none.
+    pub fn task_evidence_width(&self) -> Option<usize> {
+        self.backbone.is_none().then_some(self.und.hidden)
+    }
+
+    /// Whether adapters of `kind` can be attached to this model: LoRA ranks within its
+    /// widths, a valid expert bank, and routers that read only evidence it provides.
+    pub fn check_adapter_kind(&self, kind: &AdapterKind) -> Result<(), AdapterKindError> {
+        kind.check(self.narrowest_adapted_width())?;
+        kind.check_router_context(self.task_evidence_width())
     }
 
     /// Parameters of the shared action head (weights and biases).

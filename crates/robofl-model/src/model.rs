@@ -220,6 +220,7 @@ impl WorldActionModel {
         let words = self.und_token_embed.val().select(0, ids).reshape([b, l, c.und.hidden]);
         let patches = self.und_patch_proj.forward(obs.patches.clone());
         let und = Tensor::cat(vec![words, patches], 1) + self.und_pos_embed.val().unsqueeze::<3>();
+        ctx.route_evidence = Some(task_evidence(&und, &obs.und_valid));
         // 2. G: frozen-tokenizer latents of past and current frames: (B, T_g, d_g)
         let gen =
             self.gen_latent_proj.forward(obs.gen_latents.clone()) + self.gen_pos_embed.val().unsqueeze::<3>();
@@ -344,7 +345,8 @@ impl WorldActionModel {
             segments = next;
             kv.push(layer_kv);
         }
-        Prefix { kv, blocks, valid }
+        let evidence = ctx.route_evidence.clone();
+        Prefix { kv, blocks, valid, evidence }
     }
 
     /// `v_θ(x_t, t, c)` for the action tokens alone, attending to a cached prefix.
@@ -356,6 +358,7 @@ impl WorldActionModel {
         ctx: &mut ForwardContext,
     ) -> Tensor<3> {
         ctx.suffix_passes += 1;
+        ctx.route_evidence = prefix.evidence.clone();
         let h = x_t.dims()[1];
         let device = x_t.device();
         let mut keys = prefix.blocks.clone();
@@ -405,4 +408,23 @@ pub struct Prefix {
     pub kv: Vec<LayerKv>,
     pub blocks: Vec<Block>,
     pub valid: Vec<Vec<bool>>,
+    /// The samples' task evidence, for routers that read it.
+    pub evidence: Option<Tensor<2>>,
+}
+
+/// Each sample's task evidence for the routers that read it (`routing.router_input =
+/// "token-and-task"`): the mean of its valid understanding-path input tokens (instruction
+/// words and observation patches), `(B, d_u)`, detached — evidence, not a path for
+/// gradients into the embeddings. An all-invalid sample gets zero evidence.
+pub fn task_evidence(und: &Tensor<3>, und_valid: &[Vec<bool>]) -> Tensor<2> {
+    let [b, t, d] = und.dims();
+    let mut weights = Vec::with_capacity(b * t);
+    for valid in und_valid.iter().take(b) {
+        let n = valid.iter().take(t).filter(|v| **v).count();
+        let w = if n == 0 { 0.0 } else { 1.0 / n as f32 };
+        weights.extend((0..t).map(|i| if valid.get(i).copied().unwrap_or(false) { w } else { 0.0 }));
+    }
+    weights.resize(b * t, 0.0);
+    let weights = Tensor::<3>::from_data(TensorData::new(weights, [b, t, 1]), &und.device());
+    (und.clone().detach() * weights).sum_dim(1).reshape([b, d])
 }

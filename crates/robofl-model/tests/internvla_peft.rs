@@ -143,7 +143,13 @@ fn adapters_that_do_not_fit_are_refused_by_field_or_key() {
 fn an_expert_bank_exports_one_peft_adapter_per_expert_and_the_routers() {
     use robofl_adapters::{LoraConfig, ModulePath, Part, PathKind, Projection};
     let lora = LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 };
-    let kind = AdapterKind::Experts { lora: lora.clone(), experts: 3, top_k: 2, gating: Default::default() };
+    let kind = AdapterKind::Experts {
+        lora: lora.clone(),
+        experts: 3,
+        top_k: 2,
+        gating: Default::default(),
+        router_context: 0,
+    };
     let model = base().with_adapters(&kind, 7);
     let tensors = robofl_adapters::tensor_store::collect(&model, |k| {
         robofl_model::model::is_adapter_path(k) || robofl_model::model::is_action_head_path(k)

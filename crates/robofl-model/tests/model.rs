@@ -337,8 +337,13 @@ fn pooled_routes_follow_the_path_masks() {
     assert_eq!(values(q), vec![0.0, 1.0, 0.0, 1.0]);
     assert_eq!(valid, vec![true, true]);
     // A forward through a routed model yields one triplet per (layer, projection).
-    let kind =
-        AdapterKind::Experts { lora: LoraConfig::default(), experts: 3, top_k: 2, gating: Gating::TopK };
+    let kind = AdapterKind::Experts {
+        lora: LoraConfig::default(),
+        experts: 3,
+        top_k: 2,
+        gating: Gating::TopK,
+        router_context: 0,
+    };
     let model = f.model(&kind, &d);
     let mut ctx = ForwardContext::eval();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -365,8 +370,13 @@ fn every_adapted_module_names_real_parameters() {
         assert_eq!((lin.d_in(), lin.d_out()), (m.d_in, m.d_out), "{}", m.path);
     }
     let lora_params = tensor_store::collect(&lora, |_| true);
-    let kind =
-        AdapterKind::Experts { lora: LoraConfig::default(), experts: 2, top_k: 1, gating: Gating::Dual };
+    let kind = AdapterKind::Experts {
+        lora: LoraConfig::default(),
+        experts: 2,
+        top_k: 1,
+        gating: Gating::Dual,
+        router_context: 0,
+    };
     let experts_params = tensor_store::collect(&f.model(&kind, &d), |_| true);
     for m in &modules {
         for part in [Part::BaseWeight, Part::LoraA, Part::LoraB] {
@@ -393,6 +403,7 @@ fn router_learning_rate_scale_and_router_only_steps() {
         experts: 3,
         top_k: 2,
         gating: Gating::TopK,
+        router_context: 0,
     };
     let model = f.model(&kind, &d).with_scope(TrainScope::AdaptersAndHead);
     let frames: Vec<robofl_data::TrainingFrame> = (0..4).map(|t| f.spec.frame(&f.demos[0], t)).collect();

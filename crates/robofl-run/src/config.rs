@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use robofl_adapters::LoraConfig;
+use robofl_adapters::{LoraConfig, RouterInput};
 use robofl_federation::method::Method;
 use robofl_federation::mosaic::MosaicConfig;
 use robofl_lerobot::DatasetConfig;
@@ -42,6 +42,10 @@ pub struct RoutingConfig {
     /// Learning-rate multiplier of the selection routers relative to the experts (the
     /// paper trains both at one rate: 1).
     pub router_lr_scale: f64,
+    /// What MoSAIC's server routers read: `"token"` (the paper's `π_m(z)`) or
+    /// `"token-and-task"`, the token and its sample's pooled understanding-path input (a
+    /// study of docs/results/routing.md, outside the paper).
+    pub router_input: RouterInput,
 }
 
 /// `[mosaic]`: what only the MoSAIC server reads.
@@ -60,7 +64,12 @@ pub struct MosaicSection {
 impl Default for RoutingConfig {
     fn default() -> Self {
         let m = MosaicConfig::default();
-        RoutingConfig { top_k: m.top_k, lambda_aux: m.lambda_aux, router_lr_scale: 1.0 }
+        RoutingConfig {
+            top_k: m.top_k,
+            lambda_aux: m.lambda_aux,
+            router_lr_scale: 1.0,
+            router_input: m.router_input,
+        }
     }
 }
 
@@ -289,6 +298,7 @@ impl RunConfig {
             lambda_fard: self.mosaic.lambda_fard,
             fard_warmup_rounds: self.mosaic.fard_warmup_rounds,
             router_warmup_steps: self.mosaic.router_warmup_steps,
+            router_input: self.routing.router_input,
         }
     }
 }

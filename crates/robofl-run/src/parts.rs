@@ -7,7 +7,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use robofl_adapters::init::derive_seed;
-use robofl_adapters::AdapterKind;
+use robofl_adapters::{AdapterKind, RouterInput};
 use robofl_data::io::save_policy_io;
 use robofl_data::manifest::Manifest;
 use robofl_data::suite::TaskId;
@@ -221,7 +221,7 @@ pub fn check_config(config: &RunConfig) -> Result<(), RunError> {
 
 /// What the config may only ask of this model and manifest: a rank no wider than the
 /// narrowest adapted module, a quorum the clients can meet, a top-k within each routed
-/// bank, executed actions within a chunk.
+/// bank, executed actions within a chunk, routers that read only evidence the model gives.
 fn check_against(config: &RunConfig, model: &ModelConfig, clients: usize) -> Result<(), RunError> {
     let (experts, client_experts) = expert_counts(config, clients);
     let bad = |message: String| Err(RunError::Config { file: config.origin.clone(), message });
@@ -242,6 +242,12 @@ fn check_against(config: &RunConfig, model: &ModelConfig, clients: usize) -> Res
     }
     if client_experts > experts {
         return bad(format!("fedmoe.client_experts: {client_experts} is more than the {experts} experts"));
+    }
+    if config.routing.router_input != RouterInput::Token && model.task_evidence_width().is_none() {
+        return bad(format!(
+            "routing.router_input: model '{}' provides no task evidence for its routers (use \"token\")",
+            model.name
+        ));
     }
     let top_k = config.routing.top_k;
     for &method in &config.methods {

@@ -22,6 +22,7 @@ fn setup() -> Probed {
         experts: 3,
         top_k: 2,
         gating: Gating::TopK,
+        router_context: 0,
     };
     let model = WorldActionModel::new(&config, &kind, 5, &Device::flex());
     let batcher = Batcher::new(&config, ACTION_DIM);

@@ -305,7 +305,7 @@ pub fn write_expert_bank(
     kind: &AdapterKind,
     config: &ModelConfig,
 ) -> Result<(), PeftError> {
-    let AdapterKind::Experts { lora, experts, top_k, gating } = kind else {
+    let AdapterKind::Experts { lora, experts, top_k, gating, .. } = kind else {
         return Err(PeftError::Format { file: dir.to_path_buf(), reason: "not an expert bank".into() });
     };
     if config.backbone.is_none() {

@@ -1,0 +1,84 @@
+//! MoSAIC's server with routers that also read each sample's task evidence
+//! (`router_input = TokenAndTask`, a study outside the paper): the bank is built for the
+//! base's evidence width, its evidence weights train, ride in the server MoE checkpoint
+//! and survive a save and load, and the conversion to the global adapter ignores them.
+
+use std::sync::Arc;
+
+use burn::tensor::Device;
+use robofl_adapters::{AdapterKind, LoraConfig, ModulePath, Part, RouterInput};
+use robofl_data::frames::collect_demonstrations;
+use robofl_data::suite::TaskSuite;
+use robofl_federation::client::Client;
+use robofl_federation::engine::{run_rounds, EngineConfig, InMemoryTransport};
+use robofl_federation::learner::{Learner, ServerSetup};
+use robofl_federation::moe_checkpoint::MoeCheckpoint;
+use robofl_federation::mosaic::{Mosaic, MosaicConfig};
+use robofl_federation::strategy::{ArtifactSink, FederationError, Strategy};
+use robofl_model::optim::OptimConfig;
+use robofl_model::{ModelConfig, WorldActionModel};
+
+struct LastCheckpoint(Option<MoeCheckpoint>);
+
+impl ArtifactSink for LastCheckpoint {
+    fn save_moe(&mut self, c: &MoeCheckpoint) -> Result<(), FederationError> {
+        self.0 = Some(c.clone());
+        Ok(())
+    }
+}
+
+#[test]
+fn evidence_reading_routers_train_and_travel_in_the_server_checkpoint() {
+    let config = ModelConfig::preset("tiny").unwrap();
+    let base = WorldActionModel::new(&config, &AdapterKind::None, 5, &Device::flex().autodiff());
+    let suite = TaskSuite::builtin();
+    let lora = LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 };
+    let clients: Vec<Client> = (0..2)
+        .map(|k| {
+            let demos: Arc<[_]> = collect_demonstrations(&suite, &[k * 4], 1, 13, 0.0).into();
+            let learner = Learner::new(&base, &AdapterKind::None, demos, OptimConfig::default(), 2, k as u64);
+            Client::new(k, format!("client {k}"), learner.unwrap(), 2, 0.001, k as u64)
+        })
+        .collect();
+    let server_demos = collect_demonstrations(&suite, &[3, 7], 1, 13, 0.0).into();
+    let optim = OptimConfig { router_lr_scale: 10.0, ..OptimConfig::default() };
+    let setup = ServerSetup { base: &base, demos: server_demos, optim, steps: 3, batch_size: 2, seed: 1 };
+    let mosaic = MosaicConfig {
+        fard: false,
+        pcea: false,
+        router_input: RouterInput::TokenAndTask,
+        ..Default::default()
+    };
+    let mut strategy = Mosaic::new("mosaic", mosaic, lora, 2, setup).unwrap();
+    let mut transport = InMemoryTransport::new(clients);
+    let mut sink = LastCheckpoint(None);
+    let engine = EngineConfig { rounds: 1, clients: 2, min_participants: 2, completed_rounds: 0 };
+    run_rounds(&mut strategy, &mut transport, &engine, &mut sink, |_, _, _| Ok(())).unwrap();
+
+    let checkpoint = sink.0.expect("the server saved its MoE");
+    let width = config.task_evidence_width().unwrap();
+    assert_eq!(checkpoint.adapter_kind.router_context(), width);
+    let evidence_weights: Vec<_> = checkpoint
+        .tensors
+        .iter()
+        .filter(|(k, _)| matches!(ModulePath::parse_key(k), Some((_, Part::RouterContext))))
+        .collect();
+    assert_eq!(evidence_weights.len(), config.adapted_modules().len());
+    assert!(evidence_weights.iter().all(|(_, t)| t.shape == vec![2, width]));
+    assert!(
+        evidence_weights.iter().any(|(_, t)| t.data.iter().any(|v| *v != 0.0)),
+        "the evidence weights start at zero and must have trained"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("server_moe.safetensors");
+    checkpoint.save(&file).unwrap();
+    let loaded = MoeCheckpoint::load(&file).unwrap();
+    assert_eq!(loaded.adapter_kind, checkpoint.adapter_kind);
+    assert_eq!(loaded.tensors, checkpoint.tensors);
+    // The clients' deployment is a plain LoRA adapter: no router, no evidence weight.
+    let deployment = strategy.deployment();
+    for deployed in deployment.clients.iter().chain([&deployment.server]) {
+        assert!(matches!(deployed.kind, AdapterKind::Lora(_)), "{:?}", deployed.kind);
+        assert!(deployed.adapter.keys().all(|k| !k.contains("router")));
+    }
+}
