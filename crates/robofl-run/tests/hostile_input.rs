@@ -57,3 +57,22 @@ proptest! {
         }
     }
 }
+
+/// Every config the repository ships (the README's and the routing studies' commands) is
+/// valid against its model and manifest.
+#[test]
+fn every_shipped_simulate_config_is_accepted() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/simulate");
+    let mut checked = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let name = path.display().to_string();
+            let config = RunConfig::parse(&std::fs::read_to_string(&path).unwrap(), &name)
+                .unwrap_or_else(|e| panic!("{e}"));
+            check_config(&config).unwrap_or_else(|e| panic!("{e}"));
+            checked += 1;
+        }
+    }
+    assert!(checked >= 5, "only {checked} configs in {}", dir.display());
+}
