@@ -212,6 +212,13 @@ impl RunConfig {
                     .into(),
             );
         }
+        if self.routing.router_input != RouterInput::Token && !self.methods.iter().any(|m| m.is_mosaic()) {
+            return Err(
+                "routing.router_input: only MoSAIC's server routers read task evidence, and methods \
+                        names no MoSAIC variant"
+                    .into(),
+            );
+        }
         self.optim(1).check().map_err(|e| e.to_string())?;
         let scale = self.routing.router_lr_scale;
         if !(scale.is_finite() && scale > 0.0) {
@@ -322,6 +329,20 @@ mod tests {
         let text = toml::to_string(&c).unwrap().replace("\"mosaic-fard-pcea\"", "\"robofl\"");
         let parsed = RunConfig::parse(&text, "sim.toml").unwrap();
         assert_eq!(parsed.methods, c.methods);
+    }
+
+    #[test]
+    fn task_evidence_routers_need_a_mosaic_method() {
+        let with_evidence = DEFAULT.replace("[routing]\n", "[routing]\nrouter_input = \"token-and-task\"\n");
+        assert!(with_evidence.contains("token-and-task"), "the default has a [routing] table");
+        let parsed = RunConfig::parse(&with_evidence, "ev.toml").unwrap();
+        assert_eq!(parsed.routing.router_input, RouterInput::TokenAndTask);
+        assert_eq!(parsed.mosaic_config(Method::Mosaic).router_input, RouterInput::TokenAndTask);
+        let mut c = parsed;
+        c.methods = vec![Method::FedAvg, Method::FedMoe];
+        let text = toml::to_string(&c).unwrap();
+        let err = RunConfig::parse(&text, "ev.toml").unwrap_err().to_string();
+        assert!(err.contains("ev.toml") && err.contains("routing.router_input"), "{err}");
     }
 
     #[test]
