@@ -74,9 +74,9 @@ impl Client {
         }
         let started = Instant::now();
         // The server's word for what to train is checked like any other input.
-        download
-            .adapter_kind
-            .check(self.learner.config().narrowest_adapted_width())
+        self.learner
+            .config()
+            .check_adapter_kind(&download.adapter_kind)
             .map_err(|source| ClientError::AdapterKind { client: self.id, round: download.round, source })?;
         let round_seed = derive_seed(self.seed, &format!("client{}/round{}", self.id, download.round));
         self.learner.set_kind(&download.adapter_kind, round_seed);

@@ -6,12 +6,13 @@
 use std::sync::Arc;
 
 use burn::tensor::Device;
-use robofl_adapters::{AdapterKind, LoraConfig, ModulePath, Part, RouterInput};
+use robofl_adapters::{AdapterKind, Gating, LoraConfig, ModulePath, Part, RouterInput, TensorMap};
 use robofl_data::frames::collect_demonstrations;
 use robofl_data::suite::TaskSuite;
-use robofl_federation::client::Client;
+use robofl_federation::client::{Client, ClientError};
 use robofl_federation::engine::{run_rounds, EngineConfig, InMemoryTransport};
 use robofl_federation::learner::{Learner, ServerSetup};
+use robofl_federation::messages::Download;
 use robofl_federation::moe_checkpoint::MoeCheckpoint;
 use robofl_federation::mosaic::{Mosaic, MosaicConfig};
 use robofl_federation::strategy::{ArtifactSink, FederationError, Strategy};
@@ -81,4 +82,33 @@ fn evidence_reading_routers_train_and_travel_in_the_server_checkpoint() {
         assert!(matches!(deployed.kind, AdapterKind::Lora(_)), "{:?}", deployed.kind);
         assert!(deployed.adapter.keys().all(|k| !k.contains("router")));
     }
+}
+
+/// A server's download is checked like a file: routers that would read evidence of a
+/// width this model does not provide are refused before anything is built.
+#[test]
+fn a_download_asking_for_evidence_the_model_lacks_is_refused() {
+    let config = ModelConfig::preset("tiny").unwrap();
+    let base = WorldActionModel::new(&config, &AdapterKind::None, 5, &Device::flex().autodiff());
+    let demos: Arc<[_]> = collect_demonstrations(&TaskSuite::builtin(), &[0], 1, 13, 0.0).into();
+    let learner = Learner::new(&base, &AdapterKind::None, demos, OptimConfig::default(), 2, 0).unwrap();
+    let mut client = Client::new(0, "client 0".into(), learner, 2, 0.001, 0);
+    let width = config.task_evidence_width().unwrap();
+    let download = Download {
+        round: 1,
+        client: 0,
+        adapter_kind: AdapterKind::Experts {
+            lora: LoraConfig::default(),
+            experts: 2,
+            top_k: 1,
+            gating: Gating::TopK,
+            router_context: width + 1,
+        },
+        adapter: TensorMap::new(),
+        head: TensorMap::new(),
+        expert_ids: None,
+    };
+    let err = client.run_round(&download).unwrap_err();
+    assert!(matches!(err, ClientError::AdapterKind { client: 0, round: 1, .. }), "{err}");
+    assert!(err.to_string().contains("router_context"), "{err}");
 }
