@@ -205,6 +205,12 @@ impl WorldActionModel {
         self
     }
 
+    /// Whether any router reads its sample's task evidence (`routing.router_input =
+    /// "token-and-task"`); the paper's routers do not, and no evidence is computed for them.
+    fn reads_task_evidence(&self) -> bool {
+        self.adapted_linears().iter().any(|l| l.experts.as_ref().is_some_and(|b| b.router.context.is_some()))
+    }
+
     /// Set which parameters require gradients: those whose module path `scope` trains.
     pub fn with_scope(self, scope: TrainScope) -> Self {
         scope.apply(self)
@@ -220,7 +226,7 @@ impl WorldActionModel {
         let words = self.und_token_embed.val().select(0, ids).reshape([b, l, c.und.hidden]);
         let patches = self.und_patch_proj.forward(obs.patches.clone());
         let und = Tensor::cat(vec![words, patches], 1) + self.und_pos_embed.val().unsqueeze::<3>();
-        ctx.route_evidence = Some(task_evidence(&und, &obs.und_valid));
+        ctx.route_evidence = self.reads_task_evidence().then(|| task_evidence(&und, &obs.und_valid));
         // 2. G: frozen-tokenizer latents of past and current frames: (B, T_g, d_g)
         let gen =
             self.gen_latent_proj.forward(obs.gen_latents.clone()) + self.gen_pos_embed.val().unsqueeze::<3>();
