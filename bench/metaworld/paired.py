@@ -150,7 +150,11 @@ def read_trials(path):
 
 def outcome_matrix(records, tasks):
     """tasks × trials array of 0/1 outcomes (every task must have the same trial count)."""
-    by_task = {r["task"]: r["outcomes"] for r in records}
+    return outcome_array({r["task"]: r["outcomes"] for r in records}, tasks)
+
+
+def outcome_array(by_task, tasks):
+    """The same from {task: outcomes}."""
     return np.array([by_task[t] for t in tasks], dtype=float)
 
 

@@ -68,8 +68,7 @@ def compare(source_a, source_b, rows, replicates=10000):
         if sides[0][0] == sides[1][0] == "trials":
             if any(len(sides[0][1][t]) != len(sides[1][1][t]) for t in tasks):
                 raise ValueError(f"row {row!r}: A and B ran different numbers of trials on a task")
-            a = paired.outcome_matrix([{"task": t, "outcomes": sides[0][1][t]} for t in tasks], tasks)
-            b = paired.outcome_matrix([{"task": t, "outcomes": sides[1][1][t]} for t in tasks], tasks)
+            a, b = (paired.outcome_array(side, tasks) for _, side in sides)
             diff, low, high = paired.paired_bootstrap(b, a, replicates=replicates)
             kind = "paired bootstrap"
         else:
