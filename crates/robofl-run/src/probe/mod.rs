@@ -20,7 +20,7 @@ use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use robofl_adapters::init::derive_seed;
-use robofl_adapters::{tensor_store, ForwardContext, RouteIntervention};
+use robofl_adapters::{tensor_store, ForwardContext, ModulePath, RouteIntervention};
 use robofl_data::frames::FrameSpec;
 use robofl_data::{Demonstration, TrainingFrame};
 use robofl_federation::moe_checkpoint::MoeCheckpoint;
@@ -126,6 +126,22 @@ pub fn probe_frame_tags(demos: &[Demonstration], stride: usize) -> Vec<FrameTag>
         .collect()
 }
 
+/// A layer and path's accumulators: its routers' merged, owner by owner.
+fn by_routing_group(
+    per_module: &BTreeMap<ModulePath, Vec<Accumulator>>,
+) -> BTreeMap<String, Vec<Accumulator>> {
+    let mut groups: BTreeMap<String, Vec<Accumulator>> = BTreeMap::new();
+    for (module, accs) in per_module {
+        let group = groups
+            .entry(module.routing_group())
+            .or_insert_with(|| accs.iter().map(|_| Accumulator::default()).collect());
+        for (into, acc) in group.iter_mut().zip(accs) {
+            into.merge(acc);
+        }
+    }
+    groups
+}
+
 fn finished(accumulators: BTreeMap<String, Vec<Accumulator>>) -> BTreeMap<String, Vec<OwnerRouting>> {
     accumulators
         .into_iter()
@@ -186,8 +202,7 @@ pub fn routing_profile(
     seed: u64,
 ) -> RoutingProfile {
     let h = model.config.chunk_size;
-    let mut per_group: BTreeMap<String, Vec<Accumulator>> = BTreeMap::new();
-    let mut per_module: BTreeMap<String, Vec<Accumulator>> = BTreeMap::new();
+    let mut per_module: BTreeMap<ModulePath, Vec<Accumulator>> = BTreeMap::new();
     let mut dependence: BTreeMap<String, DependenceAccumulator> = BTreeMap::new();
     let mut experts = 0;
     for (index, (name, slot, frames)) in owners.iter().enumerate() {
@@ -218,12 +233,11 @@ pub fn routing_profile(
                 experts = e;
                 let keep = masks.pooled_tokens(route.module);
                 let probs = host_probabilities(&route.probs);
-                let fresh = || (0..owners.len()).map(|_| Accumulator::default()).collect::<Vec<_>>();
-                let group = &mut per_group.entry(route.module.routing_group()).or_insert_with(fresh)[index];
-                let router = &mut per_module.entry(route.module.to_string()).or_insert_with(fresh)[index];
+                let router = &mut per_module
+                    .entry(route.module)
+                    .or_insert_with(|| (0..owners.len()).map(|_| Accumulator::default()).collect())[index];
                 for (row, kept) in probs.chunks(e).zip(&keep) {
                     if *kept {
-                        group.add(row);
                         router.add(row);
                     }
                 }
@@ -264,8 +278,8 @@ pub fn routing_profile(
         owners: owners.iter().map(|(n, _, _)| n.clone()).collect(),
         slots: owners.iter().map(|(_, s, _)| *s).collect(),
         experts,
-        groups: finished(per_group),
-        modules: finished(per_module),
+        groups: finished(by_routing_group(&per_module)),
+        modules: finished(per_module.into_iter().map(|(m, accs)| (m.to_string(), accs)).collect()),
         dependence: dependence.into_iter().map(|(g, acc)| (g, acc.finish(experts))).collect(),
     }
 }

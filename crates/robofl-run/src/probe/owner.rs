@@ -73,6 +73,21 @@ impl Accumulator {
         self.tokens += 1;
     }
 
+    /// Add `other`'s tokens to these (a layer and path pooled from its routers).
+    pub(crate) fn merge(&mut self, other: &Accumulator) {
+        if self.usage.is_empty() {
+            (self.usage, self.top1) = (vec![0.0; other.usage.len()], vec![0.0; other.top1.len()]);
+        }
+        for (into, v) in self.usage.iter_mut().zip(&other.usage) {
+            *into += v;
+        }
+        for (into, v) in self.top1.iter_mut().zip(&other.top1) {
+            *into += v;
+        }
+        self.entropy += other.entropy;
+        self.tokens += other.tokens;
+    }
+
     pub(crate) fn finish(self) -> OwnerRouting {
         let n = self.tokens.max(1) as f64;
         OwnerRouting {
@@ -120,5 +135,20 @@ mod tests {
         assert!((r.usage[0] - 0.5).abs() < 1e-12);
         // a tie goes to the first expert
         assert!((r.top1[0] - 2.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn merged_accumulators_equal_one_over_all_their_tokens() {
+        let rows: [&[f32]; 3] = [&[0.75, 0.25], &[0.25, 0.75], &[0.5, 0.5]];
+        let mut whole = Accumulator::default();
+        rows.iter().for_each(|r| whole.add(r));
+        let (mut first, mut second) = (Accumulator::default(), Accumulator::default());
+        first.add(rows[0]);
+        rows[1..].iter().for_each(|r| second.add(r));
+        let mut merged = Accumulator::default();
+        merged.merge(&first);
+        merged.merge(&Accumulator::default());
+        merged.merge(&second);
+        assert_eq!(merged.finish(), whole.finish());
     }
 }
