@@ -11,7 +11,8 @@ use robofl_data::atomic_file::write_atomically;
 use robofl_federation::method::Method;
 use robofl_run::probe::{
     coupling_probes, expert_fit, fard_reliability, moe_model, routing_profile, usage_heatmap, Coupling,
-    ExpertFit, OwnerAffinity, OwnerRouting, ProbedRun, RoutingProfile, PHASE_BINS, TIME_BINS,
+    ExpertFit, OwnerAffinity, OwnerRouting, ProbedRun, RoutingProfile, ServerObjective, PHASE_BINS,
+    TIME_BINS,
 };
 
 /// Probe a run directory's server MoE routing: expert usage by task owner per layer and
@@ -25,7 +26,7 @@ pub struct ProbeArgs {
     #[arg(long)]
     methods: Option<String>,
     /// Probe episodes per task (built-in suite).
-    #[arg(long, default_value_t = 4, value_parser = super::flags::at_least_one)]
+    #[arg(long, default_value_t = 4, value_parser = super::flags::episodes)]
     episodes: usize,
     /// Every n-th frame of each probe episode.
     #[arg(long, default_value_t = 4, value_parser = super::flags::at_least_one)]
@@ -88,7 +89,9 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
             rounds.push((round, reliability, pcea));
         }
         let _ = write!(report, "{}", routing_markdown(method, last, &profile));
+        let objective = fit.server_objective(&run.server_episodes());
         let _ = write!(report, "{}", fit_markdown(&fit));
+        let _ = write!(report, "{}", objective_markdown(objective.as_ref()));
         let _ = write!(report, "{}", coupling_markdown(&coupling));
         let _ = write!(report, "{}", rounds_markdown(&rounds));
         images.push((format!("routing_{method}.png"), usage_heatmap(&profile)));
@@ -98,6 +101,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
                 "round": last,
                 "routing": profile,
                 "expert_fit": fit,
+                "server_objective": objective,
                 "coupling": coupling,
                 "rounds": rounds.iter().map(|(r, rel, pcea)| serde_json::json!({
                     "round": r, "fard_reliability": rel, "pcea": pcea,
@@ -228,6 +232,16 @@ fn fit_markdown(f: &ExpertFit) -> String {
         let _ = writeln!(out, "| {name} | {routed:.4} |{cells}");
     }
     out
+}
+
+fn objective_markdown(objective: Option<&ServerObjective>) -> String {
+    let Some(o) = objective else { return String::new() };
+    format!(
+        "\nThe server's objective on these frames (action loss, each owner weighted by its share of the \
+         server's training episodes): routed {:.4}; every client family on its owner's expert and each \
+         server task on its best expert {:.4}; every owner on its best single expert {:.4}.\n",
+        o.routed, o.owner_routing, o.best_single_expert
+    )
 }
 
 fn coupling_markdown(probes: &[Coupling]) -> String {

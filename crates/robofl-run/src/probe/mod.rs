@@ -45,6 +45,7 @@ use crate::{RunConfig, RunError};
 mod coupling;
 mod dependence;
 mod heatmap;
+mod objective;
 mod owner;
 pub use coupling::{coupling_probes, fard_reliability, Coupling};
 pub use dependence::{
@@ -52,6 +53,7 @@ pub use dependence::{
     TIME_BINS,
 };
 pub use heatmap::{shade, usage_heatmap, Layout};
+pub use objective::ServerObjective;
 pub use owner::{owner_affinity, OwnerAffinity, OwnerRouting};
 use owner::{top_expert, Accumulator};
 
@@ -435,6 +437,22 @@ impl ProbedRun {
             .map(|(k, (name, tasks))| (name.clone(), Some(k), demos_of(tasks)));
         let server =
             self.silos.server.iter().map(|t| (format!("server: {}", names[*t]), None, demos_of(&[*t])));
+        clients.chain(server).collect()
+    }
+
+    /// How many of the server's training episodes each owner of [`Self::owner_demos`]
+    /// contributes: a client family only in the owner study
+    /// ([`RunConfig::server_client_task_episodes`] per task), each server task its
+    /// `episodes_per_task` (on a dataset, its training episodes).
+    pub fn server_episodes(&self) -> Vec<usize> {
+        let clients = self.silos.clients.iter().map(|(_, tasks)| match self.corpus {
+            Corpus::Suite(_) => tasks.len() * self.config.server_client_task_episodes,
+            Corpus::Dataset { .. } => 0,
+        });
+        let server = self.silos.server.iter().map(|t| match &self.corpus {
+            Corpus::Suite(_) => self.config.episodes_per_task,
+            Corpus::Dataset { train, .. } => train.iter().filter(|d| d.task == *t).count(),
+        });
         clients.chain(server).collect()
     }
 
