@@ -208,7 +208,8 @@ pub fn train(
 ) -> (WorldActionModel, Result<Vec<StepLog>, NonFinite>) {
     let device = model.und_token_embed.val().device();
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x7247_a1e5);
-    let mut logs = Vec::with_capacity(config.steps);
+    // Grown as steps run: a step count says how long to train, not what to reserve.
+    let mut logs = Vec::new();
     let shards = config.shards.clamp(1, config.batch_size.max(1));
     for _ in 0..config.steps {
         let frames = loader.next_batch(config.batch_size);

@@ -199,6 +199,23 @@ impl RunConfig {
         if let Some((key, _)) = at_least_one.iter().find(|(_, v)| *v == 0) {
             return Err(format!("{key}: must be at least 1"));
         }
+        use crate::limits::{at_most, MAX_BATCH_SIZE, MAX_EPISODES_PER_TASK, MAX_EXPERTS};
+        let bounded = [
+            ("episodes_per_task", self.episodes_per_task, MAX_EPISODES_PER_TASK),
+            ("eval_episodes", self.eval_episodes, MAX_EPISODES_PER_TASK),
+            ("eval_holdout_episodes", self.eval_holdout_episodes, MAX_EPISODES_PER_TASK),
+            ("server_client_task_episodes", self.server_client_task_episodes, MAX_EPISODES_PER_TASK),
+            ("base.pretrain_episodes", self.base.pretrain_episodes, MAX_EPISODES_PER_TASK),
+            ("client_batch_size", self.client_batch_size, MAX_BATCH_SIZE),
+            ("server_batch_size", self.server_batch_size, MAX_BATCH_SIZE),
+            ("base.pretrain_batch_size", self.base.pretrain_batch_size, MAX_BATCH_SIZE),
+            ("fedmoe.experts", self.fedmoe.experts, MAX_EXPERTS),
+            ("fedmoe.client_experts", self.fedmoe.client_experts, MAX_EXPERTS),
+            ("routing.top_k", self.routing.top_k, MAX_EXPERTS),
+        ];
+        for (key, value, max) in bounded {
+            at_most(key, value, max)?;
+        }
         if self.methods.is_empty() {
             return Err("methods: names no method".into());
         }

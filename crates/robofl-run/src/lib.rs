@@ -13,7 +13,8 @@
 //! - [`federation`]: [`run_federation`], the one round loop of `robofl simulate` (in
 //!   memory) and `robofl server` (over gRPC);
 //! - [`driver`]: [`simulate`], every configured method side by side;
-//! - [`probe`]: what a finished run's server routers do (`robofl probe`).
+//! - [`probe`]: what a finished run's server routers do (`robofl probe`);
+//! - [`limits`]: the bounds on counts that size a run's memory.
 
 use std::path::PathBuf;
 
@@ -26,6 +27,7 @@ pub mod corpus;
 pub mod driver;
 pub mod evaluation;
 pub mod federation;
+pub mod limits;
 pub mod parts;
 pub mod probe;
 pub mod run_dir;

@@ -5,6 +5,7 @@
 
 use proptest::prelude::*;
 use proptest::test_runner::RngSeed;
+use robofl_run::limits::{MAX_BATCH_SIZE, MAX_EPISODES_PER_TASK, MAX_EXPERTS};
 use robofl_run::parts::check_config;
 use robofl_run::RunConfig;
 
@@ -50,6 +51,11 @@ proptest! {
             Ok(c) => {
                 prop_assert!(c.rounds >= 1 && c.local_steps >= 1 && c.lr.is_finite() && c.lr > 0.0);
                 prop_assert!(c.lora.rank >= 1 && c.lora.alpha > 0.0 && (0.0..1.0).contains(&c.lora.dropout));
+                // What a run allocates up front stays bounded.
+                prop_assert!(c.episodes_per_task <= MAX_EPISODES_PER_TASK && c.eval_episodes <= MAX_EPISODES_PER_TASK);
+                prop_assert!(c.base.pretrain_episodes <= MAX_EPISODES_PER_TASK);
+                prop_assert!(c.client_batch_size <= MAX_BATCH_SIZE && c.server_batch_size <= MAX_BATCH_SIZE);
+                prop_assert!(c.base.pretrain_batch_size <= MAX_BATCH_SIZE && c.fedmoe.experts <= MAX_EXPERTS);
                 if let Err(e) = check_config(&c) {
                     prop_assert!(e.to_string().starts_with("fuzz.toml: "), "{}", e);
                 }
@@ -75,4 +81,39 @@ fn every_shipped_simulate_config_is_accepted() {
         }
     }
     assert!(checked >= 5, "only {checked} configs in {}", dir.display());
+}
+
+/// A count that sizes an up-front allocation is refused one past its bound, by key, and
+/// accepted at it (in the embedded default, which exercises every method).
+#[test]
+fn counts_past_their_bounds_are_refused_by_key() {
+    let bounded = [
+        ("episodes_per_task", MAX_EPISODES_PER_TASK),
+        ("eval_episodes", MAX_EPISODES_PER_TASK),
+        ("pretrain_episodes", MAX_EPISODES_PER_TASK),
+        ("client_batch_size", MAX_BATCH_SIZE),
+        ("server_batch_size", MAX_BATCH_SIZE),
+        ("pretrain_batch_size", MAX_BATCH_SIZE),
+        ("experts", MAX_EXPERTS),
+    ];
+    for (key, max) in bounded {
+        let with = |value: usize| -> String {
+            DEFAULT
+                .lines()
+                .map(|l| {
+                    if l.starts_with(&format!("{key} = ")) {
+                        format!("{key} = {value}")
+                    } else {
+                        l.to_string()
+                    }
+                })
+                .collect::<Vec<_>>()
+                .join("\n")
+        };
+        assert!(with(max).contains(&format!("\n{key} = {max}\n")), "{key} is not in the default");
+        RunConfig::parse(&with(max), "bound.toml").unwrap_or_else(|e| panic!("{key} = {max}: {e}"));
+        let refused = RunConfig::parse(&with(max + 1), "bound.toml").expect_err(key).to_string();
+        assert!(refused.starts_with("bound.toml: ") && refused.contains(key), "{key}: {refused}");
+        assert!(refused.contains(&format!("is more than {max}")), "{refused}");
+    }
 }

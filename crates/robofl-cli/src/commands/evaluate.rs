@@ -24,7 +24,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Evaluation episodes per task.
-    #[arg(long, default_value_t = 10, value_parser = flags::at_least_one)]
+    #[arg(long, default_value_t = 10, value_parser = flags::episodes)]
     episodes: usize,
     /// Actions executed per predicted chunk (at most the model's chunk).
     #[arg(long, default_value_t = 4, value_parser = flags::at_least_one)]

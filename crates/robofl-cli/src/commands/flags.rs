@@ -10,6 +10,23 @@ pub fn at_least_one(s: &str) -> Result<usize, String> {
     }
 }
 
+/// A count from 1 to `max`.
+fn between_one_and(s: &str, max: usize) -> Result<usize, String> {
+    let n = at_least_one(s)?;
+    robofl_run::limits::at_most("the value", n, max).map_err(|_| format!("must be at most {max}"))?;
+    Ok(n)
+}
+
+/// Episodes per task, recorded or evaluated ([`robofl_run::limits::MAX_EPISODES_PER_TASK`]).
+pub fn episodes(s: &str) -> Result<usize, String> {
+    between_one_and(s, robofl_run::limits::MAX_EPISODES_PER_TASK)
+}
+
+/// Samples per training batch ([`robofl_run::limits::MAX_BATCH_SIZE`]).
+pub fn batch_size(s: &str) -> Result<usize, String> {
+    between_one_and(s, robofl_run::limits::MAX_BATCH_SIZE)
+}
+
 /// A finite number greater than 0 (learning rates).
 pub fn positive_f64(s: &str) -> Result<f64, String> {
     let v: f64 = s.parse().map_err(|e: std::num::ParseFloatError| e.to_string())?;
@@ -72,6 +89,12 @@ mod tests {
     fn each_parser_refuses_what_makes_no_sense() {
         assert_eq!(at_least_one("3"), Ok(3));
         assert!(at_least_one("0").is_err() && at_least_one("-1").is_err() && at_least_one("x").is_err());
+        assert_eq!(episodes("10000"), Ok(10_000));
+        assert_eq!(episodes("10001"), Err("must be at most 10000".into()));
+        assert!(
+            batch_size("0").is_err() && batch_size("4097").is_err() && batch_size("1000000000000").is_err()
+        );
+        assert_eq!(batch_size("4096"), Ok(4096));
         for bad in ["0", "-1e-3", "nan", "inf", "-inf", "lr"] {
             assert!(positive_f64(bad).is_err(), "{bad}");
             assert!(positive_f32(bad).is_err(), "{bad}");

@@ -133,7 +133,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     let config = robofl_serve::ServerConfig {
         seed,
         max_connections,
-        max_handshakes: 2 * max_connections,
+        max_handshakes: max_connections.saturating_mul(2),
         handshake_timeout: std::time::Duration::from_secs(handshake_timeout),
         idle_timeout: (idle_timeout > 0).then(|| std::time::Duration::from_secs(idle_timeout)),
         max_frame_bytes: (max_frame_mib as usize) << 20,

@@ -25,7 +25,7 @@ pub struct DataArgs {
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Demonstrations recorded per task (built-in suite).
-    #[arg(long, default_value_t = 24, value_parser = flags::at_least_one)]
+    #[arg(long, default_value_t = 24, value_parser = flags::episodes)]
     episodes: usize,
     /// Train on this LeRobot dataset (v3.0 or v2.1 root) instead of the built-in suite.
     #[arg(long)]
@@ -127,7 +127,7 @@ pub struct TrainArgs {
 struct PretrainSteps {
     #[arg(long, default_value_t = 1500, value_parser = flags::at_least_one)]
     steps: usize,
-    #[arg(long, default_value_t = 32, value_parser = flags::at_least_one)]
+    #[arg(long, default_value_t = 32, value_parser = flags::batch_size)]
     batch_size: usize,
     /// Peak learning rate; pretraining from scratch needs more than the paper's
     /// fine-tuning 1e-4.
@@ -143,7 +143,7 @@ struct PretrainSteps {
 struct TrainSteps {
     #[arg(long, default_value_t = 600, value_parser = flags::at_least_one)]
     steps: usize,
-    #[arg(long, default_value_t = 32, value_parser = flags::at_least_one)]
+    #[arg(long, default_value_t = 32, value_parser = flags::batch_size)]
     batch_size: usize,
     /// Peak learning rate.
     #[arg(long, default_value_t = 1e-3, value_parser = flags::positive_f64)]
