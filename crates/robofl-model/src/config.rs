@@ -76,6 +76,34 @@ const INTERNVLA_A1_3B: &str = include_str!("../../../configs/models/internvla-a1
 pub const ACTION_HEAD: [&str; 4] =
     ["action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out"];
 
+/// The largest value a model file may give one width, length or count: far above every
+/// preset (InternVLA-A1-3B's widest size, its understanding MLP, is 6,144), and small
+/// enough that the products the checks form cannot overflow.
+pub const MAX_SIZE: usize = 1 << 20;
+/// Side of the model's square images, in pixels.
+pub const MAX_IMAGE_SIZE: usize = 1 << 14;
+/// Layers of the transformer (and of the vision tower).
+pub const MAX_LAYERS: usize = 1_024;
+/// View slots.
+pub const MAX_VIEWS: usize = 64;
+/// Vocabulary (Qwen3-VL's is 151,936).
+pub const MAX_VOCAB: usize = 1 << 24;
+/// Euler steps of one sampled chunk.
+pub const MAX_INFERENCE_STEPS: usize = 10_000;
+/// Tokens of one sample over the three paths (InternVLA-A1-3B: 1,863; tiny: 61).
+pub const MAX_SAMPLE_TOKENS: usize = 1 << 16;
+/// Weights of the base (InternVLA-A1-3B: ≈ 3 B).
+pub const MAX_BASE_PARAMS: usize = 20_000_000_000;
+
+/// `Err((field, message))` if `value` is above `max`.
+pub(crate) fn at_most(field: &'static str, value: usize, max: usize) -> Result<(), (&'static str, String)> {
+    if value > max {
+        Err((field, format!("{value} is more than {max}, the most a model accepts")))
+    } else {
+        Ok(())
+    }
+}
+
 /// One adaptable projection: its module path and shape.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct AdaptedModule {
@@ -136,6 +164,7 @@ impl ModelConfig {
         if let Some((field, _)) = sizes.iter().find(|(_, v)| *v == 0) {
             return bad(field, "must be at least 1".into());
         }
+        self.check_bounds(&sizes).or_else(|(field, message)| bad(field, message))?;
         if !(self.rms_eps.is_finite() && self.rms_eps > 0.0) {
             return bad("rms_eps", format!("{} must be finite and greater than 0", self.rms_eps));
         }
@@ -166,6 +195,44 @@ impl ModelConfig {
                 field,
                 message,
             })?;
+        }
+        Ok(())
+    }
+
+    /// Upper bounds, checked before anything multiplies sizes: first each size alone, then
+    /// the tokens of one sample, then the base's weights (what a model of this file would
+    /// allocate).
+    fn check_bounds(&self, sizes: &[(&'static str, usize)]) -> Result<(), (&'static str, String)> {
+        at_most("num_layers", self.num_layers, MAX_LAYERS)?;
+        for &(field, value) in sizes {
+            at_most(field, value, MAX_SIZE)?;
+        }
+        at_most("num_kv_heads", self.num_kv_heads, MAX_SIZE)?;
+        if self.num_heads * self.head_dim > MAX_SIZE {
+            return Err(("head_dim", format!("num_heads × head_dim is more than {MAX_SIZE}")));
+        }
+        at_most("image_size", self.image_size, MAX_IMAGE_SIZE)?;
+        at_most("latent_grid", self.latent_grid, MAX_SIZE)?;
+        at_most("chunk_size", self.chunk_size, MAX_SIZE)?;
+        at_most("views", self.views.len(), MAX_VIEWS)?;
+        at_most("vocab_size", self.vocab_size, MAX_VOCAB)?;
+        at_most("inference_steps", self.inference_steps, MAX_INFERENCE_STEPS)?;
+        let tokens = self.und_tokens() + self.gen_tokens() + 1 + self.chunk_size;
+        if tokens > MAX_SAMPLE_TOKENS {
+            return Err((
+                "image_size",
+                format!(
+                    "one sample would hold {tokens} tokens (instruction, patches, latents, state and \
+                     actions), more than {MAX_SAMPLE_TOKENS}"
+                ),
+            ));
+        }
+        let params = self.base_params();
+        if params > MAX_BASE_PARAMS {
+            return Err((
+                "num_layers",
+                format!("the base would hold {params} weights, more than {MAX_BASE_PARAMS}"),
+            ));
         }
         Ok(())
     }

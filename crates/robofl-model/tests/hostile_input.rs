@@ -1,14 +1,33 @@
-//! Generated hostile input for the InternVLA-A1 readers: checkpoint directories (shards,
-//! index), PEFT directories and parity inputs. None may panic; each is refused with an
-//! error naming its file.
+//! Generated hostile input for the model's readers: model TOML files, and the InternVLA-A1
+//! readers' checkpoint directories (shards, index), PEFT directories and parity inputs.
+//! None may panic; each is refused with an error naming its file.
 
 use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
 use proptest::test_runner::RngSeed;
 use robofl_adapters::AdapterKind;
+use robofl_model::config::{MAX_BASE_PARAMS, MAX_SAMPLE_TOKENS};
 use robofl_model::internvla::{checkpoint, parity, peft, InternVlaA1};
 use robofl_model::ModelConfig;
+
+const PRESETS: [&str; 2] = [
+    include_str!("../../../configs/models/tiny.toml"),
+    include_str!("../../../configs/models/internvla-a1-3b.toml"),
+];
+
+/// A size no model needs, one at a bound, or any at all.
+fn size() -> impl Strategy<Value = u64> {
+    prop_oneof![
+        Just(0u64),
+        Just(1 << 20),
+        Just((1 << 20) + 1),
+        Just(1 << 62),
+        Just(u64::MAX),
+        any::<u64>(),
+        0u64..4096
+    ]
+}
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/reference/internvla")
@@ -27,6 +46,35 @@ fn mangled(file: &Path, cut: usize, flips: &[(usize, u8)]) -> Vec<u8> {
     }
     bytes.truncate(cut.min(bytes.len()));
     bytes
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { rng_seed: RngSeed::Fixed(19), failure_persistence: None, ..ProptestConfig::with_cases(512) })]
+
+    /// Every integer of a preset replaced by another: refused by file and field, or
+    /// accepted with what it would allocate per sample and in all bounded.
+    #[test]
+    fn model_files_with_any_sizes_are_refused_by_field_or_bounded(
+        preset in 0usize..2,
+        edits in proptest::collection::vec((any::<prop::sample::Index>(), size()), 1..3),
+    ) {
+        let mut lines: Vec<String> = PRESETS[preset].lines().map(str::to_string).collect();
+        let sizes: Vec<usize> = (0..lines.len())
+            .filter(|&i| lines[i].split_once(" = ").is_some_and(|(_, v)| v.parse::<u64>().is_ok()))
+            .collect();
+        for (at, value) in edits {
+            let i = sizes[at.index(sizes.len())];
+            let key = lines[i].split(" = ").next().unwrap_or_default().to_string();
+            lines[i] = format!("{key} = {value}");
+        }
+        match ModelConfig::parse(&lines.join("\n"), "fuzz.toml") {
+            Err(e) => prop_assert!(e.to_string().starts_with("fuzz.toml: "), "{}", e),
+            Ok(c) => {
+                prop_assert!(c.und_tokens() + c.gen_tokens() + 1 + c.chunk_size <= MAX_SAMPLE_TOKENS);
+                prop_assert!(c.base_params() <= MAX_BASE_PARAMS);
+            }
+        }
+    }
 }
 
 proptest! {

@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::ModelConfig;
+use crate::config::{at_most, ModelConfig, MAX_BASE_PARAMS, MAX_LAYERS, MAX_SIZE};
 
 /// Qwen3-VL's vision tower (`Qwen3VLVisionModel`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -89,6 +89,17 @@ impl BackboneConfig {
         ];
         if let Some((field, _)) = sizes.iter().find(|(_, n)| *n == 0) {
             return Err((field, "must be at least 1".into()));
+        }
+        at_most("backbone.vision.depth", v.depth, MAX_LAYERS)?;
+        for (field, n) in sizes {
+            at_most(field, n, MAX_SIZE)?;
+        }
+        for &n in &self.mrope_section {
+            at_most("backbone.mrope_section", n, MAX_SIZE)?;
+        }
+        let tower = v.depth * (4 * v.hidden * v.hidden + 2 * v.hidden * v.mlp);
+        if tower > MAX_BASE_PARAMS {
+            return Err(("backbone.vision.depth", format!("the vision tower would hold {tower} weights")));
         }
         if !v.hidden.is_multiple_of(v.num_heads) || !v.head_dim().is_multiple_of(4) {
             return Err((

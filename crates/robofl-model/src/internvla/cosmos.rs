@@ -11,6 +11,8 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{activation, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::config::{at_most, MAX_BASE_PARAMS, MAX_LAYERS, MAX_SIZE};
+
 const GROUP_NORM_EPS: f64 = 1e-6;
 const GROUPS: usize = 32;
 /// 1/√2 rounded to bf16: the Haar tap upstream's tokenizer computes with.
@@ -55,6 +57,29 @@ impl CosmosConfig {
         if self.channels_mult.is_empty() || self.channels_mult.contains(&0) {
             return Err(("backbone.cosmos.channels_mult", "needs one positive multiplier per level".into()));
         }
+        let powers = [
+            ("backbone.cosmos.patch_size", self.patch_size),
+            ("backbone.cosmos.spatial_compression", self.spatial_compression),
+        ];
+        for (field, n) in sizes.into_iter().chain(powers) {
+            at_most(field, n, MAX_SIZE)?;
+        }
+        at_most("backbone.cosmos.num_res_blocks", self.num_res_blocks, MAX_LAYERS)?;
+        at_most("backbone.cosmos.channels_mult", self.channels_mult.len(), MAX_LAYERS)?;
+        let widest = self.channels_mult.iter().map(|m| (*m).min(MAX_SIZE) * self.channels).max().unwrap_or(0);
+        at_most("backbone.cosmos.channels", widest, MAX_SIZE)?;
+        // 3 × 3 convolutions, two per residual block, at each level's width.
+        let weights: f64 = self
+            .channels_mult
+            .iter()
+            .map(|m| ((self.channels * m) as f64).powi(2) * 9.0 * 2.0 * self.num_res_blocks as f64)
+            .sum();
+        if weights > MAX_BASE_PARAMS as f64 {
+            return Err((
+                "backbone.cosmos.channels",
+                format!("the encoder would hold ≈ {weights:.3e} weights"),
+            ));
+        }
         if !self.channels_mult.iter().all(|m| (self.channels * m).is_multiple_of(GROUPS)) {
             return Err((
                 "backbone.cosmos.channels",
@@ -67,7 +92,7 @@ impl CosmosConfig {
                 "patch_size and spatial_compression must be powers of 2".into(),
             ));
         }
-        if self.downsamples() > self.channels_mult.len() || self.spatial_compression < self.patch_size {
+        if self.spatial_compression < self.patch_size || self.downsamples() > self.channels_mult.len() {
             return Err((
                 "backbone.cosmos.spatial_compression",
                 "needs patch_size ≤ spatial_compression and at most one downsampling per level".into(),

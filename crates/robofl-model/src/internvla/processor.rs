@@ -60,6 +60,13 @@ impl ProcessorConfig {
         if self.image_size == 0 {
             return Err(("backbone.processor.image_size", "must be at least 1".into()));
         }
+        crate::config::at_most(
+            "backbone.processor.image_size",
+            self.image_size,
+            crate::config::MAX_IMAGE_SIZE,
+        )?;
+        let most_pixels = crate::config::MAX_IMAGE_SIZE * crate::config::MAX_IMAGE_SIZE;
+        crate::config::at_most("backbone.processor.max_pixels", self.max_pixels, most_pixels)?;
         if self.min_pixels == 0 || self.min_pixels > self.max_pixels {
             return Err((
                 "backbone.processor.min_pixels",
