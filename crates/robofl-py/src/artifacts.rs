@@ -170,8 +170,9 @@ pub fn resources<'py>(
     lora.rank = rank.unwrap_or(lora.rank);
     lora.alpha = alpha.unwrap_or(lora.alpha);
     lora.check(config.narrowest_adapted_width()).map_err(|e| robofl_error(format!("lora.{e}")))?;
-    if experts == 0 {
-        return Err(robofl_error("experts: at least 1"));
+    let most = robofl_run::limits::MAX_EXPERTS;
+    if experts == 0 || experts > most {
+        return Err(robofl_error(format!("experts: {experts} is not between 1 and {most}")));
     }
     let client_experts = client_experts.unwrap_or((experts / 2).max(1));
     if client_experts == 0 || client_experts > experts {

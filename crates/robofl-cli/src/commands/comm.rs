@@ -16,10 +16,10 @@ pub struct CommArgs {
     #[arg(long, default_value = "all")]
     method: String,
     /// E, server experts (= clients).
-    #[arg(long, default_value_t = 8, value_parser = super::flags::at_least_one)]
+    #[arg(long, default_value_t = 8, value_parser = super::flags::experts)]
     experts: usize,
     /// Experts per FedMoE client (at most E).
-    #[arg(long, default_value_t = 4, value_parser = super::flags::at_least_one)]
+    #[arg(long, default_value_t = 4, value_parser = super::flags::experts)]
     client_experts: usize,
     /// LoRA rank r (at most the narrowest adapted module's width).
     #[arg(long, default_value_t = 16, value_parser = super::flags::at_least_one)]

@@ -27,6 +27,11 @@ pub fn batch_size(s: &str) -> Result<usize, String> {
     between_one_and(s, robofl_run::limits::MAX_BATCH_SIZE)
 }
 
+/// Experts of one routed module ([`robofl_run::limits::MAX_EXPERTS`]).
+pub fn experts(s: &str) -> Result<usize, String> {
+    between_one_and(s, robofl_run::limits::MAX_EXPERTS)
+}
+
 /// A finite number greater than 0 (learning rates).
 pub fn positive_f64(s: &str) -> Result<f64, String> {
     let v: f64 = s.parse().map_err(|e: std::num::ParseFloatError| e.to_string())?;
@@ -95,6 +100,8 @@ mod tests {
             batch_size("0").is_err() && batch_size("4097").is_err() && batch_size("1000000000000").is_err()
         );
         assert_eq!(batch_size("4096"), Ok(4096));
+        assert!(experts("257").is_err() && experts("0").is_err());
+        assert_eq!(experts("256"), Ok(256));
         for bad in ["0", "-1e-3", "nan", "inf", "-inf", "lr"] {
             assert!(positive_f64(bad).is_err(), "{bad}");
             assert!(positive_f32(bad).is_err(), "{bad}");
