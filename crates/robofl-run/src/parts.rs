@@ -249,6 +249,14 @@ fn check_against(config: &RunConfig, model: &ModelConfig, clients: usize) -> Res
             model.name
         ));
     }
+    if config.methods.iter().any(|m| m.is_mosaic()) && clients > crate::limits::MAX_EXPERTS {
+        return bad(format!(
+            "manifest: {clients} clients of '{}' would be {clients} expert slots of MoSAIC's server MoE, more \
+             than {}",
+            config.manifest,
+            crate::limits::MAX_EXPERTS
+        ));
+    }
     let top_k = config.routing.top_k;
     for &method in &config.methods {
         let bank = match method {
@@ -263,4 +271,23 @@ fn check_against(config: &RunConfig, model: &ModelConfig, clients: usize) -> Res
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn more_clients_than_expert_slots_are_refused_for_mosaic_only() {
+        let model = ModelConfig::preset("tiny").expect("preset");
+        let mut config = RunConfig::embedded_default();
+        config.min_participants = 1;
+        let too_many = crate::limits::MAX_EXPERTS + 1;
+        let refused =
+            check_against(&config, &model, too_many).expect_err("the default runs MoSAIC").to_string();
+        assert!(refused.contains("manifest: 257 clients"), "{refused}");
+        assert!(check_against(&config, &model, crate::limits::MAX_EXPERTS).is_ok());
+        config.methods = vec![Method::FedAvg, Method::Centralized];
+        assert!(check_against(&config, &model, too_many).is_ok(), "FedAvg has no expert slots");
+    }
 }
