@@ -177,6 +177,8 @@ def test_conversion_accounting_and_artifacts(server_dir, tmp_path):
     assert meta["wire_bytes"] == len(download)
     with pytest.raises(robofl.RoboflError, match="lora.rank"):
         robofl.resources("tiny", METHOD, experts=4, rank=100000)
+    with pytest.raises(robofl.RoboflError, match="experts"):
+        robofl.resources("tiny", METHOD, experts=10**12, rank=4)
 
 
 def test_dropouts_the_quorum_and_resuming_after_a_crash(server_dir, tmp_path):
