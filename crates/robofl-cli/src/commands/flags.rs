@@ -12,9 +12,10 @@ pub fn at_least_one(s: &str) -> Result<usize, String> {
 
 /// A count from 1 to `max`.
 fn between_one_and(s: &str, max: usize) -> Result<usize, String> {
-    let n = at_least_one(s)?;
-    robofl_run::limits::at_most("the value", n, max).map_err(|_| format!("must be at most {max}"))?;
-    Ok(n)
+    match at_least_one(s)? {
+        n if n > max => Err(format!("must be at most {max}")),
+        n => Ok(n),
+    }
 }
 
 /// Episodes per task, recorded or evaluated ([`robofl_run::limits::MAX_EPISODES_PER_TASK`]).
