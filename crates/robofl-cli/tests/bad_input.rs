@@ -147,6 +147,23 @@ fn every_bad_config_value_is_refused_by_key_and_nothing_is_written() {
         &[&config_arg, "server_client_task_episodes"],
     );
     assert!(!out.exists(), "server_client_task_episodes on a dataset: the run directory was written");
+    // Turned robots are a study of the built-in suite: a dataset's actions are its own.
+    let config = dir.path().join("frames-on-dataset.toml");
+    let text = "action_frames = \"per-family\"\n".to_string()
+        + &tiny_federation(0, &["fedavg"], 1, "")
+        + "\n[dataset]\npath = \"/nonexistent\"\n";
+    std::fs::write(&config, text).unwrap();
+    let (config_arg, out_arg) = (config.display().to_string(), out.display().to_string());
+    refused(&["simulate", "--config", &config_arg, "--out", &out_arg], &[&config_arg, "action_frames"]);
+    assert!(!out.exists(), "action_frames on a dataset: the run directory was written");
+    let config = dir.path().join("frames-unknown.toml");
+    std::fs::write(
+        &config,
+        "action_frames = \"sideways\"\n".to_string() + &tiny_federation(0, &["fedavg"], 1, ""),
+    )
+    .unwrap();
+    let config_arg = config.display().to_string();
+    refused(&["simulate", "--config", &config_arg, "--out", &out_arg], &[&config_arg, "action_frames"]);
 }
 
 #[test]
@@ -175,6 +192,7 @@ fn every_bad_flag_is_refused_by_name() {
         (&["train", "--base", &none, "--out", &out, "--dropout", "1"], "--dropout"),
         (&["eval", "--base", &none, "--episodes", "0"], "--episodes"),
         (&["eval", "--base", &none, "--execute", "0"], "--execute"),
+        (&["eval", "--base", &none, "--action-frames", "sideways"], "--action-frames"),
         (&["comm", "--rank", "0"], "--rank"),
         (&["comm", "--rank", "5000"], "--rank"),
         (&["comm", "--experts", "0"], "--experts"),

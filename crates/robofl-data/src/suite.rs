@@ -25,7 +25,7 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-pub use crate::world::{Object, ObjectKind, World};
+pub use crate::world::{ActionFrame, Object, ObjectKind, World};
 
 /// Largest gripper displacement per step, in table units, for an action of magnitude 1.
 pub const MAX_STEP: f32 = 0.05;
@@ -58,6 +58,18 @@ pub enum Family {
 
 impl Family {
     pub const ALL: [Family; 4] = [Family::Reach, Family::Press, Family::Push, Family::PickPlace];
+
+    /// The frame this family's robot reads actions in when every family is recorded on its
+    /// own robot ([`TaskSuite::with_family_action_frames`]): each a quarter turn from the
+    /// last, reach on the table's axes.
+    pub fn own_action_frame(self) -> ActionFrame {
+        match self {
+            Family::Reach => ActionFrame::Table,
+            Family::Press => ActionFrame::QuarterTurn,
+            Family::Push => ActionFrame::HalfTurn,
+            Family::PickPlace => ActionFrame::ThreeQuarterTurn,
+        }
+    }
 
     pub fn name(self) -> &'static str {
         match self {
@@ -141,6 +153,9 @@ pub struct Task {
     pub family: Family,
     pub goal: Goal,
     pub instruction: String,
+    /// The frame the task's robot reads actions in.
+    #[serde(default)]
+    pub action_frame: ActionFrame,
 }
 
 /// The task list. Order is part of the fixture: task ids index it.
@@ -159,6 +174,7 @@ impl TaskSuite {
                 family: Family::Reach,
                 goal: Goal::Reach(color),
                 instruction: format!("reach the {} marker", color.name()),
+                action_frame: ActionFrame::Table,
             });
         }
         for color in Color::FOUR {
@@ -167,6 +183,7 @@ impl TaskSuite {
                 family: Family::Press,
                 goal: Goal::Press(color),
                 instruction: format!("press the {} button", color.name()),
+                action_frame: ActionFrame::Table,
             });
         }
         for color in [Color::Red, Color::Blue] {
@@ -176,6 +193,7 @@ impl TaskSuite {
                     family: Family::Push,
                     goal: Goal::Push(color, side),
                     instruction: format!("push the {} block to the {}", color.name(), side.name()),
+                    action_frame: ActionFrame::Table,
                 });
             }
         }
@@ -186,10 +204,29 @@ impl TaskSuite {
                     family: Family::PickPlace,
                     goal: Goal::PickPlace(color, side),
                     instruction: format!("put the {} block in the {} bin", color.name(), side.name()),
+                    action_frame: ActionFrame::Table,
                 });
             }
         }
         TaskSuite { tasks }
+    }
+
+    /// The same tasks with every family recorded on its own robot, whose action axes are
+    /// [`Family::own_action_frame`]: the families then ask different actions for the same
+    /// motion, so one family's adapter is wrong for another's tasks.
+    pub fn with_family_action_frames(mut self) -> Self {
+        for task in &mut self.tasks {
+            task.action_frame = task.family.own_action_frame();
+        }
+        self
+    }
+
+    /// The same tasks on robots that all read the table's axes.
+    pub fn with_table_action_frames(mut self) -> Self {
+        for task in &mut self.tasks {
+            task.action_frame = ActionFrame::Table;
+        }
+        self
     }
 
     pub fn len(&self) -> usize {
@@ -214,7 +251,7 @@ impl TaskSuite {
 
     /// A fresh episode of `task`, laid out from `seed` alone.
     pub fn reset(&self, task: TaskId, seed: u64) -> World {
-        World::new(self.tasks[task].goal, seed)
+        World::new(self.tasks[task].goal, seed).with_action_frame(self.tasks[task].action_frame)
     }
 }
 
@@ -292,6 +329,44 @@ mod tests {
                 assert!(w.succeeded, "expert failed {} seed {seed}: {w:?}", s.task(task).name);
             }
         }
+    }
+
+    #[test]
+    fn expert_solves_every_task_on_its_familys_turned_robot() {
+        let s = TaskSuite::builtin().with_family_action_frames();
+        for task in 0..s.len() {
+            assert_eq!(s.reset(task, 0).action_frame, s.task(task).family.own_action_frame());
+            for seed in 0..20 {
+                let w = run_expert(&s, task, seed);
+                assert!(w.succeeded, "expert failed {} seed {seed}: {w:?}", s.task(task).name);
+            }
+        }
+    }
+
+    #[test]
+    fn turned_robots_ask_the_same_motion_with_turned_actions() {
+        let table = TaskSuite::builtin();
+        let turned = table.clone().with_family_action_frames();
+        // press_red: the press robot's axes are a quarter turn from the table's.
+        let (a, b) = (table.reset(4, 3), turned.reset(4, 3));
+        let [x, y, grip] = a.expert_action();
+        assert_eq!(b.expert_action(), [y, -x, grip]);
+        let (mut a, mut b) = (a, b);
+        a.step([0.5, -0.25, -1.0]);
+        b.step([-0.25, -0.5, -1.0]);
+        assert_eq!(a.gripper, b.gripper);
+        // Hand check of the quarter turn: +x in the robot's frame is +y on the table.
+        assert_eq!(ActionFrame::QuarterTurn.to_table([1.0, 0.0]), [0.0, 1.0]);
+        assert_eq!(ActionFrame::ThreeQuarterTurn.to_table([1.0, 0.0]), [0.0, -1.0]);
+        for frame in [
+            ActionFrame::Table,
+            ActionFrame::QuarterTurn,
+            ActionFrame::HalfTurn,
+            ActionFrame::ThreeQuarterTurn,
+        ] {
+            assert_eq!(frame.from_table(frame.to_table([0.3, -0.7])), [0.3, -0.7], "{frame:?}");
+        }
+        assert!(turned.with_table_action_frames().tasks.iter().all(|t| t.action_frame == ActionFrame::Table));
     }
 
     #[test]

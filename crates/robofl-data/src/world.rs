@@ -43,6 +43,47 @@ pub struct World {
     pub succeeded: bool,
     /// Set when the episode can no longer succeed (a wrong button was pressed).
     pub failed: bool,
+    /// How this robot reads the planar part of an action (the suite's own axes unless the
+    /// task's family is recorded on a turned robot).
+    #[serde(default)]
+    pub action_frame: ActionFrame,
+}
+
+/// The axes a robot reads `(dx, dy)` in, turned from the table's by a multiple of a quarter
+/// turn counter-clockwise. Families recorded on differently mounted robots ask the same
+/// motion of the table with different actions — a heterogeneity a base pretrained on the
+/// table's axes does not know and each family's adapter has to learn.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionFrame {
+    /// The table's own axes.
+    #[default]
+    Table,
+    QuarterTurn,
+    HalfTurn,
+    ThreeQuarterTurn,
+}
+
+impl ActionFrame {
+    /// The table displacement asked for by a planar action given in this frame.
+    pub fn to_table(self, [x, y]: [f32; 2]) -> [f32; 2] {
+        match self {
+            ActionFrame::Table => [x, y],
+            ActionFrame::QuarterTurn => [-y, x],
+            ActionFrame::HalfTurn => [-x, -y],
+            ActionFrame::ThreeQuarterTurn => [y, -x],
+        }
+    }
+
+    /// The planar action in this frame that asks for table displacement `v`.
+    pub fn from_table(self, [x, y]: [f32; 2]) -> [f32; 2] {
+        match self {
+            ActionFrame::Table => [x, y],
+            ActionFrame::QuarterTurn => [y, -x],
+            ActionFrame::HalfTurn => [-x, -y],
+            ActionFrame::ThreeQuarterTurn => [-y, x],
+        }
+    }
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -108,9 +149,16 @@ impl World {
             steps: 0,
             succeeded: false,
             failed: false,
+            action_frame: ActionFrame::Table,
         };
         world.succeeded = world.goal_reached();
         world
+    }
+
+    /// The same episode on a robot that reads its actions in `frame`.
+    pub fn with_action_frame(mut self, frame: ActionFrame) -> World {
+        self.action_frame = frame;
+        self
     }
 
     fn block_index(&self, color: Color) -> usize {
@@ -177,7 +225,9 @@ impl World {
             return;
         }
         let clean = |v: f32| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 };
-        let (dx, dy) = (clean(action[0]) * MAX_STEP, clean(action[1]) * MAX_STEP);
+        // A quarter-turn keeps a clamped action inside the unit box, so clamping first is exact.
+        let [mx, my] = self.action_frame.to_table([clean(action[0]), clean(action[1])]);
+        let (dx, dy) = (mx * MAX_STEP, my * MAX_STEP);
         let close = action[2].is_finite() && action[2] > 0.0;
         let was_closed = self.closed;
         let old = self.gripper;
@@ -236,9 +286,16 @@ impl World {
         }
     }
 
-    /// The scripted expert's action for the current state. Stateless: it reads only the
-    /// world, so it can be queried from any state (and recovers from perturbations).
+    /// The scripted expert's action for the current state, in the robot's action frame.
+    /// Stateless: it reads only the world, so it can be queried from any state (and
+    /// recovers from perturbations).
     pub fn expert_action(&self) -> [f32; ACTION_DIM] {
+        let [x, y, grip] = self.expert_table_action();
+        let [fx, fy] = self.action_frame.from_table([x, y]);
+        [fx, fy, grip]
+    }
+
+    fn expert_table_action(&self) -> [f32; ACTION_DIM] {
         let toward = |target: [f32; 2]| -> [f32; 2] {
             [
                 ((target[0] - self.gripper[0]) / MAX_STEP).clamp(-1.0, 1.0),

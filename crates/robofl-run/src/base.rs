@@ -8,7 +8,6 @@ use burn::tensor::Device;
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::AdapterKind;
 use robofl_data::io::save_policy_io;
-use robofl_data::suite::TaskId;
 use robofl_model::checkpoint::{load_base, save_base, BASE_FILE};
 use robofl_model::optim::OptimConfig;
 use robofl_model::trainer::{fit, TrainConfig};
@@ -54,9 +53,8 @@ pub fn base_model(
         b.pretrain_steps, b.pretrain_noise
     )));
     let model_config = ModelConfig::load(&config.model)?;
-    let tasks: Vec<TaskId> = (0..corpus.task_names().len()).collect();
     let demos =
-        corpus.training(&tasks, b.pretrain_episodes, derive_seed(config.seed, "pretrain"), b.pretrain_noise);
+        corpus.pretraining(b.pretrain_episodes, derive_seed(config.seed, "pretrain"), b.pretrain_noise);
     let model = WorldActionModel::new(&model_config, &AdapterKind::None, config.seed, device)
         .with_scope(TrainScope::Full);
     let optim = OptimConfig {

@@ -16,6 +16,17 @@ use crate::RunError;
 const DEFAULT: &str = include_str!("../../../configs/simulate/builtin.toml");
 const DEFAULT_FILE: &str = "configs/simulate/builtin.toml";
 
+/// `action_frames`: which robots the built-in suite's families are recorded on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionFrames {
+    /// Every family on robots that read the table's axes.
+    #[default]
+    Table,
+    /// Every family on its own robot ([`robofl_data::Family::own_action_frame`]).
+    PerFamily,
+}
+
 /// `[base]`: the frozen base every method adapts.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -139,6 +150,12 @@ pub struct RunConfig {
     /// family to its owner's expert. Built-in suite only.
     #[serde(default)]
     pub server_client_task_episodes: usize,
+    /// A study knob, not the paper's protocol (`"table"`, the default, is the paper's):
+    /// `"per-family"` records every family on its own robot, whose action axes are turned
+    /// from the table's by a quarter turn per family (reach on the table's axes). The base
+    /// is still pretrained on the table's axes. Built-in suite only.
+    #[serde(default)]
+    pub action_frames: ActionFrames,
     /// Where this config came from (a file, or the embedded default), for errors.
     #[serde(skip)]
     pub origin: String,
@@ -268,6 +285,11 @@ impl RunConfig {
                      episodes; it is a study of the built-in suite only (set it to 0)",
                     self.server_client_task_episodes
                 ));
+            }
+            if self.action_frames != ActionFrames::Table {
+                return Err("action_frames: a dataset's actions are in its robot's own frame already; \
+                            \"per-family\" turns the built-in suite's robots only (leave it out)"
+                    .into());
             }
         }
         let f = &self.fedmoe;

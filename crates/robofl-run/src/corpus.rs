@@ -7,6 +7,7 @@ use robofl_data::suite::{TaskId, TaskSuite};
 use robofl_data::Demonstration;
 use robofl_model::ModelConfig;
 
+use crate::config::ActionFrames;
 use crate::{RunConfig, RunError};
 
 /// The task silos of a manifest, as task ids of the corpus.
@@ -64,7 +65,13 @@ pub enum Corpus {
 
 impl Corpus {
     pub fn load(config: &RunConfig, model: &ModelConfig) -> Result<Self, RunError> {
-        let Some(dataset) = &config.dataset else { return Ok(Corpus::Suite(TaskSuite::builtin())) };
+        let Some(dataset) = &config.dataset else {
+            let suite = match config.action_frames {
+                ActionFrames::Table => TaskSuite::builtin(),
+                ActionFrames::PerFamily => TaskSuite::builtin().with_family_action_frames(),
+            };
+            return Ok(Corpus::Suite(suite));
+        };
         let loaded = robofl_lerobot::load_demonstrations(dataset, &model.frame_spec_for_dataset(), None)?;
         let (mut train, mut held_out) = (Vec::new(), Vec::new());
         for task in 0..loaded.tasks.len() {
@@ -96,11 +103,65 @@ impl Corpus {
         }
     }
 
+    /// The base's pretraining corpus: as [`Corpus::training`], but the built-in suite's
+    /// episodes are recorded on robots that read the table's axes, whatever the run's
+    /// `action_frames` — the base comes from elsewhere than the federation's robots.
+    pub fn pretraining(&self, episodes: usize, seed: u64, noise: f32) -> Vec<Demonstration> {
+        let tasks: Vec<TaskId> = (0..self.task_names().len()).collect();
+        match self {
+            Corpus::Suite(suite) => collect_demonstrations(
+                &suite.clone().with_table_action_frames(),
+                &tasks,
+                episodes,
+                seed,
+                noise,
+            ),
+            Corpus::Dataset { .. } => self.training(&tasks, episodes, seed, noise),
+        }
+    }
+
     /// The data contract of a dataset; none for the built-in suite.
     pub fn io(&self) -> Option<&PolicyIo> {
         match self {
             Corpus::Suite(_) => None,
             Corpus::Dataset { io, .. } => Some(io),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use robofl_data::suite::ActionFrame;
+    use robofl_data::EpisodeFrames;
+
+    use super::*;
+
+    fn frames_of(demos: &[Demonstration]) -> Vec<ActionFrame> {
+        demos
+            .iter()
+            .map(|d| match &d.frames {
+                EpisodeFrames::Simulated(worlds) => worlds[0].action_frame,
+                EpisodeFrames::Recorded(_) => unreachable!("the suite records simulated episodes"),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn per_family_robots_record_the_federation_but_not_the_base() {
+        let mut config = RunConfig::embedded_default();
+        config.action_frames = ActionFrames::PerFamily;
+        let model = ModelConfig::load(&config.model).unwrap();
+        let corpus = Corpus::load(&config, &model).unwrap();
+        // Task 4 is press_red (quarter turn), task 8 push_red_left (half turn).
+        assert_eq!(
+            frames_of(&corpus.training(&[4, 8], 1, 3, 0.0)),
+            [ActionFrame::QuarterTurn, ActionFrame::HalfTurn]
+        );
+        let pretraining = corpus.pretraining(1, 3, 0.3);
+        assert_eq!(pretraining.len(), 16);
+        assert!(frames_of(&pretraining).iter().all(|f| *f == ActionFrame::Table));
+        config.action_frames = ActionFrames::Table;
+        let table = Corpus::load(&config, &model).unwrap();
+        assert!(frames_of(&table.training(&[4, 8], 1, 3, 0.0)).iter().all(|f| *f == ActionFrame::Table));
     }
 }

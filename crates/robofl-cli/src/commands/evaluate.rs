@@ -31,11 +31,24 @@ pub struct EvalArgs {
     execute: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// The robots the episodes run on: `table` (the suite's axes) or `per-family` (every
+    /// family on its own turned robot, as a run with `action_frames = "per-family"`).
+    #[arg(long, value_enum, default_value = "table")]
+    action_frames: ActionFramesFlag,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum ActionFramesFlag {
+    Table,
+    PerFamily,
 }
 
 pub fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { base, adapter, tasks, episodes, execute, seed } = args;
-    let suite = TaskSuite::builtin();
+    let EvalArgs { base, adapter, tasks, episodes, execute, seed, action_frames } = args;
+    let suite = match action_frames {
+        ActionFramesFlag::Table => TaskSuite::builtin(),
+        ActionFramesFlag::PerFamily => TaskSuite::builtin().with_family_action_frames(),
+    };
     let device = robofl_model::default_device();
     let mut model = checkpoint::load_base(&base.join(BASE_FILE), &device)?;
     let mut title = format!("closed-loop success, base {}", base.display());
