@@ -60,11 +60,11 @@ impl Family {
     pub const ALL: [Family; 4] = [Family::Reach, Family::Press, Family::Push, Family::PickPlace];
 
     /// The frame this family's robot reads actions in when every family is recorded on its
-    /// own robot ([`TaskSuite::with_family_action_frames`]): each a quarter turn from the
-    /// last, reach on the table's axes.
+    /// own robot ([`TaskSuite::with_family_action_frames`]): none on the table's axes the
+    /// base was pretrained on, so every family's adapter has its robot to learn.
     pub fn own_action_frame(self) -> ActionFrame {
         match self {
-            Family::Reach => ActionFrame::Table,
+            Family::Reach => ActionFrame::Mirrored,
             Family::Press => ActionFrame::QuarterTurn,
             Family::Push => ActionFrame::HalfTurn,
             Family::PickPlace => ActionFrame::ThreeQuarterTurn,

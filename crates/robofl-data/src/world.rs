@@ -49,10 +49,11 @@ pub struct World {
     pub action_frame: ActionFrame,
 }
 
-/// The axes a robot reads `(dx, dy)` in, turned from the table's by a multiple of a quarter
-/// turn counter-clockwise. Families recorded on differently mounted robots ask the same
-/// motion of the table with different actions — a heterogeneity a base pretrained on the
-/// table's axes does not know and each family's adapter has to learn.
+/// The axes a robot reads `(dx, dy)` in: the table's, turned from them by a multiple of a
+/// quarter turn counter-clockwise, or mirrored (x reversed). Families recorded on
+/// differently mounted robots ask the same motion of the table with different actions — a
+/// heterogeneity a base pretrained on the table's axes does not know and each family's
+/// adapter has to learn.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ActionFrame {
@@ -62,6 +63,8 @@ pub enum ActionFrame {
     QuarterTurn,
     HalfTurn,
     ThreeQuarterTurn,
+    /// The table's y axis, x reversed.
+    Mirrored,
 }
 
 impl ActionFrame {
@@ -72,6 +75,7 @@ impl ActionFrame {
             ActionFrame::QuarterTurn => [-y, x],
             ActionFrame::HalfTurn => [-x, -y],
             ActionFrame::ThreeQuarterTurn => [y, -x],
+            ActionFrame::Mirrored => [-x, y],
         }
     }
 
@@ -82,6 +86,7 @@ impl ActionFrame {
             ActionFrame::QuarterTurn => [y, -x],
             ActionFrame::HalfTurn => [-x, -y],
             ActionFrame::ThreeQuarterTurn => [-y, x],
+            ActionFrame::Mirrored => [-x, y],
         }
     }
 }
@@ -225,7 +230,8 @@ impl World {
             return;
         }
         let clean = |v: f32| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 };
-        // A quarter-turn keeps a clamped action inside the unit box, so clamping first is exact.
+        // A quarter turn or a mirror keeps a clamped action inside the unit box, so clamping
+        // first is exact.
         let [mx, my] = self.action_frame.to_table([clean(action[0]), clean(action[1])]);
         let (dx, dy) = (mx * MAX_STEP, my * MAX_STEP);
         let close = action[2].is_finite() && action[2] > 0.0;

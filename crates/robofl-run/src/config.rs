@@ -151,9 +151,9 @@ pub struct RunConfig {
     #[serde(default)]
     pub server_client_task_episodes: usize,
     /// A study knob, not the paper's protocol (`"table"`, the default, is the paper's):
-    /// `"per-family"` records every family on its own robot, whose action axes are turned
-    /// from the table's by a quarter turn per family (reach on the table's axes). The base
-    /// is still pretrained on the table's axes. Built-in suite only.
+    /// `"per-family"` records every family on its own robot, whose action axes differ from
+    /// the table's and from one another's ([`robofl_data::Family::own_action_frame`]). The
+    /// base is still pretrained on the table's axes. Built-in suite only.
     #[serde(default)]
     pub action_frames: ActionFrames,
     /// Where this config came from (a file, or the embedded default), for errors.

@@ -32,7 +32,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// The robots the episodes run on: `table` (the suite's axes) or `per-family` (every
-    /// family on its own turned robot, as a run with `action_frames = "per-family"`).
+    /// family on its own robot, axes mirrored or turned, as a run with
+    /// `action_frames = "per-family"`).
     #[arg(long, value_enum, default_value = "table")]
     action_frames: ActionFramesFlag,
 }
