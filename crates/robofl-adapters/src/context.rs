@@ -23,6 +23,27 @@ pub enum RouteIntervention {
     Expert(usize),
 }
 
+/// Which expert banks a probe's intervention applies to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InterventionScope {
+    /// Every bank of every path.
+    Every,
+    /// Every bank of one path.
+    Path(PathKind),
+    /// One bank alone (what one router's choice is worth, the others routing as usual).
+    Bank(ModulePath),
+}
+
+impl InterventionScope {
+    pub fn covers(self, module: ModulePath) -> bool {
+        match self {
+            InterventionScope::Every => true,
+            InterventionScope::Path(path) => path == module.path(),
+            InterventionScope::Bank(bank) => bank == module,
+        }
+    }
+}
+
 /// Dense (pre-top-k) router probabilities of one expert bank in one forward.
 #[derive(Clone, Debug)]
 pub struct RouteRecord {
@@ -48,9 +69,8 @@ pub struct ForwardContext {
     /// prefix is computed once per inference call.
     pub prefix_passes: usize,
     pub suffix_passes: usize,
-    /// Probes only: the intervention applied to the expert banks of one path (`None` as
-    /// the path: of every path).
-    pub intervention: Option<(Option<PathKind>, RouteIntervention)>,
+    /// Probes only: the intervention and the expert banks it applies to.
+    pub intervention: Option<(InterventionScope, RouteIntervention)>,
     /// Each sample's task evidence `(B, d_context)` for the routers that read it (set by
     /// the model before its expert banks run; `None`: the routers read their tokens only).
     pub route_evidence: Option<Tensor<2>>,
@@ -103,7 +123,7 @@ impl ForwardContext {
 
     /// The intervention that applies to an expert bank of `module`, if any.
     pub fn intervention_for(&self, module: ModulePath) -> Option<RouteIntervention> {
-        self.intervention.filter(|(path, _)| path.is_none_or(|p| p == module.path())).map(|(_, i)| i)
+        self.intervention.filter(|(scope, _)| scope.covers(module)).map(|(_, i)| i)
     }
 
     /// A uniform `[0, 1)` value from the forward's RNG (scrambling draws its permutations

@@ -356,11 +356,11 @@ fn probe_bank(d: &Device) -> (AdaptedLinear, Vec<AdaptedLinear>) {
 /// never the probabilities the router records.
 #[test]
 fn route_interventions_mix_the_experts_as_they_say() {
-    use robofl_adapters::{PathKind, RouteIntervention};
+    use robofl_adapters::{InterventionScope, PathKind, Projection, RouteIntervention};
     let d = Device::flex();
     let (bank, singles) = probe_bank(&d);
     let z = t3(&[0.5, -1.0, 2.0, 1.5, 0.25, -0.5, -0.2, 0.7, 0.1], [1, 3, 3], &d);
-    let run = |intervention: Option<(Option<PathKind>, RouteIntervention)>| {
+    let run = |intervention: Option<(InterventionScope, RouteIntervention)>| {
         let mut ctx = ForwardContext::eval();
         ctx.intervention = intervention;
         let h = values(bank.forward(z.clone(), &mut ctx));
@@ -371,20 +371,35 @@ fn route_interventions_mix_the_experts_as_they_say() {
     let single: Vec<Vec<f64>> =
         singles.iter().map(|s| wide(values(s.forward(z.clone(), &mut ForwardContext::eval())))).collect();
     for (e, alone) in single.iter().enumerate() {
-        let (h, p) = run(Some((Some(PathKind::Act), RouteIntervention::Expert(e))));
+        let (h, p) = run(Some((InterventionScope::Path(PathKind::Act), RouteIntervention::Expert(e))));
         assert_close(&h, alone, 1e-6);
         assert_close(&p, &wide(probs.clone()), 0.0);
+        let (h, _) = run(Some((InterventionScope::Bank(bank.path), RouteIntervention::Expert(e))));
+        assert_close(&h, alone, 1e-6);
     }
     // Uniform: the mean of the three single-expert outputs (the base is common).
     let mean: Vec<f64> =
         (0..single[0].len()).map(|i| single.iter().map(|s| s[i]).sum::<f64>() / 3.0).collect();
-    assert_close(&run(Some((None, RouteIntervention::Uniform))).0, &mean, 1e-6);
-    // An intervention on another path leaves this bank routed as usual.
-    assert_close(&run(Some((Some(PathKind::Und), RouteIntervention::Uniform))).0, &wide(routed), 0.0);
+    assert_close(&run(Some((InterventionScope::Every, RouteIntervention::Uniform))).0, &mean, 1e-6);
+    // An intervention on another path, or on another bank of this one, leaves this bank
+    // routed as usual.
+    let routed = wide(routed);
+    assert_close(
+        &run(Some((InterventionScope::Path(PathKind::Und), RouteIntervention::Uniform))).0,
+        &routed,
+        0.0,
+    );
+    let neighbour = ModulePath::layer(0, PathKind::Act, Projection::Down);
+    assert_ne!(neighbour, bank.path);
+    assert_close(
+        &run(Some((InterventionScope::Bank(neighbour), RouteIntervention::Uniform))).0,
+        &routed,
+        0.0,
+    );
     // Scrambled: each token mixes with the top-2 of a permutation of its own p; over many
     // draws each token meets several different mixes, all from its own probabilities.
     let mut ctx = ForwardContext::train(7);
-    ctx.intervention = Some((None, RouteIntervention::Scrambled));
+    ctx.intervention = Some((InterventionScope::Every, RouteIntervention::Scrambled));
     ctx.training = false;
     let mut outputs = std::collections::BTreeSet::new();
     for _ in 0..12 {

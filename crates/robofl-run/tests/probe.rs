@@ -9,8 +9,8 @@ use robofl_data::suite::{TaskSuite, ACTION_DIM};
 use robofl_model::batch::Batcher;
 use robofl_model::{ModelConfig, WorldActionModel};
 use robofl_run::probe::{
-    coupling_probes, expert_fit, probe_frame_tags, probe_frames, routing_profile, shade, usage_heatmap,
-    FrameTag, Layout, Owner, PHASE_BINS,
+    coupling_probes, expert_fit, probe_frame_tags, probe_frames, router_stakes, routing_profile, shade,
+    usage_heatmap, FrameTag, Layout, Owner, PHASE_BINS,
 };
 
 type Probed = (WorldActionModel, Batcher, Vec<Owner<robofl_data::TrainingFrame>>, Vec<Vec<FrameTag>>);
@@ -61,6 +61,23 @@ fn identical_experts_make_routing_interventions_inert_but_not_instructions() {
         for f in forced {
             assert!((f - routed).abs() < 1e-5, "forced {f} vs routed {routed}");
         }
+    }
+    // ... and no router's choice is worth anything to either family.
+    let routers: Vec<ModulePath> =
+        ["layers.0.act.mlp.up_proj", "layers.1.act.self_attn.o_proj", "state_proj"]
+            .iter()
+            .map(|m| m.parse().unwrap())
+            .collect();
+    let stakes = router_stakes(&model, &batcher, &owners, &routers, 3, 4, 0);
+    assert_eq!(stakes.families, ["reach", "press"]);
+    assert_eq!(
+        (stakes.owner_index.as_slice(), stakes.slots.as_slice()),
+        ([0, 1].as_slice(), [0, 1].as_slice())
+    );
+    assert_eq!(stakes.owner_advantage.len(), 3);
+    for (router, row) in &stakes.owner_advantage {
+        assert_eq!(row.len(), 2, "{router}");
+        assert!(row.iter().all(|a| a.abs() < 1e-5), "{router}: {row:?}");
     }
 }
 

@@ -10,9 +10,9 @@ use robofl_adapters::{ModulePath, PathKind};
 use robofl_data::atomic_file::write_atomically;
 use robofl_federation::method::Method;
 use robofl_run::probe::{
-    coupling_probes, expert_fit, fard_reliability, moe_model, routing_profile, usage_heatmap, Coupling,
-    ExpertFit, OwnerAffinity, OwnerRouting, ProbedRun, RoutingProfile, ServerObjective, PHASE_BINS,
-    TIME_BINS,
+    coupling_probes, expert_fit, fard_reliability, moe_model, router_stakes, routing_profile, usage_heatmap,
+    Coupling, ExpertFit, OwnerAffinity, OwnerRouting, ProbedRun, RouterStakes, RoutingProfile,
+    ServerObjective, PHASE_BINS, TIME_BINS,
 };
 
 /// Probe a run directory's server MoE routing: expert usage by task owner per layer and
@@ -65,6 +65,15 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         let model = moe_model(&run.base, &moe)?;
         let profile = routing_profile(&model, &batcher, &owners, &tags, BATCH, seed("probe/routing"));
         let fit = expert_fit(&model, &batcher, &owners, profile.experts, BATCH, seed("probe/fit"));
+        let stakes = router_stakes(
+            &model,
+            &batcher,
+            &owners,
+            &action_path_routers(&profile),
+            profile.experts,
+            BATCH,
+            seed("probe/stakes"),
+        );
         let coupling = coupling_probes(
             &model,
             &batcher,
@@ -88,7 +97,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
             };
             rounds.push((round, reliability, pcea));
         }
-        let _ = write!(report, "{}", routing_markdown(method, last, &profile));
+        let _ = write!(report, "{}", routing_markdown(method, last, &profile, &stakes));
         let objective = fit.server_objective(&run.server_episodes());
         let _ = write!(report, "{}", fit_markdown(&fit));
         let _ = write!(report, "{}", objective_markdown(objective.as_ref()));
@@ -100,6 +109,8 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
             serde_json::json!({
                 "round": last,
                 "routing": profile,
+                "router_stakes": stakes,
+                "stake_weighted_owner_share": stakes.weighted_owner_share(&profile),
                 "expert_fit": fit,
                 "server_objective": objective,
                 "coupling": coupling,
@@ -137,7 +148,16 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
     Ok(())
 }
 
-fn routing_markdown(method: &str, round: usize, p: &RoutingProfile) -> String {
+/// The routers of the action path (its layers' projections and the state projection).
+fn action_path_routers(p: &RoutingProfile) -> Vec<ModulePath> {
+    p.modules
+        .keys()
+        .filter_map(|m| m.parse::<ModulePath>().ok())
+        .filter(|m| m.path() == PathKind::Act)
+        .collect()
+}
+
+fn routing_markdown(method: &str, round: usize, p: &RoutingProfile, stakes: &RouterStakes) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "\n## {method}, round {round}: routing by owner\n");
     let _ = writeln!(
@@ -163,16 +183,39 @@ fn routing_markdown(method: &str, round: usize, p: &RoutingProfile) -> String {
             affinity_cells(p.owner_affinity(group))
         );
     }
-    let _ = writeln!(out, "\nThe action path's routers one by one (same columns):\n");
-    let _ = writeln!(out, "| router | entropy | owner top-1 | owner prob | owner majority |");
-    let _ = writeln!(out, "|---|---|---|---|---|");
-    for (module, rows) in &p.modules {
-        let on_action_path = module.parse::<ModulePath>().is_ok_and(|m| m.path() == PathKind::Act);
-        if on_action_path {
-            let cells = affinity_cells(p.module_owner_affinity(module));
-            let _ = writeln!(out, "| {module} | {:.3} | {cells} |", mean_entropy(rows));
-        }
+    let _ = writeln!(
+        out,
+        "\nThe action path's routers one by one (same columns), and what each router's choice is \
+         worth (owner advantage: a family's action loss with this router alone sending every token \
+         to another expert, mean over them, minus with it alone on the owner's expert; mean over \
+         the families):\n"
+    );
+    let _ =
+        writeln!(out, "| router | entropy | owner top-1 | owner prob | owner majority | owner advantage |");
+    let _ = writeln!(out, "|---|---|---|---|---|---|");
+    for module in action_path_routers(p).iter().map(ModulePath::to_string) {
+        let Some(rows) = p.modules.get(&module) else { continue };
+        let cells = affinity_cells(p.module_owner_affinity(&module));
+        let advantage = stakes.mean_advantage(&module).map_or("—".to_string(), |a| format!("{a:.4}"));
+        let _ = writeln!(out, "| {module} | {:.3} | {cells} | {advantage} |", mean_entropy(rows));
     }
+    let share = stakes.weighted_owner_share(p);
+    let shown = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.3}"));
+    let by_family: Vec<String> = stakes
+        .families
+        .iter()
+        .zip(&share.by_family)
+        .map(|(name, v)| format!("{name} {}", shown(*v)))
+        .collect();
+    let majorities = share.by_family.iter().filter(|v| v.is_some_and(|v| v > 0.5)).count();
+    let _ = writeln!(
+        out,
+        "\nOwner top-1 of the action path weighted by the owner advantage (routers and families \
+         where it is positive): {} overall; {}; a weighted majority for {majorities}/{} families.",
+        shown(share.overall),
+        by_family.join(", "),
+        stakes.families.len()
+    );
     let _ = writeln!(
         out,
         "\nWhat the top-1 choice depends on, over the clients' families' tokens: the share of its \

@@ -9,7 +9,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use robofl_adapters::fard::teacher_and_reliability;
 use robofl_adapters::init::derive_seed;
-use robofl_adapters::{ForwardContext, PathKind, RouteIntervention};
+use robofl_adapters::{ForwardContext, InterventionScope, PathKind, RouteIntervention};
 use robofl_data::TrainingFrame;
 use robofl_model::batch::Batcher;
 use robofl_model::flow_matching;
@@ -55,7 +55,7 @@ fn sample_recorded(
 ) -> Sampled {
     let mut ctx = ForwardContext::train(seed);
     ctx.training = false;
-    ctx.intervention = intervention.map(|i| (Some(PathKind::Act), i));
+    ctx.intervention = intervention.map(|i| (InterventionScope::Path(PathKind::Act), i));
     let prefix = model.encode_prefix(obs, &mut ctx);
     let in_prefix = ctx.routes.len();
     let b = obs.batch;

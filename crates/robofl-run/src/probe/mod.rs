@@ -20,7 +20,7 @@ use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use robofl_adapters::init::derive_seed;
-use robofl_adapters::{tensor_store, ForwardContext, ModulePath, RouteIntervention};
+use robofl_adapters::{tensor_store, ForwardContext, InterventionScope, ModulePath, RouteIntervention};
 use robofl_data::frames::FrameSpec;
 use robofl_data::{Demonstration, TrainingFrame};
 use robofl_federation::moe_checkpoint::MoeCheckpoint;
@@ -47,6 +47,7 @@ mod dependence;
 mod heatmap;
 mod objective;
 mod owner;
+mod stakes;
 pub use coupling::{coupling_probes, fard_reliability, Coupling};
 pub use dependence::{
     phase_bin, time_bin, Contingency, DependenceAccumulator, RoutingDependence, TokenFactors, PHASE_BINS,
@@ -56,6 +57,7 @@ pub use heatmap::{shade, usage_heatmap, Layout};
 pub use objective::ServerObjective;
 pub use owner::{owner_affinity, OwnerAffinity, OwnerRouting};
 use owner::{top_expert, Accumulator};
+pub use stakes::{router_stakes, RouterStakes, StakeWeightedOwnerShare};
 
 /// One probed owner: its name, its expert slot (`None`: a server task) and its episodes or
 /// frames.
@@ -157,7 +159,7 @@ fn host_probabilities(probs: &Tensor<3>) -> Vec<f32> {
 }
 
 /// One probe batch at seeded flow times: the batch, `t`, `x_t` and the target velocity.
-struct FlowBatch {
+pub(super) struct FlowBatch {
     batch: TrainingBatch,
     t: Vec<f32>,
     x_t: Tensor<3>,
@@ -166,7 +168,7 @@ struct FlowBatch {
 
 /// `frames` in batches of `batch_size`, flow times and noise drawn from `seed`: the same
 /// seed gives the same batches, so interventions compare like with like.
-fn flow_batches(
+pub(super) fn flow_batches(
     model: &WorldActionModel,
     batcher: &Batcher,
     frames: &[TrainingFrame],
@@ -190,6 +192,25 @@ fn flow_batches(
             FlowBatch { batch, t, x_t, target }
         })
         .collect()
+}
+
+/// Mean action loss of `model` over `batches` (weighted by batch size) under `intervention`.
+pub(super) fn action_loss(
+    model: &WorldActionModel,
+    batches: &[FlowBatch],
+    intervention: Option<(InterventionScope, RouteIntervention)>,
+) -> f64 {
+    let (mut sum, mut n) = (0.0, 0.0);
+    for fb in batches {
+        let mut ctx = ForwardContext::eval();
+        ctx.intervention = intervention;
+        let pred = model.forward(&fb.batch.obs, fb.x_t.clone(), &fb.t, &mut ctx);
+        let mse = flow_matching::masked_mse(pred.velocity, fb.target.clone(), fb.batch.action_mask.clone());
+        let b = fb.t.len() as f64;
+        sum += mse.into_scalar::<f32>() as f64 * b;
+        n += b;
+    }
+    sum / f64::max(n, 1.0)
 }
 
 /// Expert usage of `model` (carrying expert banks) on each owner's frames, in batches of
@@ -309,18 +330,7 @@ pub fn expert_fit(
     seed: u64,
 ) -> ExpertFit {
     let loss = |batches: &[FlowBatch], intervention: Option<RouteIntervention>| {
-        let (mut sum, mut n) = (0.0, 0.0);
-        for fb in batches {
-            let mut ctx = ForwardContext::eval();
-            ctx.intervention = intervention.map(|i| (None, i));
-            let pred = model.forward(&fb.batch.obs, fb.x_t.clone(), &fb.t, &mut ctx);
-            let mse =
-                flow_matching::masked_mse(pred.velocity, fb.target.clone(), fb.batch.action_mask.clone());
-            let b = fb.t.len() as f64;
-            sum += mse.into_scalar::<f32>() as f64 * b;
-            n += b;
-        }
-        sum / f64::max(n, 1.0)
+        action_loss(model, batches, intervention.map(|i| (InterventionScope::Every, i)))
     };
     let mut fit = ExpertFit {
         owners: owners.iter().map(|(n, _, _)| n.clone()).collect(),
