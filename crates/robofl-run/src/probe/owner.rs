@@ -104,13 +104,15 @@ pub(crate) fn top_expert(row: &[f32]) -> usize {
     (0..row.len()).fold(0, |best, j| if row[j] > row[best] { j } else { best })
 }
 
+/// A one-token routing whose usage equals its top-1 shares (the probes' unit tests).
+#[cfg(test)]
+pub(crate) fn routing(top1: Vec<f64>) -> OwnerRouting {
+    OwnerRouting { usage: top1.clone(), top1, entropy: 0.0, tokens: 1 }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn routing(top1: Vec<f64>) -> OwnerRouting {
-        OwnerRouting { usage: top1.clone(), top1, entropy: 0.0, tokens: 1 }
-    }
 
     #[test]
     fn affinity_counts_only_owners_with_a_slot_and_their_majorities() {

@@ -118,11 +118,7 @@ impl RouterStakes {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::probe::OwnerRouting;
-
-    fn routing(top1: Vec<f64>) -> OwnerRouting {
-        OwnerRouting { usage: top1.clone(), top1, entropy: 0.0, tokens: 1 }
-    }
+    use crate::probe::owner::routing;
 
     #[test]
     fn owner_share_is_weighted_by_positive_advantages_only() {
