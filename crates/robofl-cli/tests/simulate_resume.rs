@@ -101,12 +101,22 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
         "| scrambled-action-router |",
         "| 3 |",
         "PCEA's per-module weights",
+        "| owner advantage |",
+        "weighted by the owner advantage",
     ] {
         assert!(report.contains(row), "no '{row}' in {report}");
     }
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(report_dir.join("probe.json")).unwrap()).unwrap();
     assert_eq!(json["mosaic-fard-pcea"]["rounds"].as_array().unwrap().len(), 3, "one entry per round");
+    // Every action-path router is priced for every client family.
+    let stakes = &json["mosaic-fard-pcea"]["router_stakes"];
+    let families = stakes["families"].as_array().unwrap().len();
+    assert!(families > 0, "{stakes}");
+    let advantage = stakes["owner_advantage"].as_object().unwrap();
+    assert!(advantage.contains_key("state_proj") && advantage.contains_key("layers.1.act.self_attn.o_proj"));
+    assert!(advantage.keys().all(|router| router == "state_proj" || router.contains(".act.")), "{stakes}");
+    assert!(advantage.values().all(|row| row.as_array().unwrap().len() == families), "{stakes}");
     let png = image::open(report_dir.join("routing_mosaic-fard-pcea.png")).unwrap();
     assert!(png.width() > 0 && png.height() > 0);
     assert!(std::fs::read_to_string(report_dir.join("probe.md"))
