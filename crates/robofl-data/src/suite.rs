@@ -358,11 +358,14 @@ mod tests {
         // Hand check of the quarter turn: +x in the robot's frame is +y on the table.
         assert_eq!(ActionFrame::QuarterTurn.to_table([1.0, 0.0]), [0.0, 1.0]);
         assert_eq!(ActionFrame::ThreeQuarterTurn.to_table([1.0, 0.0]), [0.0, -1.0]);
+        // ... and of the mirror: x reversed, y kept.
+        assert_eq!(ActionFrame::Mirrored.to_table([1.0, 0.5]), [-1.0, 0.5]);
         for frame in [
             ActionFrame::Table,
             ActionFrame::QuarterTurn,
             ActionFrame::HalfTurn,
             ActionFrame::ThreeQuarterTurn,
+            ActionFrame::Mirrored,
         ] {
             assert_eq!(frame.from_table(frame.to_table([0.3, -0.7])), [0.3, -0.7], "{frame:?}");
         }
