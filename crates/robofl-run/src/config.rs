@@ -27,6 +27,16 @@ pub enum ActionFrames {
     PerFamily,
 }
 
+impl ActionFrames {
+    /// The built-in suite on these robots.
+    pub fn builtin_suite(self) -> robofl_data::TaskSuite {
+        match self {
+            ActionFrames::Table => robofl_data::TaskSuite::builtin(),
+            ActionFrames::PerFamily => robofl_data::TaskSuite::builtin().with_family_action_frames(),
+        }
+    }
+}
+
 /// `[base]`: the frozen base every method adapts.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

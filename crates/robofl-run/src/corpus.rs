@@ -7,7 +7,6 @@ use robofl_data::suite::{TaskId, TaskSuite};
 use robofl_data::Demonstration;
 use robofl_model::ModelConfig;
 
-use crate::config::ActionFrames;
 use crate::{RunConfig, RunError};
 
 /// The task silos of a manifest, as task ids of the corpus.
@@ -66,11 +65,7 @@ pub enum Corpus {
 impl Corpus {
     pub fn load(config: &RunConfig, model: &ModelConfig) -> Result<Self, RunError> {
         let Some(dataset) = &config.dataset else {
-            let suite = match config.action_frames {
-                ActionFrames::Table => TaskSuite::builtin(),
-                ActionFrames::PerFamily => TaskSuite::builtin().with_family_action_frames(),
-            };
-            return Ok(Corpus::Suite(suite));
+            return Ok(Corpus::Suite(config.action_frames.builtin_suite()));
         };
         let loaded = robofl_lerobot::load_demonstrations(dataset, &model.frame_spec_for_dataset(), None)?;
         let (mut train, mut held_out) = (Vec::new(), Vec::new());
@@ -135,6 +130,7 @@ mod tests {
     use robofl_data::EpisodeFrames;
 
     use super::*;
+    use crate::config::ActionFrames;
 
     fn frames_of(demos: &[Demonstration]) -> Vec<ActionFrame> {
         demos

@@ -9,6 +9,7 @@ use robofl_data::suite::{TaskSuite, ACTION_DIM};
 use robofl_model::batch::Batcher;
 use robofl_model::checkpoint::{self, ADAPTER_FILE, BASE_FILE};
 use robofl_model::policy::{self, EvalConfig, TaskResult};
+use robofl_run::config::ActionFrames;
 
 use super::{flags, select_tasks};
 
@@ -47,9 +48,10 @@ enum ActionFramesFlag {
 pub fn eval(args: EvalArgs) -> Result<()> {
     let EvalArgs { base, adapter, tasks, episodes, execute, seed, action_frames } = args;
     let suite = match action_frames {
-        ActionFramesFlag::Table => TaskSuite::builtin(),
-        ActionFramesFlag::PerFamily => TaskSuite::builtin().with_family_action_frames(),
-    };
+        ActionFramesFlag::Table => ActionFrames::Table,
+        ActionFramesFlag::PerFamily => ActionFrames::PerFamily,
+    }
+    .builtin_suite();
     let device = robofl_model::default_device();
     let mut model = checkpoint::load_base(&base.join(BASE_FILE), &device)?;
     let mut title = format!("closed-loop success, base {}", base.display());
