@@ -38,6 +38,22 @@ h = z @ W0.T + gamma * sum(pi[:, e:e+1] * (z @ A[e].T @ B[e].T) for e in range(3
 print("routed_probs", probs.tolist())
 print("routed_h", h.tolist())
 
+# --- Router exploration: straight-through Gumbel-softmax top-1 (Jang et al., 2017) ------
+# forward: one-hot of argmax(ln p + g); backward: the gradient of y = softmax((ln p + g)/T)
+logits = np.array([[0.3, -0.2, 0.9, 0.1], [1.2, 0.4, -0.5, 0.0]])
+g = np.array([[0.5, 1.4, -0.3, 0.2], [-0.6, 0.1, 0.4, 0.1]])
+T = 0.5
+c = np.array([[1.0, -0.5, 2.0, 0.3], [-1.0, 0.7, 0.2, 1.5]])   # L = sum(weights * c)
+p = np.exp(logits - logits.max(1, keepdims=True)); p /= p.sum(1, keepdims=True)
+s = (np.log(p) + g) / T
+y = np.exp(s - s.max(1, keepdims=True)); y /= y.sum(1, keepdims=True)
+hard = np.eye(4)[np.argmax(y, 1)]
+dL_ds = y * (c - (y * c).sum(1, keepdims=True))                  # softmax Jacobian
+dL_dlnp = dL_ds / T
+dL_dlogits = dL_dlnp - p * dL_dlnp.sum(1, keepdims=True)           # through ln softmax
+print("sampled_top1_hard", hard.tolist())
+print("sampled_top1_grad", dL_dlogits.tolist())
+
 # --- Flow matching ------------------------------------------------------------------------
 a = np.array([[[0.5, -0.5], [1.0, 0.0]]])                       # (B=1, H=2, A=2)
 eps = np.array([[[0.1, 0.2], [-0.3, 0.4]]])

@@ -4,6 +4,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 use crate::module_path::{ModulePath, PathKind};
 
@@ -44,6 +45,22 @@ impl InterventionScope {
     }
 }
 
+/// How a training forward mixes each expert bank's experts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ExpertMixing {
+    /// With π, the router's renormalised top-k weights (the paper).
+    #[default]
+    Routed,
+    /// Router exploration (a study knob outside the paper): every token is served by one
+    /// expert drawn from its router's dense `p` (Gumbel-max, so `e ~ Categorical(p)`),
+    /// and the router learns through the straight-through gradient of the Gumbel-softmax
+    /// sample at `temperature` ([`crate::router::sampled_top1`]). Each expert is then
+    /// judged on the tokens it serves alone, not through a blend, and a slot that holds
+    /// little probability still serves some tokens.
+    SampledTop1 { temperature: f32 },
+}
+
 /// Dense (pre-top-k) router probabilities of one expert bank in one forward.
 #[derive(Clone, Debug)]
 pub struct RouteRecord {
@@ -74,6 +91,9 @@ pub struct ForwardContext {
     /// Each sample's task evidence `(B, d_context)` for the routers that read it (set by
     /// the model before its expert banks run; `None`: the routers read their tokens only).
     pub route_evidence: Option<Tensor<2>>,
+    /// How the experts are mixed in training (outside training, and under a probe's
+    /// intervention, the routers' π or the intervention mix them).
+    pub mixing: ExpertMixing,
 }
 
 impl ForwardContext {
@@ -103,6 +123,7 @@ impl ForwardContext {
             suffix_passes: 0,
             intervention: None,
             route_evidence: None,
+            mixing: ExpertMixing::Routed,
         }
     }
 
@@ -130,6 +151,22 @@ impl ForwardContext {
     /// from it).
     pub fn uniform_draw(&mut self) -> f32 {
         self.rng.gen::<f32>()
+    }
+
+    /// The temperature of [`ExpertMixing::SampledTop1`] when this forward trains with it.
+    pub fn sampling_temperature(&self) -> Option<f32> {
+        match self.mixing {
+            ExpertMixing::SampledTop1 { temperature } if self.training => Some(temperature),
+            _ => None,
+        }
+    }
+
+    /// Standard Gumbel noise `−ln(−ln u)`, `u ~ U(0, 1)` open, from the forward's RNG.
+    pub fn gumbel_noise(&mut self, shape: [usize; 2], device: &Device) -> Tensor<2> {
+        let n = shape[0] * shape[1];
+        let noise: Vec<f32> =
+            (0..n).map(|_| -(-self.rng.gen_range(f32::MIN_POSITIVE..1.0f32).ln()).ln()).collect();
+        Tensor::from_data(TensorData::new(noise, shape), device)
     }
 
     pub fn record_route(

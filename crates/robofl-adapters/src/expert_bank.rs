@@ -13,7 +13,7 @@ use crate::{
     init,
     lora::LoraConfig,
     module_path::ModulePath,
-    router::{top_k_gated, Router, RouterOutput, RoutingConfig},
+    router::{sampled_top1, top_k_gated, Router, RouterOutput, RoutingConfig},
 };
 
 #[derive(Module, Debug)]
@@ -58,7 +58,8 @@ impl ExpertBank {
     /// `(γ Σ_e π_e B_e A_e dropout(z), route)` for rows `z: (N, d_in)` (and their task
     /// evidence `(N, d_context)`, which a router with a context weight reads); the route holds
     /// the dense router probabilities and which experts each row used. A probe's
-    /// intervention on `module`'s path replaces π (never the recorded probabilities).
+    /// intervention on `module`'s path replaces π (never the recorded probabilities), and
+    /// so does training under [`crate::ExpertMixing::SampledTop1`].
     pub fn delta(
         &self,
         z: Tensor<2>,
@@ -73,6 +74,9 @@ impl ExpertBank {
         if let Some(intervention) = ctx.intervention_for(module) {
             let (weights, active) = intervened_weights(&route.probs, intervention, self.router.top_k, ctx);
             (route.weights, route.active) = (weights, active);
+        } else if let Some(temperature) = ctx.sampling_temperature() {
+            let noise = ctx.gumbel_noise([n, e], &z.device());
+            (route.weights, route.active) = sampled_top1(route.probs.clone(), noise, temperature);
         }
         let z = ctx.dropout(z, self.dropout);
         // 1. every expert's A at once: (N, d_in) x (d_in, E·r) -> (N, E, r)

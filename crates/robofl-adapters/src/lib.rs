@@ -27,7 +27,7 @@ pub mod router;
 pub mod tensor_store;
 
 pub use adapted_linear::{AdaptedLinear, AdapterKind, AdapterKindError};
-pub use context::{ForwardContext, InterventionScope, RouteIntervention, RouteRecord};
+pub use context::{ExpertMixing, ForwardContext, InterventionScope, RouteIntervention, RouteRecord};
 pub use dense::Dense;
 pub use expert_bank::ExpertBank;
 pub use lora::{Lora, LoraConfig, LoraConfigError};

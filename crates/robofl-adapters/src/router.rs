@@ -165,6 +165,20 @@ pub fn top_k_gated(probs: Tensor<2>, k: usize) -> (Tensor<2>, Tensor<2>) {
     (renormalized(probs * mask.clone()), mask)
 }
 
+/// `(weights, one-hot)` of [`crate::ExpertMixing::SampledTop1`] from dense `probs: (N, E)`
+/// and standard Gumbel noise `g` of the same shape: the soft sample
+/// `y = softmax((ln p + g) / T)`, the hard sample `h = onehot(argmax y)` (at any `T`,
+/// `argmax(ln p + g) ~ Categorical(p)`), and `weights = h + (y − stop_gradient(y))`:
+/// the forward mixes with `h` alone, the backward differentiates `y` (Jang, Gu & Poole,
+/// 2017, straight-through Gumbel-softmax).
+pub fn sampled_top1(probs: Tensor<2>, gumbel: Tensor<2>, temperature: f32) -> (Tensor<2>, Tensor<2>) {
+    let dims = probs.dims();
+    let perturbed = probs.clamp_min(f32::MIN_POSITIVE).log() + gumbel;
+    let soft = activation::softmax(perturbed.div_scalar(temperature), 1);
+    let hard = mask_at(top_indices(&soft, 1), dims, &soft.device());
+    (hard.clone() + (soft.clone() - soft.detach()), hard)
+}
+
 /// π alone of [`top_k_gated`].
 pub fn top_k_renormalized(probs: Tensor<2>, k: usize) -> Tensor<2> {
     top_k_gated(probs, k).0

@@ -7,10 +7,10 @@ use common::{assert_close, values};
 
 use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};
-use robofl_adapters::router::{dual_gated, initial_gate_logit, top_k_renormalized};
+use robofl_adapters::router::{dual_gated, initial_gate_logit, sampled_top1, top_k_renormalized};
 use robofl_adapters::{
-    tensor_store, AdaptedLinear, AdapterKind, ForwardContext, Gating, HostTensor, LoraConfig, ModulePath,
-    TensorMap,
+    tensor_store, AdaptedLinear, AdapterKind, ExpertMixing, ForwardContext, Gating, HostTensor, LoraConfig,
+    ModulePath, TensorMap,
 };
 
 fn t2(v: &[f32], shape: [usize; 2], d: &Device) -> Tensor<2> {
@@ -102,6 +102,38 @@ fn dual_gate_matches_reference() {
             -0.003430261852344074,
             -0.3076604599971944,
             -0.0025412004722724646,
+        ],
+        1e-5,
+    );
+}
+
+/// Router exploration's straight-through Gumbel-softmax against `equations.py`
+/// (`sampled_top1_*`): the forward mixes with the one-hot of `argmax(ln p + g)`, the
+/// backward is the soft sample's at `T = 0.5`.
+#[test]
+fn sampled_top1_matches_reference() {
+    let d = Device::flex().autodiff();
+    let logits = t2(&[0.3, -0.2, 0.9, 0.1, 1.2, 0.4, -0.5, 0.0], [2, 4], &d).require_grad();
+    let noise = t2(&[0.5, 1.4, -0.3, 0.2, -0.6, 0.1, 0.4, 0.1], [2, 4], &d);
+    let costs = t2(&[1.0, -0.5, 2.0, 0.3, -1.0, 0.7, 0.2, 1.5], [2, 4], &d);
+    let probs = burn::tensor::activation::softmax(logits.clone(), 1);
+    let (weights, hard) = sampled_top1(probs, noise, 0.5);
+    let one_hot = [0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0];
+    assert_close(&values(hard), &one_hot, 0.0);
+    assert_close(&values(weights.clone()), &one_hot, 1e-7);
+    let grads = (weights * costs).sum().backward();
+    let grad = logits.grad(&grads).expect("the router is trainable");
+    assert_close(
+        &values(grad),
+        &[
+            0.3218471133578894,
+            -0.8496235039114097,
+            0.5301687408592841,
+            -0.0023923503057637126,
+            -0.8808237575340839,
+            0.4228817796585003,
+            0.026023071199855485,
+            0.43191890667572813,
         ],
         1e-5,
     );
@@ -407,4 +439,63 @@ fn route_interventions_mix_the_experts_as_they_say() {
         outputs.insert(h.iter().map(|v| (v * 1e6).round() as i64).collect::<Vec<_>>());
     }
     assert!(outputs.len() > 1, "scrambling draws different permutations");
+}
+
+/// Under router exploration a training forward serves every token with one expert alone,
+/// drawn from the router's own `p` (Gumbel-max); an evaluation forward, or a probe's
+/// intervention, ignores the setting.
+#[test]
+fn router_exploration_serves_each_token_with_one_sampled_expert() {
+    let d = Device::flex();
+    let wide = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
+    let (bank, singles) = probe_bank(&d);
+    let z = t3(&[0.5, -1.0, 2.0, 1.5, 0.25, -0.5, -0.2, 0.7, 0.1], [1, 3, 3], &d);
+    let alone: Vec<Vec<f32>> =
+        singles.iter().map(|s| values(s.forward(z.clone(), &mut ForwardContext::eval()))).collect();
+    let mut eval = ForwardContext::eval();
+    let routed = values(bank.forward(z.clone(), &mut eval));
+    let probs = values(eval.routes[0].probs.clone());
+    let sampled = ExpertMixing::SampledTop1 { temperature: 1.0 };
+    let mut not_training = ForwardContext::eval();
+    not_training.mixing = sampled;
+    assert_close(&values(bank.forward(z.clone(), &mut not_training)), &wide(&routed), 0.0);
+
+    let mut ctx = ForwardContext::train(11);
+    ctx.mixing = sampled;
+    let draws = 400;
+    let mut served = [[0usize; 3]; 3];
+    for _ in 0..draws {
+        ctx.routes.clear();
+        let h = values(bank.forward(z.clone(), &mut ctx));
+        let active = values(ctx.routes[0].active.clone());
+        for token in 0..3 {
+            let row = &active[token * 3..token * 3 + 3];
+            assert_eq!(row.iter().sum::<f32>(), 1.0, "token {token} uses exactly one expert: {row:?}");
+            let e = row.iter().position(|&a| a == 1.0).unwrap();
+            served[token][e] += 1;
+            // the output is that expert's alone
+            for o in 0..2 {
+                let i = token * 2 + o;
+                assert!(
+                    (h[i] - alone[e][i]).abs() < 1e-5,
+                    "token {token} output {o}: {} vs {}",
+                    h[i],
+                    alone[e][i]
+                );
+            }
+        }
+        assert_close(&values(ctx.routes[0].probs.clone()), &wide(&probs), 1e-6);
+    }
+    for (token, counts) in served.iter().enumerate() {
+        for (e, &n) in counts.iter().enumerate() {
+            let share = n as f32 / draws as f32;
+            let p = probs[token * 3 + e];
+            // 400 draws: a binomial share's standard deviation is at most 0.025
+            assert!((share - p).abs() < 0.1, "token {token}, expert {e}: served {share}, p = {p}");
+        }
+    }
+
+    use robofl_adapters::{InterventionScope, RouteIntervention};
+    ctx.intervention = Some((InterventionScope::Every, RouteIntervention::Expert(2)));
+    assert_close(&values(bank.forward(z, &mut ctx)), &wide(&alone[2]), 1e-6);
 }

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use robofl_adapters::init::derive_seed;
-use robofl_adapters::{tensor_store, AdapterKind, TensorMap, TensorStoreError};
+use robofl_adapters::{tensor_store, AdapterKind, ExpertMixing, TensorMap, TensorStoreError};
 use robofl_data::Demonstration;
 use robofl_model::batch::Batcher;
 use robofl_model::model::{is_action_head_path, is_adapter_path};
@@ -170,15 +170,17 @@ impl Learner {
     }
 
     /// `steps` optimizer steps that update the selection routers alone (experts, head and
-    /// their moments untouched); otherwise as [`Learner::train`].
+    /// their moments untouched), the experts mixed by `mixing`; otherwise as
+    /// [`Learner::train`].
     pub fn train_routers(
         &mut self,
         steps: usize,
         seed: u64,
+        mixing: ExpertMixing,
         objective: &mut dyn Objective,
     ) -> Result<Vec<StepLog>, NonFinite> {
         self.optimizer.routers_only = true;
-        let logs = self.train(steps, seed, objective);
+        let logs = self.steps(steps, seed, mixing, objective);
         self.optimizer.routers_only = false;
         logs
     }
@@ -190,8 +192,18 @@ impl Learner {
         seed: u64,
         objective: &mut dyn Objective,
     ) -> Result<Vec<StepLog>, NonFinite> {
+        self.steps(steps, seed, ExpertMixing::Routed, objective)
+    }
+
+    fn steps(
+        &mut self,
+        steps: usize,
+        seed: u64,
+        mixing: ExpertMixing,
+        objective: &mut dyn Objective,
+    ) -> Result<Vec<StepLog>, NonFinite> {
         let model = self.model.take().expect("a learner always holds a model");
-        let config = TrainConfig::new(steps, self.batch_size, seed);
+        let config = TrainConfig { mixing, ..TrainConfig::new(steps, self.batch_size, seed) };
         let (model, logs) = trainer::train(
             model,
             &mut self.loader,

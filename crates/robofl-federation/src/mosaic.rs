@@ -13,7 +13,7 @@ use robofl_adapters::fard::{lambda_fard, FARD_WARMUP_ROUNDS, LAMBDA_FARD};
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::load_balance::LAMBDA_AUX;
 use robofl_adapters::pcea::{pcea_weights, Evidence};
-use robofl_adapters::{tensor_store, AdapterKind, Gating, LoraConfig, RouterInput, TensorMap};
+use robofl_adapters::{tensor_store, AdapterKind, ExpertMixing, Gating, LoraConfig, RouterInput, TensorMap};
 use serde::{Deserialize, Serialize};
 
 use crate::conversion::{convert_experts, ConversionWeights};
@@ -27,6 +27,10 @@ use crate::strategy::{
     average_heads, check_strategy_name, downloads_for, server_state, AggregateReport, ArtifactSink,
     DeployedAdapter, Deployment, FederationError, Strategy,
 };
+
+/// The Gumbel-softmax temperature of router exploration: at 1 the soft sample's gradient
+/// is on the scale of the router's own softmax.
+pub const ROUTER_EXPLORATION_TEMPERATURE: f32 = 1.0;
 
 /// MoSAIC's settings (paper, "MoSAIC Configuration"); E = K is the client count.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -49,6 +53,13 @@ pub struct MosaicConfig {
     /// the joint refinement can blur the experts' task identity. 0 is the paper's
     /// schedule.
     pub router_warmup_steps: usize,
+    /// Of the router warm-up steps, how many first explore: every token is served by one
+    /// expert sampled from its router's distribution, the routers learning through the
+    /// straight-through Gumbel-softmax gradient ([`ExpertMixing::SampledTop1`] at
+    /// [`ROUTER_EXPLORATION_TEMPERATURE`]), so that each expert is judged on tokens it serves
+    /// alone and a slot that holds little probability keeps serving some. 0: none (a study
+    /// knob outside the paper).
+    pub router_exploration_steps: usize,
     /// What the server's routers read: the token (the paper) or also the sample's task
     /// evidence (a study knob; the base must provide it).
     pub router_input: RouterInput,
@@ -64,6 +75,7 @@ impl Default for MosaicConfig {
             lambda_fard: LAMBDA_FARD,
             fard_warmup_rounds: FARD_WARMUP_ROUNDS,
             router_warmup_steps: 0,
+            router_exploration_steps: 0,
             router_input: RouterInput::Token,
         }
     }
@@ -180,9 +192,20 @@ impl Strategy for Mosaic {
         let failed =
             |source| FederationError::Training { who: format!("round {round} server refinement"), source };
         let warmup = self.config.router_warmup_steps.min(self.server_steps);
-        if warmup > 0 {
+        let exploring = self.config.router_exploration_steps.min(warmup);
+        if exploring > 0 {
+            let seed = derive_seed(self.seed, &format!("server/round{round}/router-exploration"));
+            let sampled = ExpertMixing::SampledTop1 { temperature: ROUTER_EXPLORATION_TEMPERATURE };
+            report.server_logs =
+                self.server.train_routers(exploring, seed, sampled, &mut objective).map_err(failed)?;
+        }
+        if warmup > exploring {
             let seed = derive_seed(self.seed, &format!("server/round{round}/routers"));
-            report.server_logs = self.server.train_routers(warmup, seed, &mut objective).map_err(failed)?;
+            let logs = self
+                .server
+                .train_routers(warmup - exploring, seed, ExpertMixing::Routed, &mut objective)
+                .map_err(failed)?;
+            report.server_logs.extend(logs);
         }
         let seed = derive_seed(self.seed, &format!("server/round{round}"));
         report

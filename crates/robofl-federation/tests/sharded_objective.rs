@@ -8,7 +8,7 @@ use burn::tensor::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use robofl_adapters::pcea::Evidence;
-use robofl_adapters::{tensor_store, AdapterKind, Gating, HostTensor, LoraConfig, TensorMap};
+use robofl_adapters::{tensor_store, AdapterKind, ExpertMixing, Gating, HostTensor, LoraConfig, TensorMap};
 use robofl_data::frames::collect_demonstrations;
 use robofl_data::suite::{TaskSuite, ACTION_DIM};
 use robofl_data::TrainingFrame;
@@ -59,7 +59,7 @@ fn routed_objective_shares_add_up_to_the_whole_batch() {
             routing: Some(RoutingStats::default()),
         };
         let batch = ShardedBatch::new(&batcher, &refs, shards, &d);
-        let step = data_parallel::forward(&model, &batch, &draws, 1, &mut objective);
+        let step = data_parallel::forward(&model, &batch, &draws, 1, ExpertMixing::Routed, &mut objective);
         let (losses, terms) = (step.losses, step.terms.clone());
         let grads = data_parallel::host_gradients(&model, &step.backward(&model));
         (losses, terms, grads, objective)

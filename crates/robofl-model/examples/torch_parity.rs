@@ -19,7 +19,9 @@ use std::time::Instant;
 use burn::tensor::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use robofl_adapters::{tensor_store, AdapterKind, ForwardContext, HostTensor, LoraConfig, TensorMap};
+use robofl_adapters::{
+    tensor_store, AdapterKind, ExpertMixing, ForwardContext, HostTensor, LoraConfig, TensorMap,
+};
 use robofl_data::frames::collect_demonstrations;
 use robofl_data::suite::{TaskSuite, ACTION_DIM};
 use robofl_data::TrainingFrame;
@@ -189,8 +191,15 @@ fn time(case: &str, reps: usize, shards: usize) {
             // The trainer's step (robofl_model::trainer::train) without its batch preparation.
             let dropout_seed: u64 = rng.gen();
             let draws = FlowDraws::draw(BATCH, config.chunk_size * config.action_dim, &mut rng);
-            let grads =
-                data_parallel::forward(&m, &b, &draws, dropout_seed, &mut FlowMatchingOnly).backward(&m);
+            let grads = data_parallel::forward(
+                &m,
+                &b,
+                &draws,
+                dropout_seed,
+                ExpertMixing::Routed,
+                &mut FlowMatchingOnly,
+            )
+            .backward(&m);
             m = optimizer.step(m, grads).0;
             // The step is done when its weights are (the engine may defer work).
             let _ = m.action_out_proj.weight.val().into_data();

@@ -29,7 +29,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
-use robofl_adapters::ForwardContext;
+use robofl_adapters::{ExpertMixing, ForwardContext};
 use robofl_data::TrainingFrame;
 
 use crate::batch::{Batcher, ObservationBatch, TrainingBatch};
@@ -102,18 +102,21 @@ pub struct ShardedStep {
 
 /// The forward passes of one training step: `L_action + λ_gen L_gen` plus `objective`'s
 /// extra terms on every shard of `batch`, in parallel. `draws` are the whole batch's
-/// flow draws; shard `k`'s dropout comes from stream `k` of `dropout_seed`. One shard
-/// runs on the calling thread on `model`'s own parameters.
+/// flow draws; shard `k`'s dropout (and expert sampling, under `mixing`) comes from
+/// stream `k` of `dropout_seed`. One shard runs on the calling thread on `model`'s own
+/// parameters.
 pub fn forward(
     model: &WorldActionModel,
     batch: &ShardedBatch,
     draws: &FlowDraws,
     dropout_seed: u64,
+    mixing: ExpertMixing,
     objective: &mut dyn Objective,
 ) -> ShardedStep {
     let whole = batch.valid_counts();
     let run = |k: usize, local: WorldActionModel| {
         let mut ctx = ForwardContext::train_shard(dropout_seed, k as u64);
+        ctx.mixing = mixing;
         let range = batch.ranges[k].clone();
         let losses = local.loss_on(&batch.shards[k], &draws.rows(range), Some(whole), &mut ctx);
         (local, losses, ctx)

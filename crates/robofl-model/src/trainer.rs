@@ -9,7 +9,7 @@ use burn::tensor::Tensor;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use robofl_adapters::ForwardContext;
+use robofl_adapters::{ExpertMixing, ForwardContext};
 use robofl_data::{frames::frame_index, Demonstration, FrameSpec, TrainingFrame};
 use serde::{Deserialize, Serialize};
 
@@ -140,18 +140,21 @@ pub struct TrainConfig {
     /// Shards of each batch trained in parallel ([`crate::data_parallel`]); at most one
     /// per sample. The count, not the machine's cores, fixes the result.
     pub shards: usize,
+    /// How the expert banks mix their experts in these steps.
+    #[serde(default)]
+    pub mixing: ExpertMixing,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 1000, batch_size: 32, seed: 0, shards: DEFAULT_SHARDS }
+        TrainConfig::new(1000, 32, 0)
     }
 }
 
 impl TrainConfig {
     /// `steps` steps of `batch_size` samples with the default sharding.
     pub fn new(steps: usize, batch_size: usize, seed: u64) -> Self {
-        TrainConfig { steps, batch_size, seed, shards: DEFAULT_SHARDS }
+        TrainConfig { steps, batch_size, seed, shards: DEFAULT_SHARDS, mixing: ExpertMixing::Routed }
     }
 }
 
@@ -218,7 +221,8 @@ pub fn train(
         let dropout_seed: u64 = rand::Rng::gen(&mut rng);
         let [_, h, a] = batch.shards[0].actions.dims();
         let draws = FlowDraws::draw(batch.samples(), h * a, &mut rng);
-        let mut pending = data_parallel::forward(&model, &batch, &draws, dropout_seed, objective);
+        let mut pending =
+            data_parallel::forward(&model, &batch, &draws, dropout_seed, config.mixing, objective);
         let (losses, terms) = (pending.losses, std::mem::take(&mut pending.terms));
         let step = optimizer.step + 1;
         let checked =

@@ -9,7 +9,7 @@ use burn::tensor::Device;
 use common::{fixture, values};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use robofl_adapters::{tensor_store, AdapterKind, ForwardContext, LoraConfig};
+use robofl_adapters::{tensor_store, AdapterKind, ExpertMixing, ForwardContext, LoraConfig};
 use robofl_data::TrainingFrame;
 use robofl_model::data_parallel::{self, ShardedBatch};
 use robofl_model::flow_matching::sample_noise;
@@ -48,7 +48,14 @@ fn summed_shard_gradients_equal_the_whole_batch_gradient() {
         for shards in [2, 3] {
             let batch = ShardedBatch::new(&f.batcher, &refs, shards, &d);
             assert_eq!(batch.shards.len(), shards);
-            let step = data_parallel::forward(&model, &batch, &draws, 9, &mut FlowMatchingOnly);
+            let step = data_parallel::forward(
+                &model,
+                &batch,
+                &draws,
+                9,
+                ExpertMixing::Routed,
+                &mut FlowMatchingOnly,
+            );
             assert!((step.losses.total - want_loss).abs() < 1e-5 * want_loss.abs().max(1.0));
             let got = data_parallel::host_gradients(&model, &step.backward(&model));
             assert_eq!(got.len(), want.len());

@@ -79,6 +79,10 @@ pub struct MosaicSection {
     pub fard_warmup_rounds: usize,
     /// Of each round's server steps, how many first train the routers alone.
     pub router_warmup_steps: usize,
+    /// Of the router warm-up steps, how many first explore (each token served by one
+    /// expert sampled from its router; a study of docs/results/routing.md, outside the
+    /// paper).
+    pub router_exploration_steps: usize,
 }
 
 /// The paper's values, as MoSAIC's own defaults.
@@ -101,6 +105,7 @@ impl Default for MosaicSection {
             lambda_fard: m.lambda_fard,
             fard_warmup_rounds: m.fard_warmup_rounds,
             router_warmup_steps: m.router_warmup_steps,
+            router_exploration_steps: m.router_exploration_steps,
         }
     }
 }
@@ -263,6 +268,13 @@ impl RunConfig {
                     .into(),
             );
         }
+        if self.mosaic.router_exploration_steps > self.mosaic.router_warmup_steps {
+            return Err(format!(
+                "mosaic.router_exploration_steps: {} exceeds mosaic.router_warmup_steps ({}); routers \
+                 explore only while they train alone",
+                self.mosaic.router_exploration_steps, self.mosaic.router_warmup_steps
+            ));
+        }
         self.optim(1).check().map_err(|e| e.to_string())?;
         let scale = self.routing.router_lr_scale;
         if !(scale.is_finite() && scale > 0.0) {
@@ -354,6 +366,7 @@ impl RunConfig {
             lambda_fard: self.mosaic.lambda_fard,
             fard_warmup_rounds: self.mosaic.fard_warmup_rounds,
             router_warmup_steps: self.mosaic.router_warmup_steps,
+            router_exploration_steps: self.mosaic.router_exploration_steps,
             router_input: self.routing.router_input,
         }
     }

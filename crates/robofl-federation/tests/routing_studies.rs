@@ -1,7 +1,9 @@
-//! MoSAIC's server with routers that also read each sample's task evidence
-//! (`router_input = TokenAndTask`, a study outside the paper): the bank is built for the
+//! MoSAIC's server under the routing studies outside the paper. Routers that also read
+//! each sample's task evidence (`router_input = TokenAndTask`): the bank is built for the
 //! base's evidence width, its evidence weights train, ride in the server MoE checkpoint
 //! and survive a save and load, and the conversion to the global adapter ignores them.
+//! Router exploration (`router_exploration_steps`): the routers learn from sampled
+//! experts while the experts stay as installed.
 
 use std::sync::Arc;
 
@@ -15,7 +17,7 @@ use robofl_federation::learner::{Learner, ServerSetup};
 use robofl_federation::messages::Download;
 use robofl_federation::moe_checkpoint::MoeCheckpoint;
 use robofl_federation::mosaic::{Mosaic, MosaicConfig};
-use robofl_federation::strategy::{ArtifactSink, FederationError, Strategy};
+use robofl_federation::strategy::{ArtifactSink, Deployment, FederationError, Strategy};
 use robofl_model::optim::OptimConfig;
 use robofl_model::{ModelConfig, WorldActionModel};
 
@@ -28,35 +30,45 @@ impl ArtifactSink for LastCheckpoint {
     }
 }
 
-#[test]
-fn evidence_reading_routers_train_and_travel_in_the_server_checkpoint() {
-    let config = ModelConfig::preset("tiny").unwrap();
-    let base = WorldActionModel::new(&config, &AdapterKind::None, 5, &Device::flex().autodiff());
+/// One round of two clients (one task each) and `steps` server steps under `mosaic`:
+/// the server MoE checkpoint and the deployment.
+fn one_round(base: &WorldActionModel, mosaic: MosaicConfig, steps: usize) -> (MoeCheckpoint, Deployment) {
     let suite = TaskSuite::builtin();
     let lora = LoraConfig { rank: 4, alpha: 8.0, dropout: 0.0 };
     let clients: Vec<Client> = (0..2)
         .map(|k| {
             let demos: Arc<[_]> = collect_demonstrations(&suite, &[k * 4], 1, 13, 0.0).into();
-            let learner = Learner::new(&base, &AdapterKind::None, demos, OptimConfig::default(), 2, k as u64);
+            let learner = Learner::new(base, &AdapterKind::None, demos, OptimConfig::default(), 2, k as u64);
             Client::new(k, format!("client {k}"), learner.unwrap(), 2, 0.001, k as u64)
         })
         .collect();
     let server_demos = collect_demonstrations(&suite, &[3, 7], 1, 13, 0.0).into();
     let optim = OptimConfig { router_lr_scale: 10.0, ..OptimConfig::default() };
-    let setup = ServerSetup { base: &base, demos: server_demos, optim, steps: 3, batch_size: 2, seed: 1 };
+    let setup = ServerSetup { base, demos: server_demos, optim, steps, batch_size: 2, seed: 1 };
+    let mut strategy = Mosaic::new("mosaic", mosaic, lora, 2, setup).unwrap();
+    let mut transport = InMemoryTransport::new(clients);
+    let mut sink = LastCheckpoint(None);
+    let engine = EngineConfig { rounds: 1, clients: 2, min_participants: 2, completed_rounds: 0 };
+    run_rounds(&mut strategy, &mut transport, &engine, &mut sink, |_, _, _| Ok(())).unwrap();
+    (sink.0.expect("the server saved its MoE"), strategy.deployment())
+}
+
+fn tiny_base() -> (ModelConfig, WorldActionModel) {
+    let config = ModelConfig::preset("tiny").unwrap();
+    let base = WorldActionModel::new(&config, &AdapterKind::None, 5, &Device::flex().autodiff());
+    (config, base)
+}
+
+#[test]
+fn evidence_reading_routers_train_and_travel_in_the_server_checkpoint() {
+    let (config, base) = tiny_base();
     let mosaic = MosaicConfig {
         fard: false,
         pcea: false,
         router_input: RouterInput::TokenAndTask,
         ..Default::default()
     };
-    let mut strategy = Mosaic::new("mosaic", mosaic, lora, 2, setup).unwrap();
-    let mut transport = InMemoryTransport::new(clients);
-    let mut sink = LastCheckpoint(None);
-    let engine = EngineConfig { rounds: 1, clients: 2, min_participants: 2, completed_rounds: 0 };
-    run_rounds(&mut strategy, &mut transport, &engine, &mut sink, |_, _, _| Ok(())).unwrap();
-
-    let checkpoint = sink.0.expect("the server saved its MoE");
+    let (checkpoint, deployment) = one_round(&base, mosaic, 3);
     let width = config.task_evidence_width().unwrap();
     assert_eq!(checkpoint.adapter_kind.router_context(), width);
     let evidence_weights: Vec<_> = checkpoint
@@ -77,11 +89,35 @@ fn evidence_reading_routers_train_and_travel_in_the_server_checkpoint() {
     assert_eq!(loaded.adapter_kind, checkpoint.adapter_kind);
     assert_eq!(loaded.tensors, checkpoint.tensors);
     // The clients' deployment is a plain LoRA adapter: no router, no evidence weight.
-    let deployment = strategy.deployment();
     for deployed in deployment.clients.iter().chain([&deployment.server]) {
         assert!(matches!(deployed.kind, AdapterKind::Lora(_)), "{:?}", deployed.kind);
         assert!(deployed.adapter.keys().all(|k| !k.contains("router")));
     }
+}
+
+/// Router exploration trains the routers on sampled experts during the router-only
+/// warm-up: the experts stay exactly as installed, the routers end elsewhere than after
+/// the same warm-up with routed mixing, and the same seed explores the same way.
+#[test]
+fn router_exploration_moves_the_routers_alone_and_is_seeded() {
+    let (_, base) = tiny_base();
+    let warmup = MosaicConfig { fard: false, pcea: false, router_warmup_steps: 3, ..Default::default() };
+    let exploring = MosaicConfig { router_exploration_steps: 2, ..warmup.clone() };
+    let (routed, _) = one_round(&base, warmup, 3);
+    let (explored, deployed) = one_round(&base, exploring.clone(), 3);
+    let part = |c: &MoeCheckpoint, router: bool| -> Vec<(String, Vec<f32>)> {
+        c.tensors
+            .iter()
+            .filter(|(k, _)| k.contains(".experts.") && k.contains("router") == router)
+            .map(|(k, t)| (k.clone(), t.data.clone()))
+            .collect()
+    };
+    assert!(!part(&routed, false).is_empty() && !part(&routed, true).is_empty());
+    assert_eq!(part(&explored, false), part(&routed, false), "router-only steps hold the experts");
+    assert_ne!(part(&explored, true), part(&routed, true), "exploration trains the routers differently");
+    let (again, redeployed) = one_round(&base, exploring, 3);
+    assert_eq!(part(&again, true), part(&explored, true), "same seed, same exploration");
+    assert_eq!(redeployed.server.adapter, deployed.server.adapter);
 }
 
 /// A server's download is checked like a file: routers that would read evidence of a
