@@ -103,6 +103,9 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
         "PCEA's per-module weights",
         "| owner advantage |",
         "weighted by the owner advantage",
+        "| owner margin |",
+        "Weighted instead by the owner margin",
+        "What the routers leave on the table",
     ] {
         assert!(report.contains(row), "no '{row}' in {report}");
     }
@@ -117,6 +120,18 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
     assert!(advantage.contains_key("state_proj") && advantage.contains_key("layers.1.act.self_attn.o_proj"));
     assert!(advantage.keys().all(|router| router == "state_proj" || router.contains(".act.")), "{stakes}");
     assert!(advantage.values().all(|row| row.as_array().unwrap().len() == families), "{stakes}");
+    // The best rival is another family's slot, and the margin over it is at most the
+    // advantage over the mean of all others.
+    let slots: Vec<u64> = stakes["slots"].as_array().unwrap().iter().map(|s| s.as_u64().unwrap()).collect();
+    for (router, row) in advantage {
+        let cell = |table: &str, f: usize| stakes[table][router][f].clone();
+        for (f, slot) in slots.iter().enumerate() {
+            let (mean, margin) = (cell("owner_advantage", f), cell("owner_margin", f));
+            assert!(margin.as_f64().unwrap() <= mean.as_f64().unwrap() + 1e-9, "{router}: {row}");
+            assert_ne!(cell("best_rival", f).as_u64().unwrap(), *slot, "{router}");
+            assert!(cell("owner_gain", f).as_f64().unwrap().is_finite(), "{router}");
+        }
+    }
     let png = image::open(report_dir.join("routing_mosaic-fard-pcea.png")).unwrap();
     assert!(png.width() > 0 && png.height() > 0);
     assert!(std::fs::read_to_string(report_dir.join("probe.md"))

@@ -12,7 +12,7 @@ use robofl_federation::method::Method;
 use robofl_run::probe::{
     coupling_probes, expert_fit, fard_reliability, moe_model, router_stakes, routing_profile, usage_heatmap,
     Coupling, ExpertFit, OwnerAffinity, OwnerRouting, ProbedRun, RouterStakes, RoutingProfile,
-    ServerObjective, PHASE_BINS, TIME_BINS,
+    ServerObjective, StakeWeightedOwnerShare, PHASE_BINS, TIME_BINS,
 };
 
 /// Probe a run directory's server MoE routing: expert usage by task owner per layer and
@@ -111,6 +111,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
                 "routing": profile,
                 "router_stakes": stakes,
                 "stake_weighted_owner_share": stakes.weighted_owner_share(&profile),
+                "margin_weighted_owner_share": stakes.margin_weighted_owner_share(&profile),
                 "expert_fit": fit,
                 "server_objective": objective,
                 "coupling": coupling,
@@ -187,34 +188,65 @@ fn routing_markdown(method: &str, round: usize, p: &RoutingProfile, stakes: &Rou
         out,
         "\nThe action path's routers one by one (same columns), and what each router's choice is \
          worth (owner advantage: a family's action loss with this router alone sending every token \
-         to another expert, mean over them, minus with it alone on the owner's expert; mean over \
-         the families):\n"
+         to another expert, mean over them, minus with it alone on the owner's expert; owner \
+         margin: the same against the family's best other expert alone; both means over the \
+         families):\n"
     );
-    let _ =
-        writeln!(out, "| router | entropy | owner top-1 | owner prob | owner majority | owner advantage |");
-    let _ = writeln!(out, "|---|---|---|---|---|---|");
+    let _ = writeln!(
+        out,
+        "| router | entropy | owner top-1 | owner prob | owner majority | owner advantage | owner margin |"
+    );
+    let _ = writeln!(out, "|---|---|---|---|---|---|---|");
+    let four = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.4}"));
     for module in action_path_routers(p).iter().map(ModulePath::to_string) {
         let Some(rows) = p.modules.get(&module) else { continue };
         let cells = affinity_cells(p.module_owner_affinity(&module));
-        let advantage = stakes.mean_advantage(&module).map_or("—".to_string(), |a| format!("{a:.4}"));
-        let _ = writeln!(out, "| {module} | {:.3} | {cells} | {advantage} |", mean_entropy(rows));
+        let (advantage, margin) = (four(stakes.mean_advantage(&module)), four(stakes.mean_margin(&module)));
+        let _ = writeln!(out, "| {module} | {:.3} | {cells} | {advantage} | {margin} |", mean_entropy(rows));
     }
-    let share = stakes.weighted_owner_share(p);
     let shown = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.3}"));
-    let by_family: Vec<String> = stakes
-        .families
-        .iter()
-        .zip(&share.by_family)
-        .map(|(name, v)| format!("{name} {}", shown(*v)))
-        .collect();
-    let majorities = share.by_family.iter().filter(|v| v.is_some_and(|v| v > 0.5)).count();
+    let weighted_line = |share: StakeWeightedOwnerShare| {
+        let by_family: Vec<String> = stakes
+            .families
+            .iter()
+            .zip(&share.by_family)
+            .map(|(name, v)| format!("{name} {}", shown(*v)))
+            .collect();
+        let majorities = share.by_family.iter().filter(|v| v.is_some_and(|v| v > 0.5)).count();
+        format!(
+            "{} overall; {}; a weighted majority for {majorities}/{} families",
+            shown(share.overall),
+            by_family.join(", "),
+            stakes.families.len()
+        )
+    };
     let _ = writeln!(
         out,
         "\nOwner top-1 of the action path weighted by the owner advantage (routers and families \
-         where it is positive): {} overall; {}; a weighted majority for {majorities}/{} families.",
-        shown(share.overall),
-        by_family.join(", "),
-        stakes.families.len()
+         where it is positive): {}.",
+        weighted_line(stakes.weighted_owner_share(p))
+    );
+    let _ = writeln!(
+        out,
+        "\nWeighted instead by the owner margin (where it is positive, the owner is the family's \
+         best single expert at that router): {}.",
+        weighted_line(stakes.margin_weighted_owner_share(p))
+    );
+    let gains: Vec<String> = stakes
+        .families
+        .iter()
+        .zip(stakes.largest_owner_gain())
+        .map(|(name, gain)| match gain {
+            Some((router, g)) => format!("{name} {g:.4} at {router}"),
+            None => format!("{name} none"),
+        })
+        .collect();
+    let _ = writeln!(
+        out,
+        "\nWhat the routers leave on the table (owner gain: a family's routed action loss minus its \
+         loss with one router alone sending it to its owner's expert; the largest per family, \
+         none where no router gains): {}.",
+        gains.join(", ")
     );
     let _ = writeln!(
         out,

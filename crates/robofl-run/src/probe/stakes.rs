@@ -5,6 +5,13 @@
 //! token they read). Forcing one router at a time to the owner's expert, and to each other
 //! one, prices every router's choice for every family; weighting the owner share by that
 //! price asks "where the choice matters, do the family's tokens go to its owner?".
+//!
+//! The advantage averages over the other experts; a family whose owner has a near-equal
+//! rival at a router (another family's expert that serves it as well there) has a stake
+//! in that router without preferring its owner. The owner margin, the owner's lead over
+//! its best rival, and the owner gain, what the family would win if this router alone
+//! sent it to its owner instead of routing it, separate "the routers miss a better
+//! choice" from "the objective has no preference".
 
 use std::collections::BTreeMap;
 
@@ -31,6 +38,16 @@ pub struct RouterStakes {
     /// Positive: the owner's expert is the better choice at this router; near zero: the
     /// choice hardly matters to the family.
     pub owner_advantage: BTreeMap<String, Vec<f64>>,
+    /// `owner_margin[router][family]`: the loss with this router alone on the family's
+    /// best other expert, minus with it alone on the owner's. Positive: the owner is the
+    /// best single choice at this router.
+    pub owner_margin: BTreeMap<String, Vec<f64>>,
+    /// `best_rival[router][family]`: that best other expert's slot.
+    pub best_rival: BTreeMap<String, Vec<usize>>,
+    /// `owner_gain[router][family]`: the family's loss with every router routing, minus
+    /// with this router alone sending its tokens to the owner's expert. Positive: the
+    /// routers leave loss on the table at this router.
+    pub owner_gain: BTreeMap<String, Vec<f64>>,
 }
 
 /// [`RouterStakes`] of `routers` on the client families among `owners`, with `experts`
@@ -44,15 +61,20 @@ pub fn router_stakes(
     batch_size: usize,
     seed: u64,
 ) -> RouterStakes {
+    let rows = || routers.iter().map(|r| (r.to_string(), Vec::new())).collect();
     let mut stakes = RouterStakes {
         families: Vec::new(),
         owner_index: Vec::new(),
         slots: Vec::new(),
-        owner_advantage: routers.iter().map(|r| (r.to_string(), Vec::new())).collect(),
+        owner_advantage: rows(),
+        owner_margin: rows(),
+        best_rival: routers.iter().map(|r| (r.to_string(), Vec::new())).collect(),
+        owner_gain: rows(),
     };
     for (index, (name, slot, frames)) in owners.iter().enumerate() {
         let Some(slot) = slot.filter(|s| *s < experts && experts > 1) else { continue };
         let batches = flow_batches(model, batcher, frames, batch_size, derive_seed(seed, name));
+        let routed = action_loss(model, &batches, None);
         for router in routers {
             let forced = |e: usize| {
                 action_loss(
@@ -62,12 +84,19 @@ pub fn router_stakes(
                 )
             };
             let owner = forced(slot);
-            let others = (0..experts).filter(|&e| e != slot).map(forced).sum::<f64>() / (experts - 1) as f64;
-            stakes
-                .owner_advantage
-                .get_mut(&router.to_string())
-                .expect("one row per router")
-                .push(others - owner);
+            let others: Vec<(usize, f64)> =
+                (0..experts).filter(|&e| e != slot).map(|e| (e, forced(e))).collect();
+            let mean_other = others.iter().map(|(_, l)| l).sum::<f64>() / others.len() as f64;
+            let (rival, rival_loss) =
+                others.iter().copied().min_by(|a, b| a.1.total_cmp(&b.1)).expect("at least one other expert");
+            let key = router.to_string();
+            let push = |table: &mut BTreeMap<String, Vec<f64>>, value: f64| {
+                table.get_mut(&key).expect("one row per router").push(value)
+            };
+            push(&mut stakes.owner_advantage, mean_other - owner);
+            push(&mut stakes.owner_margin, rival_loss - owner);
+            push(&mut stakes.owner_gain, routed - owner);
+            stakes.best_rival.get_mut(&key).expect("one row per router").push(rival);
         }
         stakes.families.push(name.clone());
         stakes.owner_index.push(index);
@@ -90,14 +119,47 @@ pub struct StakeWeightedOwnerShare {
 impl RouterStakes {
     /// Mean over the families of `router`'s owner advantage.
     pub fn mean_advantage(&self, router: &str) -> Option<f64> {
-        let row = self.owner_advantage.get(router).filter(|r| !r.is_empty())?;
-        Some(row.iter().sum::<f64>() / row.len() as f64)
+        family_mean(&self.owner_advantage, router)
     }
 
-    /// The owner top-1 share of `profile`'s per-router routing, weighted by these stakes.
+    /// Mean over the families of `router`'s owner margin.
+    pub fn mean_margin(&self, router: &str) -> Option<f64> {
+        family_mean(&self.owner_margin, router)
+    }
+
+    /// The owner top-1 share of `profile`'s per-router routing, weighted by the owner
+    /// advantages.
     pub fn weighted_owner_share(&self, profile: &RoutingProfile) -> StakeWeightedOwnerShare {
+        self.owner_share_weighted_by(&self.owner_advantage, profile)
+    }
+
+    /// The same, weighted by the owner margins: where the owner is the best single choice
+    /// at a router, do the family's tokens go to it?
+    pub fn margin_weighted_owner_share(&self, profile: &RoutingProfile) -> StakeWeightedOwnerShare {
+        self.owner_share_weighted_by(&self.owner_margin, profile)
+    }
+
+    /// Per family, the router where sending it to its owner alone would lower its loss the
+    /// most, and by how much (`None`: no router has a positive owner gain for it).
+    pub fn largest_owner_gain(&self) -> Vec<Option<(String, f64)>> {
+        (0..self.families.len())
+            .map(|family| {
+                self.owner_gain
+                    .iter()
+                    .filter_map(|(router, row)| Some((router.clone(), *row.get(family)?)))
+                    .filter(|(_, gain)| *gain > 0.0)
+                    .max_by(|a, b| a.1.total_cmp(&b.1))
+            })
+            .collect()
+    }
+
+    fn owner_share_weighted_by(
+        &self,
+        weights: &BTreeMap<String, Vec<f64>>,
+        profile: &RoutingProfile,
+    ) -> StakeWeightedOwnerShare {
         let cells = |family: usize| {
-            self.owner_advantage.iter().filter_map(move |(router, row)| {
+            weights.iter().filter_map(move |(router, row)| {
                 let weight = row.get(family).copied().filter(|a| *a > 0.0)?;
                 let routing = profile.modules.get(router)?.get(self.owner_index[family])?;
                 Some((weight, routing.top1.get(self.slots[family]).copied().unwrap_or(0.0)))
@@ -115,6 +177,11 @@ impl RouterStakes {
     }
 }
 
+fn family_mean(table: &BTreeMap<String, Vec<f64>>, router: &str) -> Option<f64> {
+    let row = table.get(router).filter(|r| !r.is_empty())?;
+    Some(row.iter().sum::<f64>() / row.len() as f64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -130,6 +197,15 @@ mod tests {
             owner_advantage: BTreeMap::from([
                 ("r1".to_string(), vec![0.3, 0.1]),
                 ("r2".to_string(), vec![0.1, -0.2]),
+            ]),
+            owner_margin: BTreeMap::from([
+                ("r1".to_string(), vec![-0.1, 0.2]),
+                ("r2".to_string(), vec![0.4, 0.0]),
+            ]),
+            best_rival: BTreeMap::from([("r1".to_string(), vec![1, 0]), ("r2".to_string(), vec![1, 0])]),
+            owner_gain: BTreeMap::from([
+                ("r1".to_string(), vec![0.05, -0.01]),
+                ("r2".to_string(), vec![0.02, 0.0]),
             ]),
         };
         let server = routing(vec![0.5, 0.5]);
@@ -152,6 +228,15 @@ mod tests {
         assert!((share.overall.unwrap() - 0.7).abs() < 1e-12);
         assert!((stakes.mean_advantage("r2").unwrap() + 0.05).abs() < 1e-12);
         assert_eq!(stakes.mean_advantage("r3"), None);
+        assert!((stakes.mean_margin("r2").unwrap() - 0.2).abs() < 1e-12);
+        // By margin: family a counts r2 alone (0.2), family b r1 alone (0.6); overall
+        // (0.4·0.2 + 0.2·0.6) / 0.6
+        let by_margin = stakes.margin_weighted_owner_share(&profile);
+        assert!((by_margin.by_family[0].unwrap() - 0.2).abs() < 1e-12);
+        assert!((by_margin.by_family[1].unwrap() - 0.6).abs() < 1e-12);
+        assert!((by_margin.overall.unwrap() - 0.2 / 0.6).abs() < 1e-12);
+        // Family a would gain most at r1; family b nowhere.
+        assert_eq!(stakes.largest_owner_gain(), vec![Some(("r1".to_string(), 0.05)), None]);
         // No positive advantage anywhere: no weighted share.
         let flat =
             RouterStakes { owner_advantage: BTreeMap::from([("r1".to_string(), vec![0.0, -0.1])]), ..stakes };
