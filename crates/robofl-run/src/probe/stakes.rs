@@ -61,15 +61,14 @@ pub fn router_stakes(
     batch_size: usize,
     seed: u64,
 ) -> RouterStakes {
-    let rows = || routers.iter().map(|r| (r.to_string(), Vec::new())).collect();
     let mut stakes = RouterStakes {
         families: Vec::new(),
         owner_index: Vec::new(),
         slots: Vec::new(),
-        owner_advantage: rows(),
-        owner_margin: rows(),
-        best_rival: routers.iter().map(|r| (r.to_string(), Vec::new())).collect(),
-        owner_gain: rows(),
+        owner_advantage: per_router(routers),
+        owner_margin: per_router(routers),
+        best_rival: per_router(routers),
+        owner_gain: per_router(routers),
     };
     for (index, (name, slot, frames)) in owners.iter().enumerate() {
         let Some(slot) = slot.filter(|s| *s < experts && experts > 1) else { continue };
@@ -90,13 +89,10 @@ pub fn router_stakes(
             let (rival, rival_loss) =
                 others.iter().copied().min_by(|a, b| a.1.total_cmp(&b.1)).expect("at least one other expert");
             let key = router.to_string();
-            let push = |table: &mut BTreeMap<String, Vec<f64>>, value: f64| {
-                table.get_mut(&key).expect("one row per router").push(value)
-            };
-            push(&mut stakes.owner_advantage, mean_other - owner);
-            push(&mut stakes.owner_margin, rival_loss - owner);
-            push(&mut stakes.owner_gain, routed - owner);
-            stakes.best_rival.get_mut(&key).expect("one row per router").push(rival);
+            row(&mut stakes.owner_advantage, &key).push(mean_other - owner);
+            row(&mut stakes.owner_margin, &key).push(rival_loss - owner);
+            row(&mut stakes.owner_gain, &key).push(routed - owner);
+            row(&mut stakes.best_rival, &key).push(rival);
         }
         stakes.families.push(name.clone());
         stakes.owner_index.push(index);
@@ -105,12 +101,21 @@ pub fn router_stakes(
     stakes
 }
 
+/// One empty row per router.
+fn per_router<T>(routers: &[ModulePath]) -> BTreeMap<String, Vec<T>> {
+    routers.iter().map(|r| (r.to_string(), Vec::new())).collect()
+}
+
+fn row<'a, T>(table: &'a mut BTreeMap<String, Vec<T>>, router: &str) -> &'a mut Vec<T> {
+    table.get_mut(router).expect("one row per router")
+}
+
 /// The owner share weighted by the stakes.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct StakeWeightedOwnerShare {
-    /// Over every router and family with a positive owner advantage: the share of the
-    /// family's tokens whose most probable expert at that router is its owner's, weighted
-    /// by that advantage. `None`: no router's owner is the better choice for any family.
+    /// Over every router and family with a positive weight (its owner advantage, or its
+    /// owner margin): the share of the family's tokens whose most probable expert at that
+    /// router is its owner's, weighted by that weight. `None`: no weight is positive.
     pub overall: Option<f64>,
     /// The same per family, in [`RouterStakes::families`] order.
     pub by_family: Vec<Option<f64>>,
