@@ -136,10 +136,13 @@ pub fn forward(
     let (shares, terms) = objective.extra(&views).map_or_else(Default::default, |e| (e.weighted, e.terms));
     let mut shares = shares.into_iter();
     let mut graphs = Vec::with_capacity(passes.len());
+    let weight = objective.flow_matching_weight();
     for (local, l, _) in passes {
+        let flow_matching = if weight == 1.0 { l.total } else { l.total.mul_scalar(weight) };
         let total = match shares.next() {
-            Some(share) => l.total + share,
-            None => l.total,
+            Some(share) if weight == 0.0 => share,
+            Some(share) => flow_matching + share,
+            None => flow_matching,
         };
         losses.total += total.clone().into_scalar::<f32>() as f64;
         graphs.push((local, total));
@@ -172,6 +175,25 @@ fn fresh_leaves<M: Module>(module: M) -> M {
         }
     }
     module.map(&mut Fresh)
+}
+
+/// `module` with every parameter a new leaf of the same value and id that requires no
+/// gradient: forwards on it record no graph (evaluations inside a training step, such as
+/// router assignment's forced-expert losses, on a worker thread each).
+pub fn untracked<M: Module>(module: M) -> M {
+    struct Untracked;
+    impl ModuleMapper for Untracked {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (id, tensor, mapper) = param.consume();
+            let autodiff = tensor.is_autodiff();
+            let mut value = tensor.inner();
+            if autodiff {
+                value = Tensor::from_inner(value);
+            }
+            Param::from_mapped_value(id, value, mapper)
+        }
+    }
+    module.map(&mut Untracked)
 }
 
 /// Per parameter of `module`, the sum of its gradients in `parts`, added in order.

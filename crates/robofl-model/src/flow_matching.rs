@@ -28,6 +28,14 @@ pub fn masked_mse(pred: Tensor<3>, target: Tensor<3>, mask: Tensor<3>) -> Tensor
     sq.sum() / mask.sum().clamp_min(1.0)
 }
 
+/// [`masked_mse`] of each sample over its own masked entries, `(B)`; a sample without one
+/// scores 0.
+pub fn masked_mse_per_sample(pred: Tensor<3>, target: Tensor<3>, mask: Tensor<3>) -> Tensor<1> {
+    let [b, _, _] = pred.dims();
+    let sq = ((pred - target).square() * mask.clone()).sum_dim(2).sum_dim(1).reshape([b]);
+    sq / mask.sum_dim(2).sum_dim(1).reshape([b]).clamp_min(1.0)
+}
+
 /// The squared error summed over the entries where `mask` is 1, divided by `count`, the
 /// number of such entries in the whole batch: a shard's term, so that the shards' terms
 /// add up to the whole batch's [`masked_mse`].

@@ -317,12 +317,7 @@ impl WorldActionModel {
         whole: Option<(usize, usize)>,
         ctx: &mut ForwardContext,
     ) -> Losses {
-        let dims = batch.actions.dims();
-        let device = batch.actions.device();
-        let noise = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), dims), &device);
-        let t_tensor = Tensor::<1>::from_floats(draws.t.as_slice(), &device);
-        let x_t = flow_matching::interpolate(batch.actions.clone(), noise.clone(), t_tensor);
-        let u_t = flow_matching::target_velocity(batch.actions.clone(), noise);
+        let (x_t, u_t) = flow_inputs(batch, draws);
         let pred = self.forward(&batch.obs, x_t, &draws.t, ctx);
         let mask = batch.action_mask.clone();
         let (future, future_mask) = (batch.future_latents.clone(), batch.future_mask.clone());
@@ -337,6 +332,20 @@ impl WorldActionModel {
             ),
         };
         Losses { total: action.clone() + gen.clone().mul_scalar(LAMBDA_GEN), action, gen }
+    }
+
+    /// Each sample's action loss (`MSE_valid` over its own valid entries) under given flow
+    /// draws: what a choice between forwards made per sample compares (router assignment).
+    pub fn sample_action_losses(
+        &self,
+        batch: &TrainingBatch,
+        draws: &FlowDraws,
+        ctx: &mut ForwardContext,
+    ) -> Vec<f32> {
+        let (x_t, u_t) = flow_inputs(batch, draws);
+        let pred = self.forward(&batch.obs, x_t, &draws.t, ctx);
+        let losses = flow_matching::masked_mse_per_sample(pred.velocity, u_t, batch.action_mask.clone());
+        losses.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default()
     }
 
     /// Keys/values of the prefix `U | G | state` for every layer, computed once.
@@ -407,6 +416,16 @@ struct Tokens {
     segments: Vec<(PathKind, Tensor<3>)>,
     blocks: Vec<Block>,
     valid: Vec<Vec<bool>>,
+}
+
+/// `x_t` and the target velocity `u_t` of `batch` under `draws`.
+fn flow_inputs(batch: &TrainingBatch, draws: &FlowDraws) -> (Tensor<3>, Tensor<3>) {
+    let dims = batch.actions.dims();
+    let device = batch.actions.device();
+    let noise = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), dims), &device);
+    let t_tensor = Tensor::<1>::from_floats(draws.t.as_slice(), &device);
+    let x_t = flow_matching::interpolate(batch.actions.clone(), noise.clone(), t_tensor);
+    (x_t, flow_matching::target_velocity(batch.actions.clone(), noise))
 }
 
 /// Cached prefix of one inference call.

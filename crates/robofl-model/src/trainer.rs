@@ -180,6 +180,17 @@ pub trait Objective {
     /// shard's graph — the shares add up to what one forward over the whole batch would
     /// give — and the whole batch's unweighted terms for the log; `None` adds nothing.
     fn extra(&mut self, shards: &[(&TrainingBatch, &ForwardContext)]) -> Option<ExtraLoss>;
+
+    /// Called before each step's forward passes with the model, the step's batch and its
+    /// flow draws: for terms that need the model's own evaluations of the batch (router
+    /// assignment's targets). Nothing by default.
+    fn prepare(&mut self, _model: &WorldActionModel, _batch: &ShardedBatch, _draws: &FlowDraws) {}
+
+    /// The weight of `L_action + λ_gen L_gen` in the step's loss: 1, or 0 for an objective
+    /// whose extra terms replace it (the losses are still computed and logged).
+    fn flow_matching_weight(&self) -> f32 {
+        1.0
+    }
 }
 
 pub struct ExtraLoss {
@@ -221,6 +232,7 @@ pub fn train(
         let dropout_seed: u64 = rand::Rng::gen(&mut rng);
         let [_, h, a] = batch.shards[0].actions.dims();
         let draws = FlowDraws::draw(batch.samples(), h * a, &mut rng);
+        objective.prepare(&model, &batch, &draws);
         let mut pending =
             data_parallel::forward(&model, &batch, &draws, dropout_seed, config.mixing, objective);
         let (losses, terms) = (pending.losses, std::mem::take(&mut pending.terms));

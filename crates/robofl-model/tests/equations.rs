@@ -32,6 +32,22 @@ fn flow_matching_interpolation_target_and_masked_loss() {
     assert_close(&values(masked_mse(pred, u, mask)), &[0.12500000000000003], 1e-6);
 }
 
+/// The same MSE per sample, over each sample's own valid entries (router assignment
+/// compares forwards sample by sample); a sample with none scores 0. By hand: sample 0 as
+/// above, (0.4² + 0.3²) / 2 = 0.125; sample 1, three unit errors / 3 = 1; sample 2 masked out.
+#[test]
+fn masked_mse_per_sample_divides_by_each_samples_valid_entries() {
+    let d = Device::flex();
+    #[rustfmt::skip]
+    let pred = t3(&[0.0, 1.0, -1.0, 0.5,  1.0, 1.0, 1.0, 1.0,  3.0, 3.0, 3.0, 3.0], [3, 2, 2], &d);
+    #[rustfmt::skip]
+    let target = t3(&[-0.4, 0.7, -1.3, 0.4,  0.0, 0.0, 0.0, 0.0,  0.0, 0.0, 0.0, 0.0], [3, 2, 2], &d);
+    #[rustfmt::skip]
+    let mask = t3(&[1.0, 0.0, 1.0, 0.0,  1.0, 1.0, 1.0, 0.0,  0.0, 0.0, 0.0, 0.0], [3, 2, 2], &d);
+    let per_sample = flow_matching::masked_mse_per_sample(pred, target, mask);
+    assert_close(&values(per_sample), &[0.125, 1.0, 0.0], 1e-6);
+}
+
 /// π0's sinusoidal time embedding, min/max period 4e-3 / 4.
 #[test]
 fn time_embedding_matches_posemb_sincos() {
