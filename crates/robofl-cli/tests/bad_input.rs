@@ -92,6 +92,8 @@ fn every_bad_config_value_is_refused_by_key_and_nothing_is_written() {
         ("mosaic", "router_warmup_steps", "-1", "router_warmup_steps"),
         ("mosaic", "router_exploration_steps", "-1", "router_exploration_steps"),
         ("mosaic", "router_exploration_steps", "1", "mosaic.router_exploration_steps"),
+        ("mosaic", "router_assignment_steps", "-1", "router_assignment_steps"),
+        ("mosaic", "router_assignment_steps", "1", "mosaic.router_assignment_steps"),
         ("fedmoe", "client_experts", "9", "fedmoe.client_experts"),
         ("", "model", "\"no-such-model\"", "no-such-model"),
         ("", "manifest", "\"no-such-manifest\"", "no-such-manifest"),

@@ -32,6 +32,7 @@ pub mod moe_checkpoint;
 pub mod mosaic;
 pub mod objective;
 pub mod rejection;
+pub mod router_assignment;
 pub mod slot;
 pub mod state;
 pub mod strategy;

@@ -21,6 +21,7 @@ use crate::learner::{fresh_adapter, Learner, ServerSetup};
 use crate::messages::{ClientId, Download, Upload};
 use crate::moe_checkpoint::MoeCheckpoint;
 use crate::objective::{RoutedObjective, RoutingStats};
+use crate::router_assignment::RouterAssignment;
 use crate::slot::install_slot;
 use crate::state::StateBlob;
 use crate::strategy::{
@@ -60,6 +61,10 @@ pub struct MosaicConfig {
     /// alone and a slot that holds little probability keeps serving some. 0: none (a study
     /// knob outside the paper).
     pub router_exploration_steps: usize,
+    /// Of the router warm-up steps, how many come first and train the routers to predict
+    /// each sample's best single expert ([`crate::router_assignment`]) instead of by the
+    /// routed loss. 0: none (a study knob outside the paper).
+    pub router_assignment_steps: usize,
     /// What the server's routers read: the token (the paper) or also the sample's task
     /// evidence (a study knob; the base must provide it).
     pub router_input: RouterInput,
@@ -76,6 +81,7 @@ impl Default for MosaicConfig {
             fard_warmup_rounds: FARD_WARMUP_ROUNDS,
             router_warmup_steps: 0,
             router_exploration_steps: 0,
+            router_assignment_steps: 0,
             router_input: RouterInput::Token,
         }
     }
@@ -192,18 +198,29 @@ impl Strategy for Mosaic {
         let failed =
             |source| FederationError::Training { who: format!("round {round} server refinement"), source };
         let warmup = self.config.router_warmup_steps.min(self.server_steps);
-        let exploring = self.config.router_exploration_steps.min(warmup);
+        let assigning = self.config.router_assignment_steps.min(warmup);
+        if assigning > 0 {
+            let seed = derive_seed(self.seed, &format!("server/round{round}/router-assignment"));
+            let mut assignment = RouterAssignment::new(experts_count, self.server.config().chunk_size);
+            report.server_logs = self
+                .server
+                .train_routers(assigning, seed, ExpertMixing::Routed, &mut assignment)
+                .map_err(failed)?;
+            let counts: Vec<String> = assignment.target_counts.iter().map(usize::to_string).collect();
+            report.notes.push(("router_assignment_targets".into(), counts.join(" ")));
+        }
+        let exploring = self.config.router_exploration_steps.min(warmup - assigning);
         if exploring > 0 {
             let seed = derive_seed(self.seed, &format!("server/round{round}/router-exploration"));
             let sampled = ExpertMixing::SampledTop1 { temperature: ROUTER_EXPLORATION_TEMPERATURE };
-            report.server_logs =
-                self.server.train_routers(exploring, seed, sampled, &mut objective).map_err(failed)?;
+            let logs = self.server.train_routers(exploring, seed, sampled, &mut objective).map_err(failed)?;
+            report.server_logs.extend(logs);
         }
-        if warmup > exploring {
+        if warmup > assigning + exploring {
             let seed = derive_seed(self.seed, &format!("server/round{round}/routers"));
             let logs = self
                 .server
-                .train_routers(warmup - exploring, seed, ExpertMixing::Routed, &mut objective)
+                .train_routers(warmup - assigning - exploring, seed, ExpertMixing::Routed, &mut objective)
                 .map_err(failed)?;
             report.server_logs.extend(logs);
         }

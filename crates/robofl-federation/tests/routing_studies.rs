@@ -3,11 +3,17 @@
 //! base's evidence width, its evidence weights train, ride in the server MoE checkpoint
 //! and survive a save and load, and the conversion to the global adapter ignores them.
 //! Router exploration (`router_exploration_steps`): the routers learn from sampled
-//! experts while the experts stay as installed.
+//! experts while the experts stay as installed. Router assignment
+//! (`router_assignment_steps`): each sample's best single expert, and router-only steps
+//! towards it.
 
 use std::sync::Arc;
 
 use burn::tensor::Device;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use robofl_adapters::ExpertMixing;
+use robofl_adapters::{tensor_store, ForwardContext, InterventionScope, RouteIntervention};
 use robofl_adapters::{AdapterKind, Gating, LoraConfig, ModulePath, Part, RouterInput, TensorMap};
 use robofl_data::frames::collect_demonstrations;
 use robofl_data::suite::TaskSuite;
@@ -17,8 +23,15 @@ use robofl_federation::learner::{Learner, ServerSetup};
 use robofl_federation::messages::Download;
 use robofl_federation::moe_checkpoint::MoeCheckpoint;
 use robofl_federation::mosaic::{Mosaic, MosaicConfig};
+use robofl_federation::router_assignment::{best_single_experts, RouterAssignment};
 use robofl_federation::strategy::{ArtifactSink, Deployment, FederationError, Strategy};
+use robofl_model::batch::Batcher;
+use robofl_model::data_parallel::{self, ShardedBatch};
+use robofl_model::model::{is_action_head_path, is_adapter_path, FlowDraws};
 use robofl_model::optim::OptimConfig;
+use robofl_model::routing::PoolingMasks;
+use robofl_model::trainer::FrameLoader;
+use robofl_model::trainer::Objective;
 use robofl_model::{ModelConfig, WorldActionModel};
 
 struct LastCheckpoint(Option<MoeCheckpoint>);
@@ -118,6 +131,143 @@ fn router_exploration_moves_the_routers_alone_and_is_seeded() {
     let (again, redeployed) = one_round(&base, exploring, 3);
     assert_eq!(part(&again, true), part(&explored, true), "same seed, same exploration");
     assert_eq!(redeployed.server.adapter, deployed.server.adapter);
+}
+
+/// Router-only steps towards each sample's best single expert hold the experts, move the
+/// routers elsewhere than routed warm-up steps do, and repeat under the same seed.
+#[test]
+fn router_assignment_moves_the_routers_alone_and_is_seeded() {
+    let (_, base) = tiny_base();
+    let warmup = MosaicConfig { fard: false, pcea: false, router_warmup_steps: 3, ..Default::default() };
+    let assigning = MosaicConfig { router_assignment_steps: 2, ..warmup.clone() };
+    let (routed, _) = one_round(&base, warmup, 3);
+    let (assigned, deployed) = one_round(&base, assigning.clone(), 3);
+    let part = |c: &MoeCheckpoint, router: bool| -> Vec<(String, Vec<f32>)> {
+        c.tensors
+            .iter()
+            .filter(|(k, _)| k.contains(".experts.") && k.contains("router") == router)
+            .map(|(k, t)| (k.clone(), t.data.clone()))
+            .collect()
+    };
+    assert_eq!(part(&assigned, false), part(&routed, false), "router-only steps hold the experts");
+    assert_ne!(part(&assigned, true), part(&routed, true), "assignment trains the routers differently");
+    let (again, redeployed) = one_round(&base, assigning, 3);
+    assert_eq!(part(&again, true), part(&assigned, true), "same seed, same assignment");
+    assert_eq!(redeployed.server.adapter, deployed.server.adapter);
+}
+
+/// A two-expert server model whose experts differ, five frames of two tasks in a batch of
+/// two shards, and the step's flow draws.
+struct AssignmentFixture {
+    config: ModelConfig,
+    model: WorldActionModel,
+    batcher: Batcher,
+    frames: Vec<robofl_data::TrainingFrame>,
+    batch: ShardedBatch,
+    draws: FlowDraws,
+    device: Device,
+}
+
+fn assignment_fixture() -> AssignmentFixture {
+    let (config, base) = tiny_base();
+    let (mut checkpoint, _) =
+        one_round(&base, MosaicConfig { fard: false, pcea: false, ..Default::default() }, 2);
+    // Two local steps leave the experts' B near zero: give each expert its own B, so that
+    // the forced forwards differ.
+    for (key, tensor) in checkpoint.tensors.iter_mut().filter(|(k, _)| k.ends_with(".experts.lora_b")) {
+        let salt = key.len() as f32;
+        for (i, v) in tensor.data.iter_mut().enumerate() {
+            *v = 0.3 * (i as f32 * 0.7 + salt).sin();
+        }
+    }
+    let model = base.clone().with_adapters(&checkpoint.adapter_kind, 0);
+    let model =
+        tensor_store::apply(model, &checkpoint.tensors, |p| is_adapter_path(p) || is_action_head_path(p))
+            .unwrap();
+    let demos: Arc<[_]> = collect_demonstrations(&TaskSuite::builtin(), &[0, 5], 2, 17, 0.0).into();
+    let batcher = Batcher::new(&config, robofl_data::frames::action_width(&demos));
+    let mut loader = FrameLoader::new(demos.clone(), config.frame_spec_for(&demos).unwrap(), 3);
+    let frames = loader.next_batch(5);
+    let refs: Vec<_> = frames.iter().collect();
+    let device = Device::flex().autodiff();
+    let batch = ShardedBatch::new(&batcher, &refs, 2, &device);
+    let [_, h, a] = batch.shards[0].actions.dims();
+    let draws = FlowDraws::draw(5, h * a, &mut ChaCha8Rng::seed_from_u64(9));
+    AssignmentFixture { config, model, batcher, frames, batch, draws, device }
+}
+
+/// A sample's best single expert, found in a sharded batch, is the slot whose forward with
+/// every bank forced to it gives that sample, alone in a batch of one, the lowest action
+/// loss; its margin is `1 − L_best / L_next` of those losses.
+#[test]
+fn best_single_experts_are_each_samples_lowest_forced_loss() {
+    let AssignmentFixture { model, batcher, frames, batch, draws, device, .. } = assignment_fixture();
+    let assigned = best_single_experts(&model, &batch, &draws, 2).concat();
+    let targets: Vec<usize> = assigned.iter().map(|(e, _)| *e).collect();
+    assert_eq!(targets.len(), 5);
+    let mut differing = 0;
+    for (i, frame) in frames.iter().enumerate() {
+        let alone = batcher.training(&[frame], &device);
+        let losses: Vec<f32> = (0..2)
+            .map(|e| {
+                let mut ctx = ForwardContext::eval();
+                ctx.intervention = Some((InterventionScope::Every, RouteIntervention::Expert(e)));
+                model.loss_on(&alone, &draws.rows(i..i + 1), None, &mut ctx).action.into_scalar::<f32>()
+            })
+            .collect();
+        let gap = losses[1] - losses[0];
+        // Batched and one-sample forwards round differently: a near tie may go either way.
+        if gap.abs() > 1e-4 * losses[0].abs().max(1e-3) {
+            differing += 1;
+            assert_eq!(targets[i], usize::from(gap < 0.0), "sample {i}: forced losses {losses:?}");
+            let (best, next) = (losses[0].min(losses[1]), losses[0].max(losses[1]));
+            let margin = assigned[i].1;
+            assert!(
+                (margin - (1.0 - best / next)).abs() < 1e-3,
+                "sample {i}: margin {margin}, losses {losses:?}"
+            );
+        }
+    }
+    assert!(differing > 0, "the two experts should fit some sample differently");
+}
+
+/// The assignment term of a step, computed on the host from the routers' recorded dense
+/// probabilities: per bank, the margin-weighted mean over the pooled tokens of
+/// `−ln p_{e*(b)}`, then the mean over the banks; it replaces the flow-matching loss.
+#[test]
+fn assignment_term_is_the_margin_weighted_cross_entropy_of_the_routers() {
+    let AssignmentFixture { config, model, batch, draws, .. } = assignment_fixture();
+    let mut objective = RouterAssignment::new(2, config.chunk_size);
+    objective.prepare(&model, &batch, &draws);
+    let step = data_parallel::forward(&model, &batch, &draws, 4, ExpertMixing::Routed, &mut objective);
+    let term = step.terms["assignment"];
+    assert!((step.losses.total - term).abs() < 1e-5, "the term alone is the loss: {:?}", step.losses);
+    assert!(step.losses.action > 0.0, "the action loss is still computed and logged");
+    let assigned = best_single_experts(&model, &batch, &draws, 2);
+    // Per bank: (Σ m_b · −ln p, Σ m_b) over both shards' pooled tokens.
+    let mut per_bank: Vec<(f64, f64)> = Vec::new();
+    for (k, shard) in batch.shards.iter().enumerate() {
+        let mut ctx = ForwardContext::train_shard(4, k as u64);
+        model.loss_on(shard, &draws.rows(batch.ranges[k].clone()), None, &mut ctx);
+        let masks = PoolingMasks::new(&shard.obs, config.chunk_size);
+        per_bank.resize(ctx.routes.len(), (0.0, 0.0));
+        for (bank, record) in ctx.routes.iter().enumerate() {
+            let [b, n, e] = record.probs.dims();
+            let probs: Vec<f32> =
+                record.probs.clone().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+            let pooled = masks.pooled_tokens(record.module);
+            for sample in 0..b {
+                let (target, margin) = assigned[k][sample];
+                for token in (0..n).filter(|t| pooled[sample * n + t]) {
+                    let p = probs[(sample * n + token) * e + target] as f64;
+                    per_bank[bank].0 += margin as f64 * -p.ln();
+                    per_bank[bank].1 += margin as f64;
+                }
+            }
+        }
+    }
+    let want = per_bank.iter().map(|(nll, w)| nll / w).sum::<f64>() / per_bank.len() as f64;
+    assert!(want > 0.0 && (term - want).abs() < 1e-4 * want, "term {term}, host {want}");
 }
 
 /// A server's download is checked like a file: routers that would read evidence of a

@@ -83,6 +83,10 @@ pub struct MosaicSection {
     /// expert sampled from its router; a study of docs/results/routing.md, outside the
     /// paper).
     pub router_exploration_steps: usize,
+    /// Of the router warm-up steps, how many come first and train the routers to predict
+    /// each sample's best single expert (router assignment; a study of
+    /// docs/results/routing.md, outside the paper).
+    pub router_assignment_steps: usize,
 }
 
 /// The paper's values, as MoSAIC's own defaults.
@@ -106,6 +110,7 @@ impl Default for MosaicSection {
             fard_warmup_rounds: m.fard_warmup_rounds,
             router_warmup_steps: m.router_warmup_steps,
             router_exploration_steps: m.router_exploration_steps,
+            router_assignment_steps: m.router_assignment_steps,
         }
     }
 }
@@ -275,6 +280,16 @@ impl RunConfig {
                 self.mosaic.router_exploration_steps, self.mosaic.router_warmup_steps
             ));
         }
+        let (assigning, exploring) =
+            (self.mosaic.router_assignment_steps, self.mosaic.router_exploration_steps);
+        if assigning.saturating_add(exploring) > self.mosaic.router_warmup_steps {
+            return Err(format!(
+                "mosaic.router_assignment_steps: {assigning} and mosaic.router_exploration_steps: \
+                 {exploring} together exceed mosaic.router_warmup_steps ({}); both are parts of the \
+                 router warm-up",
+                self.mosaic.router_warmup_steps
+            ));
+        }
         self.optim(1).check().map_err(|e| e.to_string())?;
         let scale = self.routing.router_lr_scale;
         if !(scale.is_finite() && scale > 0.0) {
@@ -367,6 +382,7 @@ impl RunConfig {
             fard_warmup_rounds: self.mosaic.fard_warmup_rounds,
             router_warmup_steps: self.mosaic.router_warmup_steps,
             router_exploration_steps: self.mosaic.router_exploration_steps,
+            router_assignment_steps: self.mosaic.router_assignment_steps,
             router_input: self.routing.router_input,
         }
     }

@@ -1,0 +1,205 @@
+//! Router assignment (a study of docs/results/routing.md, **outside the paper**, which
+//! trains its routers by the routed action loss alone): for the first steps of the
+//! server's router warm-up, each router learns to predict, for every sample, the sample's
+//! **best single expert** — the slot that, serving every expert bank of the model alone,
+//! gives the sample the lowest action loss under the step's own flow draws.
+//!
+//! This is the hard-assignment (hard EM) way of training a mixture's gate: the routed
+//! loss's gradient moves a router along the simplex from where it stands and settles in
+//! whatever blend of experts serves the tokens locally best, while the assignment compares
+//! the experts at the simplex's corners, one at a time, and sends each sample towards the
+//! corner that explains it. It reads no owner or family label: only the server's own
+//! frames and the experts installed in its slots.
+//!
+//! The term, per step: `L_assign = mean_banks [ Σ_tokens −m_b ln p_{e*(b)}(z) / Σ_tokens m_b ]`
+//! over each bank's pooled tokens (the paper's masks: valid understanding and generation
+//! tokens, the action tokens without the state token, the state projection's one token),
+//! where `p` is the router's dense distribution, `e*(b)` the best single expert of the
+//! token's sample `b` and `m_b = 1 − L_best / L_next` its relative margin over the next
+//! best slot: a sample on which two experts tie (high flow noise, a phase every expert
+//! serves alike) carries no evidence of which expert explains it and pulls its router
+//! nowhere, instead of towards an even spread. It replaces `L_action + λ_gen L_gen` in these
+//! steps.
+
+use std::collections::BTreeMap;
+
+use burn::tensor::{Tensor, TensorData};
+use rayon::prelude::*;
+use robofl_adapters::{ForwardContext, InterventionScope, RouteIntervention};
+use robofl_model::batch::TrainingBatch;
+use robofl_model::data_parallel::{untracked, ShardedBatch};
+use robofl_model::model::FlowDraws;
+use robofl_model::routing::PoolingMasks;
+use robofl_model::trainer::{ExtraLoss, Objective};
+use robofl_model::WorldActionModel;
+
+/// Each sample's best single expert of `batch` under `draws` (its whole-batch draws), shard
+/// by shard in parallel: the slot among `experts` whose forward with every bank on that
+/// slot alone gives the sample the lowest action loss (the lowest slot on a tie; a
+/// non-finite loss never wins), with its relative margin `1 − L_best / L_next` over the
+/// next best slot (0 on a tie, where the sample says nothing about which expert explains
+/// it; 1 for a single slot).
+pub fn best_single_experts(
+    model: &WorldActionModel,
+    batch: &ShardedBatch,
+    draws: &FlowDraws,
+    experts: usize,
+) -> Vec<Vec<(usize, f32)>> {
+    (0..batch.shards.len())
+        .into_par_iter()
+        .map(|k| {
+            let local = untracked(model.clone());
+            let shard = &batch.shards[k];
+            let rows = draws.rows(batch.ranges[k].clone());
+            let losses: Vec<Vec<f32>> = (0..experts)
+                .map(|e| {
+                    let mut ctx = ForwardContext::eval();
+                    ctx.intervention = Some((InterventionScope::Every, RouteIntervention::Expert(e)));
+                    local.sample_action_losses(shard, &rows, &mut ctx)
+                })
+                .collect();
+            (0..batch.ranges[k].len())
+                .map(|b| {
+                    let of_sample: Vec<Option<f32>> = losses.iter().map(|l| l.get(b).copied()).collect();
+                    let best = lowest(of_sample.iter().copied());
+                    let next = of_sample
+                        .iter()
+                        .enumerate()
+                        .filter(|(e, _)| *e != best)
+                        .filter_map(|(_, v)| v.filter(|v| v.is_finite()))
+                        .fold(f32::INFINITY, f32::min);
+                    let margin = match of_sample[best].filter(|v| v.is_finite()) {
+                        Some(l) if next.is_finite() && next > 0.0 => (1.0 - l / next).clamp(0.0, 1.0),
+                        Some(_) if experts == 1 => 1.0,
+                        _ => 0.0,
+                    };
+                    (best, margin)
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// The index of the smallest finite value (the first on a tie); 0 when none is finite.
+fn lowest(values: impl Iterator<Item = Option<f32>>) -> usize {
+    let mut best: Option<(usize, f32)> = None;
+    for (index, value) in values.enumerate() {
+        if let Some(v) = value.filter(|v| v.is_finite()) {
+            if best.is_none_or(|(_, b)| v < b) {
+                best = Some((index, v));
+            }
+        }
+    }
+    best.map_or(0, |(index, _)| index)
+}
+
+/// The router-assignment objective of a run of steps: the targets of the step about to
+/// run (set by [`Objective::prepare`]) and the cross-entropy of every router towards them.
+pub struct RouterAssignment {
+    /// E, the expert slots.
+    pub experts: usize,
+    /// H, the action chunk (the A segment is the state token plus H actions).
+    pub chunk: usize,
+    /// Per shard of the current step, each sample's best single expert and its margin.
+    targets: Vec<Vec<(usize, f32)>>,
+    /// Over the steps run: how many samples each slot was the best single expert of.
+    pub target_counts: Vec<usize>,
+}
+
+impl RouterAssignment {
+    pub fn new(experts: usize, chunk: usize) -> Self {
+        RouterAssignment { experts, chunk, targets: Vec::new(), target_counts: vec![0; experts] }
+    }
+}
+
+impl Objective for RouterAssignment {
+    fn prepare(&mut self, model: &WorldActionModel, batch: &ShardedBatch, draws: &FlowDraws) {
+        self.targets = best_single_experts(model, batch, draws, self.experts);
+        for &(e, _) in self.targets.iter().flatten() {
+            if let Some(count) = self.target_counts.get_mut(e) {
+                *count += 1;
+            }
+        }
+    }
+
+    fn flow_matching_weight(&self) -> f32 {
+        0.0
+    }
+
+    fn extra(&mut self, shards: &[(&TrainingBatch, &ForwardContext)]) -> Option<ExtraLoss> {
+        let records = shards.iter().map(|(_, ctx)| ctx.routes.len()).min().unwrap_or(0);
+        if records == 0 || self.targets.len() != shards.len() {
+            return None;
+        }
+        // Per shard and record, each token's weight at its sample's target slot; per record,
+        // their sum over the whole batch, by which every shard's share divides.
+        let picks: Vec<Vec<Vec<f32>>> = shards
+            .iter()
+            .zip(&self.targets)
+            .map(|((batch, ctx), targets)| {
+                let masks = PoolingMasks::new(&batch.obs, self.chunk);
+                ctx.routes
+                    .iter()
+                    .take(records)
+                    .map(|r| {
+                        let [b, n, e] = r.probs.dims();
+                        assignment_weights(targets, &masks.pooled_tokens(r.module), [b, n, e])
+                    })
+                    .collect()
+            })
+            .collect();
+        let totals: Vec<f32> =
+            (0..records).map(|r| picks.iter().map(|shard| shard[r].iter().sum::<f32>()).sum()).collect();
+        let weighted: Vec<Tensor<1>> = shards
+            .iter()
+            .zip(picks)
+            .map(|((_, ctx), shard_picks)| {
+                let device = ctx.routes[0].probs.device();
+                let mut share = Tensor::<1>::zeros([1], &device);
+                for ((record, picks), total) in ctx.routes.iter().zip(shard_picks).zip(&totals) {
+                    let picks = Tensor::<3>::from_data(TensorData::new(picks, record.probs.dims()), &device);
+                    let log_p = record.probs.clone().clamp_min(1e-12).log();
+                    let nll = (log_p * picks).sum().neg();
+                    share = share + nll.div_scalar(total.max(1e-6) * records as f32);
+                }
+                share
+            })
+            .collect();
+        let value = weighted.iter().map(|t| t.clone().into_scalar::<f32>() as f64).sum();
+        Some(ExtraLoss { weighted, terms: BTreeMap::from([("assignment".to_string(), value)]) })
+    }
+}
+
+/// `(b, n, e)` row-major: each pooled token's sample's weight at its target slot, else 0.
+fn assignment_weights(targets: &[(usize, f32)], pooled: &[bool], [b, n, e]: [usize; 3]) -> Vec<f32> {
+    let mut out = vec![0.0f32; b * n * e];
+    for sample in 0..b {
+        let Some(&(target, weight)) = targets.get(sample).filter(|(t, _)| *t < e) else { continue };
+        for token in 0..n {
+            if pooled.get(sample * n + token).copied().unwrap_or(false) {
+                out[(sample * n + token) * e + target] = weight;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lowest_takes_the_first_smallest_finite_value() {
+        assert_eq!(lowest([Some(0.5), Some(0.2), Some(0.2)].into_iter()), 1);
+        assert_eq!(lowest([Some(f32::NAN), Some(0.9), Some(f32::INFINITY)].into_iter()), 1);
+        assert_eq!(lowest([None, Some(f32::NAN)].into_iter()), 0);
+    }
+
+    #[test]
+    fn assignment_weights_mark_each_pooled_token_at_its_samples_target() {
+        // Two samples of two tokens, three slots; sample 0 → slot 2, sample 1 → slot 0;
+        // sample 1's second token is not pooled.
+        let w = assignment_weights(&[(2, 1.0), (0, 0.5)], &[true, true, true, false], [2, 2, 3]);
+        assert_eq!(w, vec![0., 0., 1., 0., 0., 1., 0.5, 0., 0., 0., 0., 0.]);
+    }
+}
