@@ -167,33 +167,36 @@ impl ShardedStep {
 /// requirement. (`Module::fork` would record a device move on each original leaf: graphs
 /// that no backward ever consumes, which the engine's sweep then walks at every step.)
 fn fresh_leaves<M: Module>(module: M) -> M {
-    struct Fresh;
-    impl ModuleMapper for Fresh {
-        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-            let (id, tensor, mapper) = param.consume();
-            Param::from_mapped_value(id, replace_leaf(tensor, |value| value), mapper)
-        }
-    }
-    module.map(&mut Fresh)
+    new_leaves(module, true)
 }
 
 /// `module` with every parameter a new leaf of the same value and id that requires no
 /// gradient: forwards on it record no graph (evaluations inside a training step, such as
 /// router assignment's forced-expert losses, on a worker thread each).
 pub fn untracked<M: Module>(module: M) -> M {
-    struct Untracked;
-    impl ModuleMapper for Untracked {
+    new_leaves(module, false)
+}
+
+/// Every parameter of `module` a new leaf of the same value and id, keeping its gradient
+/// requirement when `keep_grad`, else requiring none.
+fn new_leaves<M: Module>(module: M, keep_grad: bool) -> M {
+    struct NewLeaves {
+        keep_grad: bool,
+    }
+    impl ModuleMapper for NewLeaves {
         fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
             let (id, tensor, mapper) = param.consume();
-            let autodiff = tensor.is_autodiff();
-            let mut value = tensor.inner();
-            if autodiff {
-                value = Tensor::from_inner(value);
-            }
+            let value = if self.keep_grad {
+                replace_leaf(tensor, |value| value)
+            } else if tensor.is_autodiff() {
+                Tensor::from_inner(tensor.inner())
+            } else {
+                tensor
+            };
             Param::from_mapped_value(id, value, mapper)
         }
     }
-    module.map(&mut Untracked)
+    module.map(&mut NewLeaves { keep_grad })
 }
 
 /// Per parameter of `module`, the sum of its gradients in `parts`, added in order.
