@@ -108,52 +108,50 @@ fn evidence_reading_routers_train_and_travel_in_the_server_checkpoint() {
     }
 }
 
-/// Router exploration trains the routers on sampled experts during the router-only
-/// warm-up: the experts stay exactly as installed, the routers end elsewhere than after
-/// the same warm-up with routed mixing, and the same seed explores the same way.
-#[test]
-fn router_exploration_moves_the_routers_alone_and_is_seeded() {
+/// The routers' and the experts' tensors of a server MoE checkpoint.
+fn expert_bank_part(c: &MoeCheckpoint, router: bool) -> Vec<(String, Vec<f32>)> {
+    c.tensors
+        .iter()
+        .filter(|(k, _)| k.contains(".experts.") && k.contains("router") == router)
+        .map(|(k, t)| (k.clone(), t.data.clone()))
+        .collect()
+}
+
+/// A study of the router-only warm-up (`study(warmup)` changes how its first steps train):
+/// the experts stay exactly as installed, the routers end elsewhere than after the same
+/// warm-up trained by the routed loss, and the same seed repeats the study.
+fn check_router_warmup_study(what: &str, study: impl Fn(MosaicConfig) -> MosaicConfig) {
     let (_, base) = tiny_base();
     let warmup = MosaicConfig { fard: false, pcea: false, router_warmup_steps: 3, ..Default::default() };
-    let exploring = MosaicConfig { router_exploration_steps: 2, ..warmup.clone() };
+    let studied = study(warmup.clone());
     let (routed, _) = one_round(&base, warmup, 3);
-    let (explored, deployed) = one_round(&base, exploring.clone(), 3);
-    let part = |c: &MoeCheckpoint, router: bool| -> Vec<(String, Vec<f32>)> {
-        c.tensors
-            .iter()
-            .filter(|(k, _)| k.contains(".experts.") && k.contains("router") == router)
-            .map(|(k, t)| (k.clone(), t.data.clone()))
-            .collect()
-    };
-    assert!(!part(&routed, false).is_empty() && !part(&routed, true).is_empty());
-    assert_eq!(part(&explored, false), part(&routed, false), "router-only steps hold the experts");
-    assert_ne!(part(&explored, true), part(&routed, true), "exploration trains the routers differently");
-    let (again, redeployed) = one_round(&base, exploring, 3);
-    assert_eq!(part(&again, true), part(&explored, true), "same seed, same exploration");
+    let (trained, deployed) = one_round(&base, studied.clone(), 3);
+    assert!(!expert_bank_part(&routed, false).is_empty() && !expert_bank_part(&routed, true).is_empty());
+    assert_eq!(expert_bank_part(&trained, false), expert_bank_part(&routed, false), "{what}: experts held");
+    assert_ne!(
+        expert_bank_part(&trained, true),
+        expert_bank_part(&routed, true),
+        "{what}: routers move otherwise"
+    );
+    let (again, redeployed) = one_round(&base, studied, 3);
+    assert_eq!(
+        expert_bank_part(&again, true),
+        expert_bank_part(&trained, true),
+        "{what}: same seed, same routers"
+    );
     assert_eq!(redeployed.server.adapter, deployed.server.adapter);
 }
 
-/// Router-only steps towards each sample's best single expert hold the experts, move the
-/// routers elsewhere than routed warm-up steps do, and repeat under the same seed.
+/// Router exploration trains the routers on sampled experts during the router-only warm-up.
+#[test]
+fn router_exploration_moves_the_routers_alone_and_is_seeded() {
+    check_router_warmup_study("exploration", |w| MosaicConfig { router_exploration_steps: 2, ..w });
+}
+
+/// Router assignment trains them towards each sample's best single expert.
 #[test]
 fn router_assignment_moves_the_routers_alone_and_is_seeded() {
-    let (_, base) = tiny_base();
-    let warmup = MosaicConfig { fard: false, pcea: false, router_warmup_steps: 3, ..Default::default() };
-    let assigning = MosaicConfig { router_assignment_steps: 2, ..warmup.clone() };
-    let (routed, _) = one_round(&base, warmup, 3);
-    let (assigned, deployed) = one_round(&base, assigning.clone(), 3);
-    let part = |c: &MoeCheckpoint, router: bool| -> Vec<(String, Vec<f32>)> {
-        c.tensors
-            .iter()
-            .filter(|(k, _)| k.contains(".experts.") && k.contains("router") == router)
-            .map(|(k, t)| (k.clone(), t.data.clone()))
-            .collect()
-    };
-    assert_eq!(part(&assigned, false), part(&routed, false), "router-only steps hold the experts");
-    assert_ne!(part(&assigned, true), part(&routed, true), "assignment trains the routers differently");
-    let (again, redeployed) = one_round(&base, assigning, 3);
-    assert_eq!(part(&again, true), part(&assigned, true), "same seed, same assignment");
-    assert_eq!(redeployed.server.adapter, deployed.server.adapter);
+    check_router_warmup_study("assignment", |w| MosaicConfig { router_assignment_steps: 2, ..w });
 }
 
 /// A two-expert server model whose experts differ, five frames of two tasks in a batch of
