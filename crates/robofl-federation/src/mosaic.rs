@@ -61,9 +61,9 @@ pub struct MosaicConfig {
     /// alone and a slot that holds little probability keeps serving some. 0: none (a study
     /// knob outside the paper).
     pub router_exploration_steps: usize,
-    /// Of the router warm-up steps, how many come first and train the routers to predict
-    /// each sample's best single expert ([`crate::router_assignment`]) instead of by the
-    /// routed loss. 0: none (a study knob outside the paper).
+    /// Of the router warm-up steps, how many come first and also train the routers to
+    /// predict each sample's best single expert ([`crate::router_assignment`]), a term added
+    /// to the routed loss. 0: none (a study knob outside the paper).
     pub router_assignment_steps: usize,
     /// What the server's routers read: the token (the paper) or also the sample's task
     /// evidence (a study knob; the base must provide it).
@@ -201,7 +201,8 @@ impl Strategy for Mosaic {
         let assigning = self.config.router_assignment_steps.min(warmup);
         if assigning > 0 {
             let seed = derive_seed(self.seed, &format!("server/round{round}/router-assignment"));
-            let mut assignment = RouterAssignment::new(experts_count, self.server.config().chunk_size);
+            let chunk = self.server.config().chunk_size;
+            let mut assignment = RouterAssignment::new(experts_count, chunk, &mut objective);
             report.server_logs = self
                 .server
                 .train_routers(assigning, seed, ExpertMixing::Routed, &mut assignment)

@@ -4,7 +4,7 @@
 //! **best single expert** — the slot that, serving every expert bank of the model alone,
 //! gives the sample the lowest action loss under the step's own flow draws.
 //!
-//! This is the hard-assignment (hard EM) way of training a mixture's gate: the routed
+//! This borrows the hard-assignment (hard EM) way of training a mixture's gate: the routed
 //! loss's gradient moves a router along the simplex from where it stands and settles in
 //! whatever blend of experts serves the tokens locally best, while the assignment compares
 //! the experts at the simplex's corners, one at a time, and sends each sample towards the
@@ -18,8 +18,11 @@
 //! token's sample `b` and `m_b = 1 − L_best / L_next` its relative margin over the next
 //! best slot: a sample on which two experts tie (high flow noise, a phase every expert
 //! serves alike) carries no evidence of which expert explains it and pulls its router
-//! nowhere, instead of towards an even spread. It replaces `L_action + λ_gen L_gen` in these
-//! steps.
+//! nowhere, instead of towards an even spread. The term joins the server's routed
+//! objective in these steps (`L_action + λ_gen L_gen + λ_aux L_aux + … + L_assign`): the
+//! assignment tells each router which corner explains a sample, and the routed loss how
+//! sharply to take it — alone, the assignment leaves soft routers whose blend fits the
+//! objective worse (docs/results/routing.md).
 
 use std::collections::BTreeMap;
 
@@ -93,40 +96,29 @@ fn lowest(values: impl Iterator<Item = Option<f32>>) -> usize {
     best.map_or(0, |(index, _)| index)
 }
 
-/// The router-assignment objective of a run of steps: the targets of the step about to
-/// run (set by [`Objective::prepare`]) and the cross-entropy of every router towards them.
-pub struct RouterAssignment {
+/// The router-assignment objective of a run of steps: the objective it adds its term to
+/// (the server's routed objective), the targets of the step about to run (set by
+/// [`Objective::prepare`]) and the cross-entropy of every router towards them.
+pub struct RouterAssignment<'a> {
     /// E, the expert slots.
     pub experts: usize,
     /// H, the action chunk (the A segment is the state token plus H actions).
     pub chunk: usize,
+    /// The objective whose terms the assignment term joins.
+    routed: &'a mut dyn Objective,
     /// Per shard of the current step, each sample's best single expert and its margin.
     targets: Vec<Vec<(usize, f32)>>,
     /// Over the steps run: how many samples each slot was the best single expert of.
     pub target_counts: Vec<usize>,
 }
 
-impl RouterAssignment {
-    pub fn new(experts: usize, chunk: usize) -> Self {
-        RouterAssignment { experts, chunk, targets: Vec::new(), target_counts: vec![0; experts] }
-    }
-}
-
-impl Objective for RouterAssignment {
-    fn prepare(&mut self, model: &WorldActionModel, batch: &ShardedBatch, draws: &FlowDraws) {
-        self.targets = best_single_experts(model, batch, draws, self.experts);
-        for &(e, _) in self.targets.iter().flatten() {
-            if let Some(count) = self.target_counts.get_mut(e) {
-                *count += 1;
-            }
-        }
+impl<'a> RouterAssignment<'a> {
+    pub fn new(experts: usize, chunk: usize, routed: &'a mut dyn Objective) -> Self {
+        RouterAssignment { experts, chunk, routed, targets: Vec::new(), target_counts: vec![0; experts] }
     }
 
-    fn flow_matching_weight(&self) -> f32 {
-        0.0
-    }
-
-    fn extra(&mut self, shards: &[(&TrainingBatch, &ForwardContext)]) -> Option<ExtraLoss> {
+    /// `L_assign` of the step's shards: one share per shard and the whole batch's value.
+    fn assignment_term(&self, shards: &[(&TrainingBatch, &ForwardContext)]) -> Option<(Vec<Tensor<1>>, f64)> {
         let records = shards.iter().map(|(_, ctx)| ctx.routes.len()).min().unwrap_or(0);
         if records == 0 || self.targets.len() != shards.len() {
             return None;
@@ -166,7 +158,33 @@ impl Objective for RouterAssignment {
             })
             .collect();
         let value = weighted.iter().map(|t| t.clone().into_scalar::<f32>() as f64).sum();
-        Some(ExtraLoss { weighted, terms: BTreeMap::from([("assignment".to_string(), value)]) })
+        Some((weighted, value))
+    }
+}
+
+impl Objective for RouterAssignment<'_> {
+    fn prepare(&mut self, model: &WorldActionModel, batch: &ShardedBatch, draws: &FlowDraws) {
+        self.routed.prepare(model, batch, draws);
+        self.targets = best_single_experts(model, batch, draws, self.experts);
+        for &(e, _) in self.targets.iter().flatten() {
+            if let Some(count) = self.target_counts.get_mut(e) {
+                *count += 1;
+            }
+        }
+    }
+
+    fn extra(&mut self, shards: &[(&TrainingBatch, &ForwardContext)]) -> Option<ExtraLoss> {
+        let routed = self.routed.extra(shards);
+        let Some((shares, value)) = self.assignment_term(shards) else { return routed };
+        let ExtraLoss { weighted, mut terms } =
+            routed.unwrap_or_else(|| ExtraLoss { weighted: Vec::new(), terms: BTreeMap::new() });
+        let weighted = if weighted.is_empty() {
+            shares
+        } else {
+            weighted.into_iter().zip(shares).map(|(w, a)| w + a).collect()
+        };
+        terms.insert("assignment".to_string(), value);
+        Some(ExtraLoss { weighted, terms })
     }
 }
 

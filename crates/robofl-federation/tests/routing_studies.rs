@@ -31,7 +31,7 @@ use robofl_model::model::{is_action_head_path, is_adapter_path, FlowDraws};
 use robofl_model::optim::OptimConfig;
 use robofl_model::routing::PoolingMasks;
 use robofl_model::trainer::FrameLoader;
-use robofl_model::trainer::Objective;
+use robofl_model::trainer::{FlowMatchingOnly, Objective};
 use robofl_model::{ModelConfig, WorldActionModel};
 
 struct LastCheckpoint(Option<MoeCheckpoint>);
@@ -231,16 +231,20 @@ fn best_single_experts_are_each_samples_lowest_forced_loss() {
 
 /// The assignment term of a step, computed on the host from the routers' recorded dense
 /// probabilities: per bank, the margin-weighted mean over the pooled tokens of
-/// `−ln p_{e*(b)}`, then the mean over the banks; it replaces the flow-matching loss.
+/// `−ln p_{e*(b)}`, then the mean over the banks; it is added to the objective it joins.
 #[test]
 fn assignment_term_is_the_margin_weighted_cross_entropy_of_the_routers() {
     let AssignmentFixture { config, model, batch, draws, .. } = assignment_fixture();
-    let mut objective = RouterAssignment::new(2, config.chunk_size);
+    let flow_only =
+        data_parallel::forward(&model, &batch, &draws, 4, ExpertMixing::Routed, &mut FlowMatchingOnly);
+    let mut inner = FlowMatchingOnly;
+    let mut objective = RouterAssignment::new(2, config.chunk_size, &mut inner);
     objective.prepare(&model, &batch, &draws);
     let step = data_parallel::forward(&model, &batch, &draws, 4, ExpertMixing::Routed, &mut objective);
     let term = step.terms["assignment"];
-    assert!((step.losses.total - term).abs() < 1e-5, "the term alone is the loss: {:?}", step.losses);
-    assert!(step.losses.action > 0.0, "the action loss is still computed and logged");
+    let added = step.losses.total - flow_only.losses.total;
+    assert!((added - term).abs() < 1e-5, "the term joins the flow-matching loss: {added} vs {term}");
+    assert_eq!(step.losses.action, flow_only.losses.action);
     let assigned = best_single_experts(&model, &batch, &draws, 2);
     // Per bank: (Σ m_b · −ln p, Σ m_b) over both shards' pooled tokens.
     let mut per_bank: Vec<(f64, f64)> = Vec::new();

@@ -136,13 +136,10 @@ pub fn forward(
     let (shares, terms) = objective.extra(&views).map_or_else(Default::default, |e| (e.weighted, e.terms));
     let mut shares = shares.into_iter();
     let mut graphs = Vec::with_capacity(passes.len());
-    let weight = objective.flow_matching_weight();
     for (local, l, _) in passes {
-        let flow_matching = if weight == 1.0 { l.total } else { l.total.mul_scalar(weight) };
         let total = match shares.next() {
-            Some(share) if weight == 0.0 => share,
-            Some(share) => flow_matching + share,
-            None => flow_matching,
+            Some(share) => l.total + share,
+            None => l.total,
         };
         losses.total += total.clone().into_scalar::<f32>() as f64;
         graphs.push((local, total));

@@ -185,12 +185,6 @@ pub trait Objective {
     /// flow draws: for terms that need the model's own evaluations of the batch (router
     /// assignment's targets). Nothing by default.
     fn prepare(&mut self, _model: &WorldActionModel, _batch: &ShardedBatch, _draws: &FlowDraws) {}
-
-    /// The weight of `L_action + λ_gen L_gen` in the step's loss: 1, or 0 for an objective
-    /// whose extra terms replace it (the losses are still computed and logged).
-    fn flow_matching_weight(&self) -> f32 {
-        1.0
-    }
 }
 
 pub struct ExtraLoss {
