@@ -176,7 +176,7 @@ impl Objective for RoutedObjective {
 }
 
 /// The sum of one-element tensors, on the host.
-fn scalar_sum(parts: &[Tensor<1>]) -> f64 {
+pub(crate) fn scalar_sum(parts: &[Tensor<1>]) -> f64 {
     parts.iter().map(|t| t.clone().into_scalar::<f32>() as f64).sum()
 }
 

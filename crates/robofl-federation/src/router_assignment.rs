@@ -36,6 +36,8 @@ use robofl_model::routing::PoolingMasks;
 use robofl_model::trainer::{ExtraLoss, Objective};
 use robofl_model::WorldActionModel;
 
+use crate::objective::scalar_sum;
+
 /// Each sample's best single expert of `batch` under `draws` (its whole-batch draws), shard
 /// by shard in parallel: the slot among `experts` whose forward with every bank on that
 /// slot alone gives the sample the lowest action loss (the lowest slot on a tie; a
@@ -62,38 +64,37 @@ pub fn best_single_experts(
                 })
                 .collect();
             (0..batch.ranges[k].len())
-                .map(|b| {
-                    let of_sample: Vec<Option<f32>> = losses.iter().map(|l| l.get(b).copied()).collect();
-                    let best = lowest(of_sample.iter().copied());
-                    let next = of_sample
-                        .iter()
-                        .enumerate()
-                        .filter(|(e, _)| *e != best)
-                        .filter_map(|(_, v)| v.filter(|v| v.is_finite()))
-                        .fold(f32::INFINITY, f32::min);
-                    let margin = match of_sample[best].filter(|v| v.is_finite()) {
-                        Some(l) if next.is_finite() && next > 0.0 => (1.0 - l / next).clamp(0.0, 1.0),
-                        Some(_) if experts == 1 => 1.0,
-                        _ => 0.0,
-                    };
-                    (best, margin)
-                })
+                .map(|b| best_with_margin(&losses.iter().map(|l| l.get(b).copied()).collect::<Vec<_>>()))
                 .collect()
         })
         .collect()
 }
 
-/// The index of the smallest finite value (the first on a tie); 0 when none is finite.
-fn lowest(values: impl Iterator<Item = Option<f32>>) -> usize {
+/// The index of the smallest finite value (the first on a tie; 0 when none is finite) and
+/// its relative margin `1 − best / next` over the smallest finite value at another index
+/// (0 on a tie or without another finite value; 1 when there is a single value).
+fn best_with_margin(values: &[Option<f32>]) -> (usize, f32) {
     let mut best: Option<(usize, f32)> = None;
-    for (index, value) in values.enumerate() {
-        if let Some(v) = value.filter(|v| v.is_finite()) {
-            if best.is_none_or(|(_, b)| v < b) {
+    let mut next = f32::INFINITY;
+    for (index, v) in
+        values.iter().enumerate().filter_map(|(i, v)| v.filter(|v| v.is_finite()).map(|v| (i, v)))
+    {
+        match best {
+            Some((_, b)) if v >= b => next = next.min(v),
+            _ => {
+                if let Some((_, b)) = best {
+                    next = next.min(b);
+                }
                 best = Some((index, v));
             }
         }
     }
-    best.map_or(0, |(index, _)| index)
+    match best {
+        Some((index, l)) if next.is_finite() && next > 0.0 => (index, (1.0 - l / next).clamp(0.0, 1.0)),
+        Some((index, _)) if values.len() == 1 => (index, 1.0),
+        Some((index, _)) => (index, 0.0),
+        None => (0, 0.0),
+    }
 }
 
 /// The router-assignment objective of a run of steps: the objective it adds its term to
@@ -157,7 +158,7 @@ impl<'a> RouterAssignment<'a> {
                 share
             })
             .collect();
-        let value = weighted.iter().map(|t| t.clone().into_scalar::<f32>() as f64).sum();
+        let value = scalar_sum(&weighted);
         Some((weighted, value))
     }
 }
@@ -207,10 +208,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn lowest_takes_the_first_smallest_finite_value() {
-        assert_eq!(lowest([Some(0.5), Some(0.2), Some(0.2)].into_iter()), 1);
-        assert_eq!(lowest([Some(f32::NAN), Some(0.9), Some(f32::INFINITY)].into_iter()), 1);
-        assert_eq!(lowest([None, Some(f32::NAN)].into_iter()), 0);
+    fn best_with_margin_takes_the_first_smallest_finite_value() {
+        assert_eq!(best_with_margin(&[Some(0.5), Some(0.2), Some(0.2)]), (1, 0.0));
+        assert_eq!(best_with_margin(&[Some(f32::NAN), Some(0.9), Some(f32::INFINITY)]).0, 1);
+        assert_eq!(best_with_margin(&[None, Some(f32::NAN)]).0, 0);
+        // 1 − 0.2 / 0.8, the next best after a larger first value.
+        let (best, margin) = best_with_margin(&[Some(0.8), Some(0.2), Some(1.0)]);
+        assert_eq!(best, 1);
+        assert!((margin - 0.75).abs() < 1e-6, "{margin}");
+        assert_eq!(best_with_margin(&[Some(0.3)]), (0, 1.0));
+        assert_eq!(best_with_margin(&[Some(0.3), None]), (0, 0.0));
     }
 
     #[test]
