@@ -65,6 +65,9 @@ pub struct MosaicConfig {
     /// predict each sample's best single expert ([`crate::router_assignment`]), a term added
     /// to the routed loss. 0: none (a study knob outside the paper).
     pub router_assignment_steps: usize,
+    /// λ_assign, the weight of router assignment's term against the routed loss in those
+    /// steps.
+    pub router_assignment_weight: f32,
     /// What the server's routers read: the token (the paper) or also the sample's task
     /// evidence (a study knob; the base must provide it).
     pub router_input: RouterInput,
@@ -82,6 +85,7 @@ impl Default for MosaicConfig {
             router_warmup_steps: 0,
             router_exploration_steps: 0,
             router_assignment_steps: 0,
+            router_assignment_weight: 1.0,
             router_input: RouterInput::Token,
         }
     }
@@ -202,7 +206,12 @@ impl Strategy for Mosaic {
         if assigning > 0 {
             let seed = derive_seed(self.seed, &format!("server/round{round}/router-assignment"));
             let chunk = self.server.config().chunk_size;
-            let mut assignment = RouterAssignment::new(experts_count, chunk, &mut objective);
+            let mut assignment = RouterAssignment::new(
+                experts_count,
+                chunk,
+                self.config.router_assignment_weight,
+                &mut objective,
+            );
             report.server_logs = self
                 .server
                 .train_routers(assigning, seed, ExpertMixing::Routed, &mut assignment)

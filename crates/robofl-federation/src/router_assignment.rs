@@ -19,7 +19,9 @@
 //! best slot: a sample on which two experts tie (high flow noise, a phase every expert
 //! serves alike) carries no evidence of which expert explains it and pulls its router
 //! nowhere, instead of towards an even spread. The term joins the server's routed
-//! objective in these steps (`L_action + λ_gen L_gen + λ_aux L_aux + … + L_assign`): the
+//! objective in these steps (`L_action + λ_gen L_gen + λ_aux L_aux + … + λ_assign L_assign`,
+//! `λ_assign` = `mosaic.router_assignment_weight`, 1 by default; the logged `assignment`
+//! is `L_assign` itself): the
 //! assignment tells each router which corner explains a sample, and the routed loss how
 //! sharply to take it — alone, the assignment leaves soft routers whose blend fits the
 //! objective worse (docs/results/routing.md).
@@ -105,6 +107,8 @@ pub struct RouterAssignment<'a> {
     pub experts: usize,
     /// H, the action chunk (the A segment is the state token plus H actions).
     pub chunk: usize,
+    /// λ_assign, the term's weight against the objective it joins.
+    pub weight: f32,
     /// The objective whose terms the assignment term joins.
     routed: &'a mut dyn Objective,
     /// Per shard of the current step, each sample's best single expert and its margin.
@@ -114,8 +118,15 @@ pub struct RouterAssignment<'a> {
 }
 
 impl<'a> RouterAssignment<'a> {
-    pub fn new(experts: usize, chunk: usize, routed: &'a mut dyn Objective) -> Self {
-        RouterAssignment { experts, chunk, routed, targets: Vec::new(), target_counts: vec![0; experts] }
+    pub fn new(experts: usize, chunk: usize, weight: f32, routed: &'a mut dyn Objective) -> Self {
+        RouterAssignment {
+            experts,
+            chunk,
+            weight,
+            routed,
+            targets: Vec::new(),
+            target_counts: vec![0; experts],
+        }
     }
 
     /// `L_assign` of the step's shards: one share per shard and the whole batch's value.
@@ -179,8 +190,9 @@ impl Objective for RouterAssignment<'_> {
         let Some((shares, value)) = self.assignment_term(shards) else { return routed };
         let ExtraLoss { weighted, mut terms } =
             routed.unwrap_or_else(|| ExtraLoss { weighted: Vec::new(), terms: BTreeMap::new() });
+        let shares = shares.into_iter().map(|a| a.mul_scalar(self.weight));
         let weighted = if weighted.is_empty() {
-            shares
+            shares.collect()
         } else {
             weighted.into_iter().zip(shares).map(|(w, a)| w + a).collect()
         };

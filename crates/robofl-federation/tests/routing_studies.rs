@@ -231,19 +231,24 @@ fn best_single_experts_are_each_samples_lowest_forced_loss() {
 
 /// The assignment term of a step, computed on the host from the routers' recorded dense
 /// probabilities: per bank, the margin-weighted mean over the pooled tokens of
-/// `−ln p_{e*(b)}`, then the mean over the banks; it is added to the objective it joins.
+/// `−ln p_{e*(b)}`, then the mean over the banks; it is added, times λ_assign, to the
+/// objective it joins.
 #[test]
 fn assignment_term_is_the_margin_weighted_cross_entropy_of_the_routers() {
     let AssignmentFixture { config, model, batch, draws, .. } = assignment_fixture();
     let flow_only =
         data_parallel::forward(&model, &batch, &draws, 4, ExpertMixing::Routed, &mut FlowMatchingOnly);
     let mut inner = FlowMatchingOnly;
-    let mut objective = RouterAssignment::new(2, config.chunk_size, &mut inner);
+    let weight = 2.5;
+    let mut objective = RouterAssignment::new(2, config.chunk_size, weight, &mut inner);
     objective.prepare(&model, &batch, &draws);
     let step = data_parallel::forward(&model, &batch, &draws, 4, ExpertMixing::Routed, &mut objective);
     let term = step.terms["assignment"];
     let added = step.losses.total - flow_only.losses.total;
-    assert!((added - term).abs() < 1e-5, "the term joins the flow-matching loss: {added} vs {term}");
+    assert!(
+        (added - weight as f64 * term).abs() < 1e-5,
+        "λ_assign times the term joins the flow-matching loss: {added} vs {weight} × {term}"
+    );
     assert_eq!(step.losses.action, flow_only.losses.action);
     let assigned = best_single_experts(&model, &batch, &draws, 2);
     // Per bank: (Σ m_b · −ln p, Σ m_b) over both shards' pooled tokens.

@@ -69,6 +69,11 @@ pub struct RoutingConfig {
     pub router_input: RouterInput,
 }
 
+/// The largest λ_assign accepted: far past where the routed loss stops mattering to the
+/// routers (Adam sees only the direction of their gradient), and small enough that the
+/// weighted term cannot overflow `f32`.
+const MAX_ROUTER_ASSIGNMENT_WEIGHT: f32 = 1e4;
+
 /// `[mosaic]`: what only the MoSAIC server reads.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -87,6 +92,8 @@ pub struct MosaicSection {
     /// each sample's best single expert (router assignment; a study of
     /// docs/results/routing.md, outside the paper).
     pub router_assignment_steps: usize,
+    /// λ_assign: router assignment's weight against the routed loss.
+    pub router_assignment_weight: f32,
 }
 
 /// The paper's values, as MoSAIC's own defaults.
@@ -111,6 +118,7 @@ impl Default for MosaicSection {
             router_warmup_steps: m.router_warmup_steps,
             router_exploration_steps: m.router_exploration_steps,
             router_assignment_steps: m.router_assignment_steps,
+            router_assignment_weight: m.router_assignment_weight,
         }
     }
 }
@@ -290,6 +298,21 @@ impl RunConfig {
                 self.mosaic.router_warmup_steps
             ));
         }
+        let weight = self.mosaic.router_assignment_weight;
+        if !(weight.is_finite() && weight > 0.0 && weight <= MAX_ROUTER_ASSIGNMENT_WEIGHT) {
+            return Err(format!(
+                "mosaic.router_assignment_weight: {weight} must be greater than 0 and at most \
+                 {MAX_ROUTER_ASSIGNMENT_WEIGHT}"
+            ));
+        }
+        if weight != MosaicConfig::default().router_assignment_weight
+            && self.mosaic.router_assignment_steps == 0
+        {
+            return Err(format!(
+                "mosaic.router_assignment_weight: {weight} weighs a term that only \
+                 mosaic.router_assignment_steps > 0 adds (it is 0)"
+            ));
+        }
         self.optim(1).check().map_err(|e| e.to_string())?;
         let scale = self.routing.router_lr_scale;
         if !(scale.is_finite() && scale > 0.0) {
@@ -383,6 +406,7 @@ impl RunConfig {
             router_warmup_steps: self.mosaic.router_warmup_steps,
             router_exploration_steps: self.mosaic.router_exploration_steps,
             router_assignment_steps: self.mosaic.router_assignment_steps,
+            router_assignment_weight: self.mosaic.router_assignment_weight,
             router_input: self.routing.router_input,
         }
     }
