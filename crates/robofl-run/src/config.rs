@@ -448,6 +448,19 @@ mod tests {
     }
 
     #[test]
+    fn router_assignment_weight_reaches_the_mosaic_server() {
+        let text = DEFAULT.replace(
+            "[mosaic]\n",
+            "[mosaic]\nrouter_warmup_steps = 4\nrouter_assignment_steps = 4\nrouter_assignment_weight = 10.0\n",
+        );
+        let parsed = RunConfig::parse(&text, "assign.toml").unwrap();
+        let mosaic = parsed.mosaic_config(Method::Mosaic);
+        assert_eq!((mosaic.router_assignment_steps, mosaic.router_assignment_weight), (4, 10.0));
+        let absent = RunConfig::parse(DEFAULT, "default.toml").unwrap().mosaic_config(Method::Mosaic);
+        assert_eq!(absent.router_assignment_weight, 1.0, "λ_assign is 1 when absent");
+    }
+
+    #[test]
     fn moved_routing_keys_are_refused_with_their_new_place() {
         let text = DEFAULT.replace("[mosaic]\n", "[mosaic]\ntop_k = 2\n");
         let err = RunConfig::parse(&text, "old.toml").unwrap_err().to_string();
