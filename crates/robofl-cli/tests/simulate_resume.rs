@@ -132,11 +132,18 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
             assert!(cell("owner_gain", f).as_f64().unwrap().is_finite(), "{router}");
         }
     }
-    let png = image::open(report_dir.join("routing_mosaic-fard-pcea.png")).unwrap();
-    assert!(png.width() > 0 && png.height() > 0);
-    assert!(std::fs::read_to_string(report_dir.join("probe.md"))
-        .unwrap()
-        .contains("routing_mosaic-fard-pcea.png"));
+    // Every figure is a readable PNG that the Markdown report shows.
+    let markdown = std::fs::read_to_string(report_dir.join("probe.md")).unwrap();
+    for figure in [
+        "routing_mosaic-fard-pcea.png",
+        "coupling.png",
+        "rounds_mosaic-fard-pcea.png",
+        "pcea_mosaic-fard-pcea.png",
+    ] {
+        let png = image::open(report_dir.join(figure)).unwrap();
+        assert!(png.width() > 0 && png.height() > 0, "{figure}");
+        assert!(markdown.contains(&format!("![{figure}]({figure})")), "{figure} not in probe.md");
+    }
     let o = probe(&["--methods", "fedavg"]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && stderr.contains("--methods") && stderr.contains("fedavg"), "{stderr}");

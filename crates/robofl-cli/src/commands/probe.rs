@@ -10,9 +10,10 @@ use robofl_adapters::{ModulePath, PathKind};
 use robofl_data::atomic_file::write_atomically;
 use robofl_federation::method::Method;
 use robofl_run::probe::{
-    coupling_probes, expert_fit, fard_reliability, moe_model, router_stakes, routing_profile, usage_heatmap,
-    Coupling, ExpertFit, OwnerAffinity, OwnerRouting, ProbedRun, RouterStakes, RoutingProfile,
-    ServerObjective, StakeWeightedOwnerShare, PHASE_BINS, TIME_BINS,
+    coupling_figure, coupling_probes, expert_fit, fard_reliability, moe_model, pcea_figure, rounds_figure,
+    router_stakes, routing_profile, usage_heatmap, Coupling, ExpertFit, OwnerAffinity, OwnerRouting,
+    ProbedRun, RoundEvidence, RouterStakes, RoutingProfile, ServerObjective, StakeWeightedOwnerShare,
+    PHASE_BINS, TIME_BINS,
 };
 
 /// Probe a run directory's server MoE routing: expert usage by task owner per layer and
@@ -31,8 +32,9 @@ pub struct ProbeArgs {
     /// Every n-th frame of each probe episode.
     #[arg(long, default_value_t = 4, value_parser = super::flags::at_least_one)]
     stride: usize,
-    /// Also write the report here: `probe.md`, `probe.json` and one `routing_<method>.png`
-    /// heatmap per method.
+    /// Also write the report here: `probe.md`, `probe.json` and its figures (`coupling.png`;
+    /// per method `routing_<method>.png`, `rounds_<method>.png` and, with PCEA,
+    /// `pcea_<method>.png`).
     #[arg(long)]
     out: Option<PathBuf>,
 }
@@ -56,7 +58,8 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
     let seed = |what: &str| derive_seed(run.config.seed, what);
     let mut report = String::new();
     let mut json = serde_json::Map::new();
-    let mut images = Vec::new();
+    let mut images: Vec<(String, String, image::RgbImage)> = Vec::new();
+    let mut couplings = Vec::new();
     for method in methods.iter().map(|m| m.name()) {
         let Some(last) = run.last_moe_round(method) else {
             bail!("{}: method '{method}' saved no server MoE checkpoint", args.run_dir.display());
@@ -95,7 +98,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
                 }
                 None => None,
             };
-            rounds.push((round, reliability, pcea));
+            rounds.push(RoundEvidence { round, fard_reliability: reliability, pcea });
         }
         let _ = write!(report, "{}", routing_markdown(method, last, &profile, &stakes));
         let objective = fit.server_objective(&run.server_episodes());
@@ -103,7 +106,27 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         let _ = write!(report, "{}", objective_markdown(objective.as_ref()));
         let _ = write!(report, "{}", coupling_markdown(&coupling));
         let _ = write!(report, "{}", rounds_markdown(&rounds));
-        images.push((format!("routing_{method}.png"), usage_heatmap(&profile)));
+        images.push((
+            format!("routing_{method}.png"),
+            "expert usage (mean dense router probability), one panel per layer and path, a row per owner, a \
+             column per expert slot"
+                .into(),
+            usage_heatmap(&profile),
+        ));
+        images.push((
+            format!("rounds_{method}.png"),
+            "FARD's teacher reliability over the rounds (mean over module triplets; bar: min to max) and \
+             PCEA's global weights w̄ per expert slot (dashed: 1/E)"
+                .into(),
+            rounds_figure(&rounds),
+        ));
+        if let Some(RoundEvidence { round, pcea: Some(weights), .. }) = rounds.last() {
+            images.push((
+                format!("pcea_{method}.png"),
+                format!("PCEA's per-module weights w̃_m in round {round}, a row per module triplet (with its agreement ā_m), a column per expert slot"),
+                pcea_figure(*round, weights),
+            ));
+        }
         json.insert(
             method.to_string(),
             serde_json::json!({
@@ -115,12 +138,21 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
                 "expert_fit": fit,
                 "server_objective": objective,
                 "coupling": coupling,
-                "rounds": rounds.iter().map(|(r, rel, pcea)| serde_json::json!({
-                    "round": r, "fard_reliability": rel, "pcea": pcea,
-                })).collect::<Vec<_>>(),
+                "rounds": rounds,
             }),
         );
+        couplings.push((method.to_string(), coupling));
     }
+    images.insert(
+        0,
+        (
+            "coupling.png".into(),
+            "route displacement against action displacement of the coupling probes, one panel per layer \
+             and path, a letter per probe in its method's colour"
+                .into(),
+            coupling_figure(&couplings),
+        ),
+    );
     print!("{report}");
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -129,16 +161,12 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
             write_atomically(&file, bytes).with_context(|| format!("writing {}", file.display()))
         };
         let mut md = report.clone();
-        for (name, _) in &images {
-            let _ = write!(
-                md,
-                "\n![{name}]({name})\n\n`{name}`: expert usage (mean dense router probability), one panel \
-                 per layer and path, a row per owner, a column per expert slot.\n"
-            );
+        for (name, caption, _) in &images {
+            let _ = write!(md, "\n![{name}]({name})\n\n`{name}`: {caption}.\n");
         }
         write("probe.md", md.as_bytes())?;
         write("probe.json", serde_json::to_string_pretty(&json)?.as_bytes())?;
-        for (name, img) in &images {
+        for (name, _, img) in &images {
             let mut png = Vec::new();
             img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
                 .with_context(|| format!("encoding {name}"))?;
@@ -339,9 +367,6 @@ fn coupling_markdown(probes: &[Coupling]) -> String {
     out
 }
 
-type RoundEvidence =
-    (usize, std::collections::BTreeMap<String, f64>, Option<robofl_adapters::pcea::PceaWeights>);
-
 fn rounds_markdown(rounds: &[RoundEvidence]) -> String {
     let mut out = String::new();
     let _ = writeln!(
@@ -351,8 +376,8 @@ fn rounds_markdown(rounds: &[RoundEvidence]) -> String {
     );
     let _ = writeln!(out, "| round | reliability mean | min | max | PCEA w̄ |");
     let _ = writeln!(out, "|---|---|---|---|---|");
-    for (round, rel, pcea) in rounds {
-        let v: Vec<f64> = rel.values().copied().collect();
+    for RoundEvidence { round, fard_reliability, pcea } in rounds {
+        let v: Vec<f64> = fard_reliability.values().copied().collect();
         let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
         let min = v.iter().copied().fold(f64::INFINITY, f64::min);
         let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -362,7 +387,7 @@ fn rounds_markdown(rounds: &[RoundEvidence]) -> String {
         };
         let _ = writeln!(out, "| {round} | {mean:.4} | {min:.4} | {max:.4} | {w} |");
     }
-    if let Some((round, _, Some(p))) = rounds.last() {
+    if let Some(RoundEvidence { round, pcea: Some(p), .. }) = rounds.last() {
         let _ = writeln!(out, "\nPCEA's per-module weights w̃_m, round {round}:\n");
         let e = p.global.len();
         let _ = writeln!(

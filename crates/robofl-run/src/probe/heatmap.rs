@@ -1,16 +1,13 @@
 //! The routing heatmap of `robofl probe`: expert usage by owner, one panel per layer and
-//! path, labelled in the image itself (an 8×8 bitmap font), so that the PNG reads without
-//! the Markdown beside it.
+//! path, labelled in the image itself, so that the PNG reads without the Markdown beside it.
 
-use font8x8::{UnicodeFonts, BASIC_FONTS};
 use image::{Rgb, RgbImage};
 
+use super::canvas::{blank, fill, text, GLYPH, INK};
 use super::RoutingProfile;
 
 const CELL: u32 = 16;
 const GAP: u32 = 12;
-const GLYPH: u32 = 8;
-const INK: Rgb<u8> = Rgb([0, 0, 0]);
 
 /// Expert usage of one routing profile: one panel per layer and path (the profile's group
 /// order, left to right, its name above it), owners as rows (names on the left, the
@@ -19,13 +16,13 @@ const INK: Rgb<u8> = Rgb([0, 0, 0]);
 pub fn usage_heatmap(profile: &RoutingProfile) -> RgbImage {
     let layout = Layout::of(profile);
     let (rows, cols) = (profile.owners.len() as u32, profile.experts as u32);
-    let mut img = RgbImage::from_pixel(layout.width.max(1), layout.height.max(1), Rgb([255, 255, 255]));
+    let mut img = blank(layout.width, layout.height);
     for (r, owner) in profile.owners.iter().enumerate() {
-        text(&mut img, GAP / 2, layout.top + r as u32 * CELL + (CELL - GLYPH) / 2, owner);
+        text(&mut img, GAP / 2, layout.top + r as u32 * CELL + (CELL - GLYPH) / 2, owner, INK);
     }
     for (b, (group, rows_of)) in profile.groups.iter().enumerate() {
         let (x0, _) = layout.cell(b, 0, 0);
-        text(&mut img, x0, GAP, group);
+        text(&mut img, x0, GAP, group, INK);
         for (r, owner) in rows_of.iter().enumerate() {
             for (c, u) in owner.usage.iter().enumerate() {
                 let (x, y) = layout.cell(b, r, c);
@@ -34,12 +31,12 @@ pub fn usage_heatmap(profile: &RoutingProfile) -> RgbImage {
         }
         for c in 0..cols {
             let (x, _) = layout.cell(b, 0, c as usize);
-            text(&mut img, x + (CELL - GLYPH) / 2, layout.top + rows * CELL + 4, &(c % 10).to_string());
+            text(&mut img, x + (CELL - GLYPH) / 2, layout.top + rows * CELL + 4, &(c % 10).to_string(), INK);
         }
     }
     // The scale: 0 to 1 in ten steps.
     let y = layout.top + rows * CELL + 4 + GLYPH + GAP;
-    text(&mut img, GAP / 2, y, "0");
+    text(&mut img, GAP / 2, y, "0", INK);
     for step in 0..=10u32 {
         fill(
             &mut img,
@@ -50,8 +47,8 @@ pub fn usage_heatmap(profile: &RoutingProfile) -> RgbImage {
             shade(step as f64 / 10.0),
         );
     }
-    text(&mut img, GAP / 2 + GLYPH + 8 + 11 * CELL / 2, y, "1");
-    text(&mut img, GAP / 2, y + CELL / 2 + 4, "expert usage (mean router probability)");
+    text(&mut img, GAP / 2 + GLYPH + 8 + 11 * CELL / 2, y, "1", INK);
+    text(&mut img, GAP / 2, y + CELL / 2 + 4, "expert usage (mean router probability)", INK);
     img
 }
 
@@ -95,29 +92,71 @@ pub fn shade(v: f64) -> Rgb<u8> {
     Rgb([mix(255.0, 8.0), mix(255.0, 48.0), mix(255.0, 107.0)])
 }
 
-/// A rectangle, clipped to the image.
-fn fill(img: &mut RgbImage, x: u32, y: u32, w: u32, h: u32, color: Rgb<u8>) {
-    for dy in 0..h {
-        for dx in 0..w {
-            if x + dx < img.width() && y + dy < img.height() {
-                img.put_pixel(x + dx, y + dy, color);
-            }
-        }
+/// Where a weights heatmap's cells lie: rows of labelled values, one column per slot.
+pub struct WeightsLayout {
+    pub width: u32,
+    pub height: u32,
+    top: u32,
+    left: u32,
+}
+
+impl WeightsLayout {
+    pub fn of(rows: &[(String, Vec<f64>)], columns: usize, title: &str) -> Self {
+        let left = rows.iter().map(|(name, _)| name.chars().count() as u32).max().unwrap_or(0) * GLYPH + GAP;
+        let top = GAP + GLYPH + 4 + GLYPH + 4;
+        let width = (left + columns as u32 * CELL + GAP)
+            .max(title.chars().count() as u32 * GLYPH + GAP)
+            .max(40 * GLYPH);
+        let height = top + rows.len() as u32 * CELL + 4 + GLYPH + GAP + CELL / 2 + GAP;
+        WeightsLayout { width, height, top, left }
+    }
+
+    /// Top-left pixel of the cell of `row`, slot `col`.
+    pub fn cell(&self, row: usize, col: usize) -> (u32, u32) {
+        (self.left + col as u32 * CELL, self.top + row as u32 * CELL)
     }
 }
 
-/// `s` in the 8×8 font from `(x, y)`, top left; characters without a glyph as `?`,
-/// clipped to the image.
-fn text(img: &mut RgbImage, x: u32, y: u32, s: &str) {
-    for (i, ch) in s.chars().enumerate() {
-        let glyph = BASIC_FONTS.get(ch).or_else(|| BASIC_FONTS.get('?')).unwrap_or([0; 8]);
-        for (row, bits) in glyph.iter().enumerate() {
-            for col in 0..GLYPH {
-                let (px, py) = (x + i as u32 * GLYPH + col, y + row as u32);
-                if bits >> col & 1 == 1 && px < img.width() && py < img.height() {
-                    img.put_pixel(px, py, INK);
-                }
-            }
+/// A heatmap of per-row weights (PCEA's `w̃_m`: a row per module triplet, a column per
+/// expert slot), white at 0 to dark blue at `scale_max` (the largest weight shown, so that
+/// weights near 1/E still differ); values that are not finite are drawn grey.
+pub fn weights_heatmap(title: &str, rows: &[(String, Vec<f64>)], columns: usize, scale_max: f64) -> RgbImage {
+    let layout = WeightsLayout::of(rows, columns, title);
+    let mut img = blank(layout.width, layout.height);
+    text(&mut img, GAP / 2, GAP, title, INK);
+    let top_of_grid = layout.top;
+    for c in 0..columns {
+        let (x, _) = layout.cell(0, c);
+        text(&mut img, x + (CELL - GLYPH) / 2, top_of_grid - GLYPH - 4, &(c % 10).to_string(), INK);
+    }
+    for (r, (name, values)) in rows.iter().enumerate() {
+        text(&mut img, GAP / 2, layout.top + r as u32 * CELL + (CELL - GLYPH) / 2, name, INK);
+        for (c, v) in values.iter().take(columns).enumerate() {
+            let (x, y) = layout.cell(r, c);
+            fill(&mut img, x, y, CELL - 1, CELL - 1, weight_shade(*v, scale_max));
         }
     }
+    let y = layout.top + rows.len() as u32 * CELL + 4 + GLYPH;
+    text(&mut img, GAP / 2, y, "0", INK);
+    for step in 0..=10u32 {
+        fill(
+            &mut img,
+            GAP / 2 + GLYPH + 4 + step * CELL / 2,
+            y,
+            CELL / 2,
+            CELL / 2,
+            shade(step as f64 / 10.0),
+        );
+    }
+    text(&mut img, GAP / 2 + GLYPH + 8 + 11 * CELL / 2, y, &super::canvas::tick_label(scale_max), INK);
+    img
+}
+
+/// The colour of weight `v` on a scale from 0 to `scale_max` (grey when not finite).
+pub fn weight_shade(v: f64, scale_max: f64) -> Rgb<u8> {
+    if !v.is_finite() {
+        return Rgb([160, 160, 160]);
+    }
+    let max = if scale_max.is_finite() && scale_max > 0.0 { scale_max } else { 1.0 };
+    shade(v / max)
 }

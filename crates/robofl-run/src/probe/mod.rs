@@ -42,18 +42,24 @@ use crate::corpus::{Corpus, Silos};
 use crate::run_dir::read_json;
 use crate::{RunConfig, RunError};
 
+mod canvas;
 mod coupling;
 mod dependence;
+mod figures;
 mod heatmap;
 mod objective;
 mod owner;
 mod stakes;
+pub use canvas::{series_colour, Axes};
 pub use coupling::{coupling_probes, fard_reliability, Coupling};
 pub use dependence::{
     phase_bin, time_bin, Contingency, DependenceAccumulator, RoutingDependence, TokenFactors, PHASE_BINS,
     TIME_BINS,
 };
-pub use heatmap::{shade, usage_heatmap, Layout};
+pub use figures::{
+    coupling_figure, pcea_figure, probe_marker, rounds_figure, CouplingLayout, RoundEvidence, RoundsLayout,
+};
+pub use heatmap::{shade, usage_heatmap, weight_shade, weights_heatmap, Layout, WeightsLayout};
 pub use objective::ServerObjective;
 pub use owner::{owner_affinity, OwnerAffinity, OwnerRouting};
 use owner::{top_expert, Accumulator};
