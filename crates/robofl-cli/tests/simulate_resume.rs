@@ -106,12 +106,22 @@ fn killed_simulation_resumes_after_its_last_finished_round() {
         "| owner margin |",
         "Weighted instead by the owner margin",
         "What the routers leave on the table",
+        "Pooled route-to-action coupling",
+        "The same displacements per owner",
     ] {
         assert!(report.contains(row), "no '{row}' in {report}");
     }
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(report_dir.join("probe.json")).unwrap()).unwrap();
     assert_eq!(json["mosaic-fard-pcea"]["rounds"].as_array().unwrap().len(), 3, "one entry per round");
+    // The coupling probes are measured for every owner, and the action routers'
+    // interventions move the action path's routes, so their pooled coupling is defined there.
+    let owners = json["mosaic-fard-pcea"]["routing"]["owners"].as_array().unwrap().len();
+    for probe in json["mosaic-fard-pcea"]["coupling"].as_array().unwrap() {
+        assert_eq!(probe["by_owner"].as_array().unwrap().len(), owners, "{probe}");
+        let r = &probe["pooled_correlation"]["layers.1.act"];
+        assert!(r.as_f64().is_some_and(|r| (-1.0..=1.0).contains(&r)), "{probe}");
+    }
     // Every action-path router is priced for every client family.
     let stakes = &json["mosaic-fard-pcea"]["router_stakes"];
     let families = stakes["families"].as_array().unwrap().len();

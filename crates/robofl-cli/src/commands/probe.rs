@@ -148,7 +148,8 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         (
             "coupling.png".into(),
             "route displacement against action displacement of the coupling probes, one panel per layer \
-             and path, a letter per probe in its method's colour"
+             and path, a letter per probe in its method's colour (capital: over every frame; small and \
+             paler: each owner's frames)"
                 .into(),
             coupling_figure(&couplings),
         ),
@@ -363,6 +364,33 @@ fn coupling_markdown(probes: &[Coupling]) -> String {
         let cells: String =
             groups.iter().map(|g| format!(" {:.3} |", p.route.get(*g).copied().unwrap_or(0.0))).collect();
         let _ = writeln!(out, "| {} | {:.4} |{cells}", p.probe, p.action);
+    }
+    let _ = writeln!(
+        out,
+        "\nPooled route-to-action coupling: Pearson's r, over every probe frame, of the frame's route \
+         displacement with its action displacement (—: the route does not move under the probe):\n"
+    );
+    let _ = writeln!(out, "| probe |{header}");
+    let _ = writeln!(out, "|---|{}", "---|".repeat(groups.len()));
+    for p in probes {
+        let cells: String = groups
+            .iter()
+            .map(|g| match p.pooled_correlation.get(*g).copied().flatten() {
+                Some(r) => format!(" {r:.3} |"),
+                None => " — |".to_string(),
+            })
+            .collect();
+        let _ = writeln!(out, "| {} |{cells}", p.probe);
+    }
+    let _ = writeln!(out, "\nThe same displacements per owner (the points of the coupling scatter):\n");
+    let _ = writeln!(out, "| probe | owner | action |{header}");
+    let _ = writeln!(out, "|---|---|---|{}", "---|".repeat(groups.len()));
+    for p in probes {
+        for o in &p.by_owner {
+            let cells: String =
+                groups.iter().map(|g| format!(" {:.3} |", o.route.get(*g).copied().unwrap_or(0.0))).collect();
+            let _ = writeln!(out, "| {} | {} | {:.4} |{cells}", p.probe, o.owner, o.action);
+        }
     }
     out
 }

@@ -31,6 +31,72 @@ pub struct Coupling {
     /// Action displacement: RMS difference of the sampled chunks (same noise), over the
     /// real action dimensions, in normalized action units.
     pub action: f64,
+    /// The same two displacements over each owner's frames (every client family, every
+    /// server task; the owners' order): the points of the paper's coupling scatter.
+    pub by_owner: Vec<OwnerDisplacement>,
+    /// Pooled route-to-action coupling per layer and path: the Pearson correlation, over
+    /// every probe frame of every owner, of the frame's route displacement (mean TV over its
+    /// pooled tokens) with its action displacement (RMS over its chunk). `None` where either
+    /// does not vary (a path the intervention leaves alone moves no route).
+    pub pooled_correlation: BTreeMap<String, Option<f64>>,
+}
+
+/// One owner's displacements under one coupling probe.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct OwnerDisplacement {
+    pub owner: String,
+    pub route: BTreeMap<String, f64>,
+    pub action: f64,
+}
+
+/// Running sums of one probe's displacements over some frames: per group the summed TV
+/// and its token count; the summed squared action difference and its count.
+#[derive(Clone, Default)]
+struct Displacement {
+    route: BTreeMap<String, (f64, usize)>,
+    action: (f64, usize),
+}
+
+impl Displacement {
+    fn add(&mut self, other: &Displacement) {
+        for (group, (sum, n)) in &other.route {
+            let entry = self.route.entry(group.clone()).or_insert((0.0, 0));
+            entry.0 += sum;
+            entry.1 += n;
+        }
+        self.action.0 += other.action.0;
+        self.action.1 += other.action.1;
+    }
+
+    fn route_means(&self) -> BTreeMap<String, f64> {
+        self.route.iter().map(|(g, (sum, n))| (g.clone(), sum / (*n).max(1) as f64)).collect()
+    }
+
+    fn action_rms(&self) -> f64 {
+        (self.action.0 / self.action.1.max(1) as f64).sqrt()
+    }
+}
+
+/// Pearson's correlation of paired values; `None` with fewer than two pairs or where
+/// either side does not vary.
+pub fn pearson(pairs: &[(f64, f64)]) -> Option<f64> {
+    let n = pairs.len() as f64;
+    if pairs.len() < 2 {
+        return None;
+    }
+    let (mx, my) = (pairs.iter().map(|p| p.0).sum::<f64>() / n, pairs.iter().map(|p| p.1).sum::<f64>() / n);
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (x, y) in pairs {
+        sxy += (x - mx) * (y - my);
+        sxx += (x - mx).powi(2);
+        syy += (y - my).powi(2);
+    }
+    // Relative to the values' scale, so that rounding noise on a constant is not variation.
+    let tiny = |ss: f64, m: f64| ss <= 1e-24 * n * (1.0 + m * m);
+    if tiny(sxx, mx) || tiny(syy, my) {
+        return None;
+    }
+    Some((sxy / (sxx * syy).sqrt()).clamp(-1.0, 1.0))
 }
 
 /// One route record of a sampled chunk: its group, the mixing weights of every token
@@ -94,9 +160,10 @@ pub fn coupling_probes(
     let device = model.und_token_embed.val().device();
     let (h, a) = (model.config.chunk_size, model.config.action_dim);
     let probes = ["instruction-swap", "uniform-action-router", "scrambled-action-router"];
-    // per probe: per group (sum of TV, tokens); (sum of squared action differences, count)
-    let mut route: Vec<BTreeMap<String, (f64, usize)>> = vec![BTreeMap::new(); probes.len()];
-    let mut action = vec![(0.0f64, 0usize); probes.len()];
+    // per probe, per owner: the displacement sums; per probe: every frame's own
+    let mut by_owner: Vec<Vec<Displacement>> =
+        vec![vec![Displacement::default(); owners.len()]; probes.len()];
+    let mut frames_of: Vec<Vec<Displacement>> = vec![Vec::new(); probes.len()];
     let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, "probe/coupling"));
     let e = experts.max(1);
     for (index, (_, _, frames)) in owners.iter().enumerate() {
@@ -123,35 +190,76 @@ pub fn coupling_probes(
                 sample_recorded(model, &obs, x1.clone(), Some(RouteIntervention::Uniform), draw),
                 sample_recorded(model, &obs, x1, Some(RouteIntervention::Scrambled), draw),
             ];
+            let b = chunk.len();
             for (p, s) in probed.iter().enumerate() {
+                let mut frames = vec![Displacement::default(); b];
                 // Tokens are compared position by position over the unchanged forward's
-                // pooled tokens (a swapped instruction may pad differently).
+                // pooled tokens (a swapped instruction may pad differently); weights are
+                // (batch, token, expert) row-major, so a token's frame is its row / tokens.
                 for ((group, w0, keep), (_, w1, _)) in plain.routes.iter().zip(&s.routes) {
-                    let entry = route[p].entry(group.clone()).or_insert((0.0, 0));
+                    let tokens_per_frame = (w0.len() / e / b).max(1);
                     for (i, (r0, r1)) in w0.chunks(e).zip(w1.chunks(e)).enumerate() {
                         if keep.as_ref().is_some_and(|k| !k.get(i).copied().unwrap_or(false)) {
                             continue;
                         }
+                        let Some(frame) = frames.get_mut(i / tokens_per_frame) else { continue };
+                        let entry = frame.route.entry(group.clone()).or_insert((0.0, 0));
                         entry.0 += 0.5 * r0.iter().zip(r1).map(|(x, y)| (*x - *y).abs() as f64).sum::<f64>();
                         entry.1 += 1;
                     }
                 }
                 for (i, (x, y)) in plain.chunk.iter().zip(&s.chunk).enumerate() {
                     if i % a < real_action_dims {
-                        action[p].0 += ((*x - *y) as f64).powi(2);
-                        action[p].1 += 1;
+                        let Some(frame) = frames.get_mut(i / (h * a)) else { continue };
+                        frame.action.0 += ((*x - *y) as f64).powi(2);
+                        frame.action.1 += 1;
                     }
                 }
+                for frame in &frames {
+                    by_owner[p][index].add(frame);
+                }
+                frames_of[p].extend(frames);
             }
         }
     }
     probes
         .iter()
         .enumerate()
-        .map(|(p, name)| Coupling {
-            probe: name.to_string(),
-            route: route[p].iter().map(|(g, (sum, n))| (g.clone(), sum / (*n).max(1) as f64)).collect(),
-            action: (action[p].0 / action[p].1.max(1) as f64).sqrt(),
+        .map(|(p, name)| {
+            let mut whole = Displacement::default();
+            for owner in &by_owner[p] {
+                whole.add(owner);
+            }
+            let pooled_correlation = whole
+                .route
+                .keys()
+                .map(|group| {
+                    let pairs: Vec<(f64, f64)> = frames_of[p]
+                        .iter()
+                        .filter_map(|f| {
+                            let (sum, n) = f.route.get(group)?;
+                            (*n > 0 && f.action.1 > 0).then(|| (sum / *n as f64, f.action_rms()))
+                        })
+                        .collect();
+                    (group.clone(), pearson(&pairs))
+                })
+                .collect();
+            Coupling {
+                probe: name.to_string(),
+                route: whole.route_means(),
+                action: whole.action_rms(),
+                by_owner: owners
+                    .iter()
+                    .zip(&by_owner[p])
+                    .filter(|(_, d)| d.action.1 > 0)
+                    .map(|((owner, _, _), d)| OwnerDisplacement {
+                        owner: owner.clone(),
+                        route: d.route_means(),
+                        action: d.action_rms(),
+                    })
+                    .collect(),
+                pooled_correlation,
+            }
         })
         .collect()
 }
@@ -188,4 +296,23 @@ pub fn fard_reliability(
         }
     }
     sums.into_iter().map(|(k, (s, n))| (k, s / n.max(1) as f64)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::pearson;
+
+    #[test]
+    fn pooled_coupling_is_pearsons_correlation() {
+        // numpy.corrcoef([0.1, 0.4, 0.35, 0.8, 0.6], [0.2, 0.5, 0.3, 0.9, 0.4])[0, 1]
+        let pairs = [(0.1, 0.2), (0.4, 0.5), (0.35, 0.3), (0.8, 0.9), (0.6, 0.4)];
+        assert!((pearson(&pairs).unwrap() - 0.8743182974883326).abs() < 1e-12);
+        let falling = pearson(&[(1.0, 2.0), (2.0, 0.0), (3.0, -2.0)]).unwrap();
+        assert!((falling + 1.0).abs() < 1e-12, "{falling}");
+        // A route that never moves (a path the intervention leaves alone) couples nothing.
+        assert_eq!(pearson(&[(0.3, 1.0), (0.3, 2.0), (0.3, 5.0)]), None);
+        assert_eq!(pearson(&[(0.0, 1.0), (0.5, 1.0)]), None);
+        assert_eq!(pearson(&[(0.3, 1.0)]), None);
+        assert_eq!(pearson(&[]), None);
+    }
 }

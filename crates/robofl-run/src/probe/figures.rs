@@ -51,6 +51,7 @@ fn upper(values: impl Iterator<Item = f64>, floor: f64) -> f64 {
 }
 
 const COUPLING_AXES: &str = "x: route displacement (TV of mixing weights); y: action displacement (RMS)";
+const COUPLING_OWNERS: &str = "capital: over every frame; small, paler: one owner (family or server task)";
 const ROUNDS_AXES: &str = "x: round; reliability: mean over module triplets, bar min to max";
 const PCEA_LEGEND: &str = "PCEA: w per expert slot; dashed: 1/E";
 
@@ -74,9 +75,12 @@ impl CouplingLayout {
         let groups: BTreeSet<&String> =
             methods.iter().flat_map(|(_, p)| p.iter().flat_map(|c| c.route.keys())).collect();
         let groups: Vec<String> = groups.into_iter().cloned().collect();
-        let y_max = upper(methods.iter().flat_map(|(_, p)| p.iter().map(|c| c.action)), 0.0);
+        let actions = methods
+            .iter()
+            .flat_map(|(_, p)| p.iter().flat_map(|c| c.by_owner.iter().map(|o| o.action).chain([c.action])));
+        let y_max = upper(actions, 0.0);
         let panels: Vec<Axes> = (0..groups.len()).map(|i| panel_axes(i, (0.0, 1.0), (0.0, y_max))).collect();
-        let legend_rows = methods.len() as u32 + probes(methods).len() as u32 + 2;
+        let legend_rows = methods.len() as u32 + probes(methods).len() as u32 + 3;
         let width = (MARGIN + groups.len() as u32 * (PANEL_W + MARGIN))
             .max(MARGIN + text_width(COUPLING_AXES) + GLYPH);
         let height = TOP + PANEL_H + 3 * GLYPH + legend_rows * (GLYPH + 4) + GLYPH;
@@ -111,6 +115,21 @@ pub fn coupling_figure(methods: &[(String, Vec<Coupling>)]) -> RgbImage {
     for (group, axes) in layout.groups.iter().zip(&layout.panels) {
         axes.draw_frame(&mut img, group, &[0.5]);
     }
+    // Each owner's point first, as a small letter in a paler shade, then the probe's point
+    // over all frames on top.
+    for (m, (_, probes)) in methods.iter().enumerate() {
+        let pale = tint(series_colour(m));
+        for probe in probes {
+            let marker = probe_marker(&probe.probe).to_ascii_lowercase().to_string();
+            for owner in &probe.by_owner {
+                for (group, route) in &owner.route {
+                    if let Some((x, y)) = layout.point(group, *route, owner.action) {
+                        text(&mut img, (x - 3).max(0) as u32, (y - 4).max(0) as u32, &marker, pale);
+                    }
+                }
+            }
+        }
+    }
     for (m, (_, probes)) in methods.iter().enumerate() {
         for probe in probes {
             let marker = probe_marker(&probe.probe).to_string();
@@ -140,7 +159,13 @@ pub fn coupling_figure(methods: &[(String, Vec<Coupling>)]) -> RgbImage {
         text(&mut img, MARGIN, y, &format!("{} {probe}", probe_marker(&probe)), INK);
         y += GLYPH + 4;
     }
+    text(&mut img, MARGIN, y, COUPLING_OWNERS, INK);
     img
+}
+
+/// Halfway between `c` and white.
+fn tint(c: image::Rgb<u8>) -> image::Rgb<u8> {
+    image::Rgb(c.0.map(|v| ((u16::from(v) + 255) / 2) as u8))
 }
 
 /// The layout of [`rounds_figure`]: FARD's reliability over the rounds (left) and, where
@@ -277,12 +302,22 @@ pub fn pcea_figure(round: usize, weights: &PceaWeights) -> RgbImage {
 mod tests {
     use super::*;
     use crate::probe::heatmap::{weight_shade, WeightsLayout};
+    use crate::probe::OwnerDisplacement;
 
     fn probe(name: &str, action: f64, routes: &[(&str, f64)]) -> Coupling {
+        let route: BTreeMap<String, f64> = routes.iter().map(|(g, r)| (g.to_string(), *r)).collect();
+        // One owner halfway to the origin.
+        let half = OwnerDisplacement {
+            owner: "family".into(),
+            route: route.iter().map(|(g, r)| (g.clone(), r / 2.0)).collect(),
+            action: action / 2.0,
+        };
         Coupling {
             probe: name.into(),
-            route: routes.iter().map(|(g, r)| (g.to_string(), *r)).collect(),
+            route,
             action,
+            by_owner: vec![half],
+            pooled_correlation: BTreeMap::new(),
         }
     }
 
@@ -318,6 +353,13 @@ mod tests {
                 for (group, route) in &p.route {
                     let at = layout.point(group, *route, p.action).unwrap();
                     assert!(marked(&img, at, series_colour(m)), "{} at {group}", p.probe);
+                    let owner = &p.by_owner[0];
+                    let at = layout.point(group, owner.route[group], owner.action).unwrap();
+                    assert!(
+                        marked(&img, (at.0, at.1 - 1), tint(series_colour(m))),
+                        "{}'s owner at {group}",
+                        p.probe
+                    );
                 }
             }
         }

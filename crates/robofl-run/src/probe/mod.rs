@@ -51,7 +51,7 @@ mod objective;
 mod owner;
 mod stakes;
 pub use canvas::{series_colour, Axes};
-pub use coupling::{coupling_probes, fard_reliability, Coupling};
+pub use coupling::{coupling_probes, fard_reliability, pearson, Coupling, OwnerDisplacement};
 pub use dependence::{
     phase_bin, time_bin, Contingency, DependenceAccumulator, RoutingDependence, TokenFactors, PHASE_BINS,
     TIME_BINS,
