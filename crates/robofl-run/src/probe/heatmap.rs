@@ -34,22 +34,19 @@ pub fn usage_heatmap(profile: &RoutingProfile) -> RgbImage {
             text(&mut img, x + (CELL - GLYPH) / 2, layout.top + rows * CELL + 4, &(c % 10).to_string(), INK);
         }
     }
-    // The scale: 0 to 1 in ten steps.
     let y = layout.top + rows * CELL + 4 + GLYPH + GAP;
-    text(&mut img, GAP / 2, y, "0", INK);
-    for step in 0..=10u32 {
-        fill(
-            &mut img,
-            GAP / 2 + GLYPH + 4 + step * CELL / 2,
-            y,
-            CELL / 2,
-            CELL / 2,
-            shade(step as f64 / 10.0),
-        );
-    }
-    text(&mut img, GAP / 2 + GLYPH + 8 + 11 * CELL / 2, y, "1", INK);
+    scale_bar(&mut img, y, "1");
     text(&mut img, GAP / 2, y + CELL / 2 + 4, "expert usage (mean router probability)", INK);
     img
+}
+
+/// The colour scale at height `y`: white to dark blue in ten steps, from 0 to `top`.
+fn scale_bar(img: &mut RgbImage, y: u32, top: &str) {
+    text(img, GAP / 2, y, "0", INK);
+    for step in 0..=10u32 {
+        fill(img, GAP / 2 + GLYPH + 4 + step * CELL / 2, y, CELL / 2, CELL / 2, shade(step as f64 / 10.0));
+    }
+    text(img, GAP / 2 + GLYPH + 8 + 11 * CELL / 2, y, top, INK);
 }
 
 /// Where the heatmap's parts lie.
@@ -137,18 +134,7 @@ pub fn weights_heatmap(title: &str, rows: &[(String, Vec<f64>)], columns: usize,
         }
     }
     let y = layout.top + rows.len() as u32 * CELL + 4 + GLYPH;
-    text(&mut img, GAP / 2, y, "0", INK);
-    for step in 0..=10u32 {
-        fill(
-            &mut img,
-            GAP / 2 + GLYPH + 4 + step * CELL / 2,
-            y,
-            CELL / 2,
-            CELL / 2,
-            shade(step as f64 / 10.0),
-        );
-    }
-    text(&mut img, GAP / 2 + GLYPH + 8 + 11 * CELL / 2, y, &super::canvas::tick_label(scale_max), INK);
+    scale_bar(&mut img, y, &super::canvas::tick_label(usable_scale(scale_max)));
     img
 }
 
@@ -157,6 +143,14 @@ pub fn weight_shade(v: f64, scale_max: f64) -> Rgb<u8> {
     if !v.is_finite() {
         return Rgb([160, 160, 160]);
     }
-    let max = if scale_max.is_finite() && scale_max > 0.0 { scale_max } else { 1.0 };
-    shade(v / max)
+    shade(v / usable_scale(scale_max))
+}
+
+/// The top of a weights scale: `scale_max`, or 1 where it is not a positive number.
+fn usable_scale(scale_max: f64) -> f64 {
+    if scale_max.is_finite() && scale_max > 0.0 {
+        scale_max
+    } else {
+        1.0
+    }
 }
