@@ -163,8 +163,10 @@ def simulate_config(out, cfg, methods, seed=0):
     if "router_lr_scale" in cfg:
         text = re.sub(r"^(lambda_aux = .*)$", rf"\1\nrouter_lr_scale = {cfg['router_lr_scale']}", text, flags=re.M)
     if "router_warmup_steps" in cfg:
-        text = re.sub(r"^(fard_warmup_rounds = .*)$", rf"\1\nrouter_warmup_steps = {cfg['router_warmup_steps']}",
-                      text, flags=re.M)
+        warmup = f"router_warmup_steps = {cfg['router_warmup_steps']}"
+        if cfg.get("router_assignment_steps"):
+            warmup += f"\nrouter_assignment_steps = {cfg['router_assignment_steps']}"
+        text = re.sub(r"^(fard_warmup_rounds = .*)$", rf"\1\n{warmup}", text, flags=re.M)
     text = re.sub(r"^seed = .*$", f"seed = {seed}", text, flags=re.M)
     text = re.sub(r"^min_participants = .*$", "min_participants = 8", text, flags=re.M)
     path = out / "simulate.toml"
@@ -215,6 +217,8 @@ def report(out, cfg, rows, owners, profile, video=False):
     provenance = read_json(out / "provenance.json", [])
     lines = ["# Meta-World MT50 under the task-silo protocol", ""]
     flags = (f" --profile {profile}" if profile != "full" else "") + (" --video" if video else "")
+    if cfg.get("router_assignment_steps"):
+        flags += f" --router-assignment-steps {cfg['router_assignment_steps']}"
     lines += [f"Produced by `MUJOCO_GL=osmesa python bench/metaworld/run.py --out DIR{flags}` at "
               f"commit `{commit}`{' (with uncommitted changes)' if dirty else ''}; "
               f"wall time {sum(timings.values()) / 60:.1f} min (" +
@@ -438,6 +442,10 @@ def main():
     ap.add_argument("--seed", type=int, default=0,
                     help="the training seed (simulate's `seed`: client initialisation, batches, dropout, noise); "
                          "another seed in another DIR repeats the training to measure its variance; only seed 0 publishes")
+    ap.add_argument("--router-assignment-steps", type=int, default=0,
+                    help="a study outside the paper: of each round's router warm-up steps, this many first add "
+                         "router assignment (simulate's mosaic.router_assignment_steps; powered profile only; "
+                         "such a run never publishes)")
     ap.add_argument("--no-publish", action="store_true", help="do not copy a full run's report to docs/results/")
     ap.add_argument("--video", action="store_true",
                     help="write the clients' training data with AV1 video cameras (lerobot's default) and train from it")
@@ -456,6 +464,12 @@ def main():
         ap.error("--seed must be at least 0")
     if args.workers < 1:
         ap.error("--workers must be at least 1")
+    if args.router_assignment_steps:
+        warmup = cfg.get("router_warmup_steps", 0)
+        if not 0 < args.router_assignment_steps <= warmup:
+            ap.error(f"--router-assignment-steps must be between 1 and the profile's router warm-up "
+                     f"({warmup} steps{'' if warmup else ': use --profile powered'})")
+        cfg = dict(cfg, router_assignment_steps=args.router_assignment_steps)
     out = Path(args.out).resolve()
     (out / "eval").mkdir(parents=True, exist_ok=True)
     python = sys.executable
@@ -490,7 +504,8 @@ def main():
                                                            args.workers, log), ", ".join(pending))
     log("stage report")
     report(out, cfg, rows, owners, profile, args.video)
-    if profile != "quick" and not args.no_publish and not args.rows and args.seed == 0:
+    if (profile != "quick" and not args.no_publish and not args.rows and args.seed == 0
+            and not args.router_assignment_steps):
         publish(out, profile)
     print((out / "results.md").read_text())
 

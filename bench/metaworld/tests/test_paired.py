@@ -130,6 +130,15 @@ def test_task_bootstrap_and_held_out_comparison():
     assert paired.held_out_comparison_lines(report, "missing") == []
 
 
+def test_router_assignment_reaches_the_mosaic_section_only_when_asked(tmp_path):
+    cfg, methods = run.PROFILES["powered"]
+    plain = tomllib.loads(run.simulate_config(tmp_path, cfg, methods).read_text())
+    assert "router_assignment_steps" not in plain["mosaic"]
+    study = tomllib.loads(run.simulate_config(tmp_path, dict(cfg, router_assignment_steps=50), methods).read_text())
+    assert study["mosaic"]["router_assignment_steps"] == 50
+    assert study["mosaic"]["router_warmup_steps"] == cfg["router_warmup_steps"]
+
+
 def test_training_seed_reaches_the_simulate_config(tmp_path):
     cfg, methods = run.PROFILES["powered"]
     assert tomllib.loads(run.simulate_config(tmp_path, cfg, methods).read_text())["seed"] == 0
