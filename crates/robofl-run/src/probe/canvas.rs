@@ -135,12 +135,12 @@ impl Axes {
         Some((clamp(px), clamp(py)))
     }
 
-    /// The frame, the title above it and tick labels at both ends of each range (the
-    /// x ticks' `extra` values between them, with a grid line).
-    pub fn draw_frame(&self, img: &mut RgbImage, title: &str, extra_x_ticks: &[f64]) {
+    /// The frame, the title above it, a label under each of `x_ticks` (a grid line where it
+    /// lies inside the range) and labels at both ends of the y range.
+    pub fn draw_frame(&self, img: &mut RgbImage, title: &str, x_ticks: &[f64]) {
         let (l, t) = (i64::from(self.x), i64::from(self.y));
         let (r, b) = (l + i64::from(self.width) - 1, t + i64::from(self.height) - 1);
-        for &u in extra_x_ticks {
+        for &u in x_ticks.iter().filter(|&&u| u > self.x_range.0 && u < self.x_range.1) {
             if let Some((px, _)) = self.pixel(u, self.y_range.0) {
                 line(img, (px, t), (px, b), 1, GRID);
             }
@@ -151,10 +151,7 @@ impl Axes {
         line(img, (r, t), (r, b), 1, INK);
         text(img, self.x, self.y.saturating_sub(GLYPH + 4), title, INK);
         let below = self.y + self.height + 3;
-        let mut x_ticks = vec![self.x_range.0];
-        x_ticks.extend_from_slice(extra_x_ticks);
-        x_ticks.push(self.x_range.1);
-        for u in x_ticks {
+        for &u in x_ticks {
             if let Some((px, _)) = self.pixel(u, self.y_range.0) {
                 let label = tick_label(u);
                 let half = text_width(&label) / 2;

@@ -113,7 +113,7 @@ pub fn coupling_figure(methods: &[(String, Vec<Coupling>)]) -> RgbImage {
     let layout = CouplingLayout::of(methods);
     let mut img = blank(layout.width, layout.height);
     for (group, axes) in layout.groups.iter().zip(&layout.panels) {
-        axes.draw_frame(&mut img, group, &[0.5]);
+        axes.draw_frame(&mut img, group, &[0.0, 0.5, 1.0]);
     }
     // Each owner's point first, as a small letter in a paler shade, then the probe's point
     // over all frames on top.
@@ -181,7 +181,8 @@ impl RoundsLayout {
     pub fn of(rounds: &[RoundEvidence]) -> Self {
         let first = rounds.iter().map(|r| r.round).min().unwrap_or(1) as f64;
         let last = rounds.iter().map(|r| r.round).max().unwrap_or(1) as f64;
-        let x_range = if last > first { (first, last) } else { (first - 0.5, first + 0.5) };
+        // Half a round of room on either side, so that no point sits on the frame.
+        let x_range = (first - 0.5, last + 0.5);
         let reliability_max = upper(rounds.iter().flat_map(|r| r.fard_reliability.values().copied()), 0.0);
         let reliability = panel_axes(0, x_range, (0.0, reliability_max));
         let weights: Vec<f64> =
@@ -204,12 +205,16 @@ impl RoundsLayout {
 pub fn rounds_figure(rounds: &[RoundEvidence]) -> RgbImage {
     let layout = RoundsLayout::of(rounds);
     let mut img = blank(layout.width, layout.height);
-    let ticks = |axes: &Axes| -> Vec<f64> {
-        let (lo, hi) = axes.x_range;
-        rounds.iter().map(|r| r.round as f64).filter(|&u| u > lo && u < hi).collect()
-    };
+    // At most about eight labelled rounds, the last always, so that labels never overlap.
+    let step = rounds.len().div_ceil(8).max(1);
+    let ticks: Vec<f64> = rounds
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| (i % step == 0 && rounds.len() - 1 - i >= step / 2) || i + 1 == rounds.len())
+        .map(|(_, r)| r.round as f64)
+        .collect();
     let axes = layout.reliability;
-    axes.draw_frame(&mut img, "FARD teacher reliability", &ticks(&axes));
+    axes.draw_frame(&mut img, "FARD teacher reliability", &ticks);
     let mut previous = None;
     for r in rounds {
         let values: Vec<f64> = r.fard_reliability.values().copied().filter(|v| v.is_finite()).collect();
@@ -243,7 +248,7 @@ pub fn rounds_figure(rounds: &[RoundEvidence]) -> RgbImage {
         text(&mut img, MARGIN, y, "no PCEA evidence: the method runs without PCEA", INK);
         return img;
     };
-    axes.draw_frame(&mut img, "PCEA global weights", &ticks(&axes));
+    axes.draw_frame(&mut img, "PCEA global weights", &ticks);
     let experts = rounds.iter().filter_map(|r| r.pcea.as_ref()).map(|p| p.global.len()).max().unwrap_or(0);
     if experts > 0 {
         // 1/E, dashed: the weights of a conversion that cannot tell the experts apart.
