@@ -1,7 +1,7 @@
 //! `robofl simulate`: every configured method side by side, one results table.
 
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -44,16 +44,19 @@ pub fn simulate(args: SimulateArgs) -> Result<()> {
     if let Some(r) = args.rounds {
         config.rounds = r;
     }
+    // Paths given on the command line are recorded absolute in the run's config.json, so
+    // that `robofl probe` and a resumed run find them from any working directory.
     if let Some(b) = &args.base {
-        config.base.checkpoint = b.display().to_string();
+        config.base.checkpoint = absolute(b, "--base")?;
     }
     if let Some(d) = &args.dataset {
         let mut section = config.dataset.take().unwrap_or_default();
-        section.path = d.display().to_string();
+        section.path = absolute(d, "--dataset")?;
         config.dataset = Some(section);
     }
     if let Some(m) = args.manifest {
-        config.manifest = m;
+        // An embedded manifest is a name, not a path: only an existing file is made absolute.
+        config.manifest = if Path::new(&m).is_file() { absolute(Path::new(&m), "--manifest")? } else { m };
     }
     let config = config.recheck("the command line")?;
     let out = args.out;
@@ -134,4 +137,31 @@ fn results_table(config: &RunConfig, report: &SimulationReport) -> String {
         out.push_str(&format!("peak resident memory of the whole simulation: {rss:.0} MiB\n"));
     }
     out
+}
+
+/// `path` made absolute against the working directory (not resolving links: the run
+/// records the path the user named); an empty one stays empty, as the config reads it.
+fn absolute(path: &Path, flag: &str) -> Result<String> {
+    if path.as_os_str().is_empty() {
+        return Ok(String::new());
+    }
+    let absolute = std::path::absolute(path)
+        .with_context(|| format!("{flag}: {} cannot be made absolute", path.display()))?;
+    Ok(absolute.display().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn command_line_paths_are_recorded_absolute() {
+        let cwd = std::env::current_dir().unwrap();
+        assert_eq!(
+            absolute(Path::new("data/train"), "--dataset").unwrap(),
+            cwd.join("data/train").display().to_string()
+        );
+        assert_eq!(absolute(Path::new("/srv/base"), "--base").unwrap(), "/srv/base");
+        assert_eq!(absolute(Path::new(""), "--base").unwrap(), "");
+    }
 }
