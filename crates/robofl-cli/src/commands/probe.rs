@@ -123,7 +123,10 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         if let Some(RoundEvidence { round, pcea: Some(weights), .. }) = rounds.last() {
             images.push((
                 format!("pcea_{method}.png"),
-                format!("PCEA's per-module weights w̃_m in round {round}, a row per module triplet (with its agreement ā_m), a column per expert slot"),
+                format!(
+                    "PCEA's per-module weights w̃_m in round {round}, a row per module triplet (with its \
+                     agreement ā_m), a column per expert slot"
+                ),
                 pcea_figure(*round, weights),
             ));
         }

@@ -40,9 +40,10 @@ fn panel_axes(index: usize, x_range: (f64, f64), y_range: (f64, f64)) -> Axes {
     }
 }
 
-/// The upper end of a range that shows every finite value of `values` (at least `floor`).
-fn upper(values: impl Iterator<Item = f64>, floor: f64) -> f64 {
-    let max = values.filter(|v| v.is_finite()).fold(floor, f64::max);
+/// The upper end of a range from 0 that shows every finite value of `values`, with a
+/// tenth to spare (1 when none is positive).
+fn upper(values: impl Iterator<Item = f64>) -> f64 {
+    let max = values.filter(|v| v.is_finite()).fold(0.0, f64::max);
     if max > 0.0 {
         max * 1.1
     } else {
@@ -78,11 +79,11 @@ impl CouplingLayout {
         let actions = methods
             .iter()
             .flat_map(|(_, p)| p.iter().flat_map(|c| c.by_owner.iter().map(|o| o.action).chain([c.action])));
-        let y_max = upper(actions, 0.0);
+        let y_max = upper(actions);
         let panels: Vec<Axes> = (0..groups.len()).map(|i| panel_axes(i, (0.0, 1.0), (0.0, y_max))).collect();
         let legend_rows = methods.len() as u32 + probes(methods).len() as u32 + 3;
-        let width = (MARGIN + groups.len() as u32 * (PANEL_W + MARGIN))
-            .max(MARGIN + text_width(COUPLING_AXES) + GLYPH);
+        let legend = text_width(COUPLING_AXES).max(text_width(COUPLING_OWNERS));
+        let width = (MARGIN + groups.len() as u32 * (PANEL_W + MARGIN)).max(MARGIN + legend + GLYPH);
         let height = TOP + PANEL_H + 3 * GLYPH + legend_rows * (GLYPH + 4) + GLYPH;
         CouplingLayout { groups, panels, width, height }
     }
@@ -142,13 +143,7 @@ pub fn coupling_figure(methods: &[(String, Vec<Coupling>)]) -> RgbImage {
         }
     }
     let mut y = TOP + PANEL_H + 3 * GLYPH;
-    text(
-        &mut img,
-        MARGIN,
-        y,
-        "x: route displacement (TV of mixing weights); y: action displacement (RMS)",
-        INK,
-    );
+    text(&mut img, MARGIN, y, COUPLING_AXES, INK);
     y += GLYPH + 4;
     for (m, (name, _)) in methods.iter().enumerate() {
         fill(&mut img, MARGIN, y, GLYPH, GLYPH, series_colour(m));
@@ -183,12 +178,11 @@ impl RoundsLayout {
         let last = rounds.iter().map(|r| r.round).max().unwrap_or(1) as f64;
         // Half a round of room on either side, so that no point sits on the frame.
         let x_range = (first - 0.5, last + 0.5);
-        let reliability_max = upper(rounds.iter().flat_map(|r| r.fard_reliability.values().copied()), 0.0);
+        let reliability_max = upper(rounds.iter().flat_map(|r| r.fard_reliability.values().copied()));
         let reliability = panel_axes(0, x_range, (0.0, reliability_max));
         let weights: Vec<f64> =
             rounds.iter().filter_map(|r| r.pcea.as_ref()).flat_map(|p| p.global.clone()).collect();
-        let pcea =
-            (!weights.is_empty()).then(|| panel_axes(1, x_range, (0.0, upper(weights.into_iter(), 0.0))));
+        let pcea = (!weights.is_empty()).then(|| panel_axes(1, x_range, (0.0, upper(weights.into_iter()))));
         let experts =
             rounds.iter().filter_map(|r| r.pcea.as_ref()).map(|p| p.global.len()).max().unwrap_or(0);
         let panels = if pcea.is_some() { 2 } else { 1 };
