@@ -201,7 +201,7 @@ def safetensors_arrays(path, suffix):
             for k, v in header.items() if k != "__metadata__" and k.endswith(suffix)}
 
 
-def report(out, cfg, rows, owners, profile, video=False):
+def report(out, cfg, rows, owners, profile, video=False, seed=0, rows_flag=None):
     """DIR/results.md with success-coverage.png, success.png, curves.png, routing.png."""
     import matplotlib
 
@@ -219,6 +219,10 @@ def report(out, cfg, rows, owners, profile, video=False):
     flags = (f" --profile {profile}" if profile != "full" else "") + (" --video" if video else "")
     if cfg.get("router_assignment_steps"):
         flags += f" --router-assignment-steps {cfg['router_assignment_steps']}"
+    if seed:
+        flags += f" --seed {seed}"
+    if rows_flag:
+        flags += f" --rows {rows_flag}"
     lines += [f"Produced by `MUJOCO_GL=osmesa python bench/metaworld/run.py --out DIR{flags}` at "
               f"commit `{commit}`{' (with uncommitted changes)' if dirty else ''}; "
               f"wall time {sum(timings.values()) / 60:.1f} min (" +
@@ -406,12 +410,11 @@ def report(out, cfg, rows, owners, profile, video=False):
     fig.savefig(out / "success-coverage.png", dpi=120)
 
 
-def publish(out, profile):
-    """Copy the report, its figures and its per-trial outcomes to docs/results/."""
+def publish(out, stem):
+    """Copy the report, its figures and its per-trial outcomes to docs/results/STEM*."""
     import shutil
     target = ROOT / "docs" / "results"
     target.mkdir(parents=True, exist_ok=True)
-    stem = "metaworld-mt50" if profile == "full" else f"metaworld-mt50-{profile}"
     text = (out / "results.md").read_text()
     for png in ["success.png", "success-coverage.png", "curves.png", "routing.png", "coupling.png"]:
         if (out / png).exists():
@@ -503,10 +506,10 @@ def main():
     rows = timed(out, "eval", lambda: paired.evaluate_rows(out, args.robofl, python, env, rows_wanted, owners, cfg,
                                                            args.workers, log), ", ".join(pending))
     log("stage report")
-    report(out, cfg, rows, owners, profile, args.video)
+    report(out, cfg, rows, owners, profile, args.video, args.seed, args.rows)
     if (profile != "quick" and not args.no_publish and not args.rows and args.seed == 0
             and not args.router_assignment_steps):
-        publish(out, profile)
+        publish(out, "metaworld-mt50" if profile == "full" else f"metaworld-mt50-{profile}")
     print((out / "results.md").read_text())
 
 
