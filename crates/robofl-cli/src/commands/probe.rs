@@ -9,6 +9,7 @@ use robofl_adapters::pcea::pcea_weights;
 use robofl_adapters::{ModulePath, PathKind};
 use robofl_data::atomic_file::write_atomically;
 use robofl_federation::method::Method;
+use robofl_model::data_parallel::untracked;
 use robofl_run::probe::{
     coupling_figure, coupling_probes, expert_fit, fard_reliability, moe_model, pcea_figure, rounds_figure,
     router_stakes, routing_profile, usage_heatmap, Coupling, ExpertFit, OwnerAffinity, OwnerRouting,
@@ -65,41 +66,48 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
             bail!("{}: method '{method}' saved no server MoE checkpoint", args.run_dir.display());
         };
         let moe = run.moe(method, last)?;
-        let model = moe_model(&run.base, &moe)?;
+        // Untracked: a probe never differentiates, so its forwards record no autodiff graph,
+        // and two threads can run them at once without sharing one.
+        let model = untracked(moe_model(&run.base, &moe)?);
         let profile = routing_profile(&model, &batcher, &owners, &tags, BATCH, seed("probe/routing"));
-        let fit = expert_fit(&model, &batcher, &owners, profile.experts, BATCH, seed("probe/fit"));
-        let stakes = router_stakes(
-            &model,
-            &batcher,
-            &owners,
-            &action_path_routers(&profile),
-            profile.experts,
-            BATCH,
-            seed("probe/stakes"),
-        );
-        let coupling = coupling_probes(
-            &model,
-            &batcher,
-            &owners,
-            batcher.real_action_dims,
-            profile.experts,
-            BATCH,
-            seed("probe/coupling"),
-        );
-        let mut rounds = Vec::new();
-        for round in 1..=last {
-            let moe = run.moe(method, round)?;
-            let model = moe_model(&run.base, &moe)?;
-            let top_k = run.config.routing.top_k.min(profile.experts.max(1));
-            let reliability = fard_reliability(&model, &batcher, &owners, top_k, BATCH, seed("probe/fard"));
-            let pcea = match &moe.evidence {
-                Some(ev) => {
-                    Some(pcea_weights(ev).with_context(|| format!("{method} round {round}: PCEA evidence"))?)
+        let experts = profile.experts;
+        let routers = action_path_routers(&profile);
+        // Both cores: the router stakes (one forced forward per router and expert) on one,
+        // everything else on the other. Each part draws from its own seed, so the numbers
+        // do not depend on how the two are scheduled.
+        let (stakes, rest) = rayon::join(
+            || router_stakes(&model, &batcher, &owners, &routers, experts, BATCH, seed("probe/stakes")),
+            || -> Result<_> {
+                let fit = expert_fit(&model, &batcher, &owners, experts, BATCH, seed("probe/fit"));
+                let coupling = coupling_probes(
+                    &model,
+                    &batcher,
+                    &owners,
+                    batcher.real_action_dims,
+                    experts,
+                    BATCH,
+                    seed("probe/coupling"),
+                );
+                let mut rounds = Vec::new();
+                for round in 1..=last {
+                    let moe = run.moe(method, round)?;
+                    let model = untracked(moe_model(&run.base, &moe)?);
+                    let top_k = run.config.routing.top_k.min(experts.max(1));
+                    let reliability =
+                        fard_reliability(&model, &batcher, &owners, top_k, BATCH, seed("probe/fard"));
+                    let pcea = match &moe.evidence {
+                        Some(ev) => Some(
+                            pcea_weights(ev)
+                                .with_context(|| format!("{method} round {round}: PCEA evidence"))?,
+                        ),
+                        None => None,
+                    };
+                    rounds.push(RoundEvidence { round, fard_reliability: reliability, pcea });
                 }
-                None => None,
-            };
-            rounds.push(RoundEvidence { round, fard_reliability: reliability, pcea });
-        }
+                Ok((fit, coupling, rounds))
+            },
+        );
+        let (fit, coupling, rounds) = rest?;
         let _ = write!(report, "{}", routing_markdown(method, last, &profile, &stakes));
         let objective = fit.server_objective(&run.server_episodes());
         let _ = write!(report, "{}", fit_markdown(&fit));

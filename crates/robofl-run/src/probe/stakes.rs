@@ -15,6 +15,7 @@
 
 use std::collections::BTreeMap;
 
+use rayon::prelude::*;
 use robofl_adapters::init::derive_seed;
 use robofl_adapters::{InterventionScope, ModulePath, RouteIntervention};
 use robofl_data::TrainingFrame;
@@ -74,17 +75,22 @@ pub fn router_stakes(
         let Some(slot) = slot.filter(|s| *s < experts && experts > 1) else { continue };
         let batches = flow_batches(model, batcher, frames, batch_size, derive_seed(seed, name));
         let routed = action_loss(model, &batches, None);
-        for router in routers {
-            let forced = |e: usize| {
-                action_loss(
-                    model,
-                    &batches,
-                    Some((InterventionScope::Bank(*router), RouteIntervention::Expert(e))),
-                )
-            };
-            let owner = forced(slot);
-            let others: Vec<(usize, f64)> =
-                (0..experts).filter(|&e| e != slot).map(|e| (e, forced(e))).collect();
+        // Every router's forced forwards are independent of the others': across the cores,
+        // collected in router order (the same numbers on one core or many).
+        let forced_losses: Vec<(f64, Vec<(usize, f64)>)> = routers
+            .par_iter()
+            .map(|router| {
+                let forced = |e: usize| {
+                    action_loss(
+                        model,
+                        &batches,
+                        Some((InterventionScope::Bank(*router), RouteIntervention::Expert(e))),
+                    )
+                };
+                (forced(slot), (0..experts).filter(|&e| e != slot).map(|e| (e, forced(e))).collect())
+            })
+            .collect();
+        for (router, (owner, others)) in routers.iter().zip(forced_losses) {
             let mean_other = others.iter().map(|(_, l)| l).sum::<f64>() / others.len() as f64;
             let (rival, rival_loss) =
                 others.iter().copied().min_by(|a, b| a.1.total_cmp(&b.1)).expect("at least one other expert");
