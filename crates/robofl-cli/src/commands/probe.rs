@@ -72,9 +72,9 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         let profile = routing_profile(&model, &batcher, &owners, &tags, BATCH, seed("probe/routing"));
         let experts = profile.experts;
         let routers = action_path_routers(&profile);
-        // Both cores: the router stakes (one forced forward per router and expert) on one,
-        // everything else on the other. Each part draws from its own seed, so the numbers
-        // do not depend on how the two are scheduled.
+        // Every core: the router stakes (one forced forward per router and expert, spread
+        // router by router) beside everything else. Each part draws from its own seed, so
+        // the numbers do not depend on how they are scheduled.
         let (stakes, rest) = rayon::join(
             || router_stakes(&model, &batcher, &owners, &routers, experts, BATCH, seed("probe/stakes")),
             || -> Result<_> {
