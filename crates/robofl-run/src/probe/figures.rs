@@ -283,18 +283,26 @@ pub fn rounds_figure(rounds: &[RoundEvidence]) -> RgbImage {
 /// PCEA's per-module weights `w̃_m` of one round as a heatmap, a row per module triplet
 /// (name and agreement `ā_m`), a column per expert slot.
 pub fn pcea_figure(round: usize, weights: &PceaWeights) -> RgbImage {
-    let rows: Vec<(String, Vec<f64>)> = weights
+    let rows = pcea_rows(weights);
+    let largest =
+        rows.iter().flat_map(|(_, w)| w.iter().copied()).filter(|v| v.is_finite()).fold(0.0, f64::max);
+    weights_heatmap(&pcea_title(round), &rows, weights.global.len(), largest)
+}
+
+/// The heatmap rows of [`pcea_figure`]: each triplet's label (name and agreement) and weights.
+pub(crate) fn pcea_rows(weights: &PceaWeights) -> Vec<(String, Vec<f64>)> {
+    weights
         .triplets
         .iter()
         .map(|(name, w)| {
             let agreement = weights.agreement.get(name).map_or("-".to_string(), |a| format!("{a:.3}"));
             (format!("{name} a={agreement}"), w.clone())
         })
-        .collect();
-    let largest =
-        rows.iter().flat_map(|(_, w)| w.iter().copied()).filter(|v| v.is_finite()).fold(0.0, f64::max);
-    let title = format!("PCEA per-module weights, round {round} (row: module, agreement a)");
-    weights_heatmap(&title, &rows, weights.global.len(), largest)
+        .collect()
+}
+
+pub(crate) fn pcea_title(round: usize) -> String {
+    format!("PCEA per-module weights, round {round} (row: module, agreement a)")
 }
 
 #[cfg(test)]
@@ -437,18 +445,8 @@ mod tests {
             agreement: [("a".to_string(), 0.4)].into(),
         };
         let img = pcea_figure(2, &weights);
-        let title = "PCEA per-module weights, round 2 (row: module, agreement a)";
-        let rows: Vec<(String, Vec<f64>)> = weights
-            .triplets
-            .iter()
-            .map(|(n, w)| {
-                (
-                    format!("{n} a={}", weights.agreement.get(n).map_or("-".into(), |a| format!("{a:.3}"))),
-                    w.clone(),
-                )
-            })
-            .collect();
-        let layout = WeightsLayout::of(&rows, 3, title);
+        let (rows, title) = (pcea_rows(&weights), pcea_title(2));
+        let layout = WeightsLayout::of(&rows, 3, &title);
         assert_eq!((img.width(), img.height()), (layout.width, layout.height));
         for (r, (_, w)) in weights.triplets.iter().enumerate() {
             for (c, v) in w.iter().enumerate() {

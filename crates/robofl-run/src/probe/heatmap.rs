@@ -3,7 +3,7 @@
 
 use image::{Rgb, RgbImage};
 
-use super::canvas::{blank, fill, text, GLYPH, INK};
+use super::canvas::{blank, fill, text, text_width, GLYPH, INK};
 use super::RoutingProfile;
 
 const CELL: u32 = 16;
@@ -62,10 +62,10 @@ pub struct Layout {
 
 impl Layout {
     pub fn of(profile: &RoutingProfile) -> Self {
-        let chars = |s: &String| s.chars().count() as u32;
-        let left = profile.owners.iter().map(chars).max().unwrap_or(0) * GLYPH + GAP;
+        let width_of = |s: &String| text_width(s);
+        let left = profile.owners.iter().map(width_of).max().unwrap_or(0) + GAP;
         let panel_width =
-            (profile.experts as u32 * CELL).max(profile.groups.keys().map(chars).max().unwrap_or(0) * GLYPH);
+            (profile.experts as u32 * CELL).max(profile.groups.keys().map(width_of).max().unwrap_or(0));
         let top = GAP + GLYPH + 4;
         let scale_text = 40 * GLYPH;
         let width = (left + profile.groups.len() as u32 * (panel_width + GAP) + GAP).max(scale_text + GAP);
@@ -99,11 +99,9 @@ pub struct WeightsLayout {
 
 impl WeightsLayout {
     pub fn of(rows: &[(String, Vec<f64>)], columns: usize, title: &str) -> Self {
-        let left = rows.iter().map(|(name, _)| name.chars().count() as u32).max().unwrap_or(0) * GLYPH + GAP;
+        let left = rows.iter().map(|(name, _)| text_width(name)).max().unwrap_or(0) + GAP;
         let top = GAP + GLYPH + 4 + GLYPH + 4;
-        let width = (left + columns as u32 * CELL + GAP)
-            .max(title.chars().count() as u32 * GLYPH + GAP)
-            .max(40 * GLYPH);
+        let width = (left + columns as u32 * CELL + GAP).max(text_width(title) + GAP).max(40 * GLYPH);
         let height = top + rows.len() as u32 * CELL + 4 + GLYPH + GAP + CELL / 2 + GAP;
         WeightsLayout { width, height, top, left }
     }
